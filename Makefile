@@ -1,0 +1,49 @@
+# matmap: two commands do all set-up on a fresh machine: `make demo` and `make test`.
+SHELL := /bin/bash
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP_RUNTIME := $(VENV)/.stamp-runtime
+STAMP_DEV := $(VENV)/.stamp-dev
+# torch is pinned to the CPU build on local disk; an unpinned torch would pull a CUDA build.
+TORCH_PIN := torch==2.13.0
+
+.PHONY: demo test bench protos sysdeps clean
+
+# open3d needs the system library libusb-1.0-0.
+sysdeps:
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  echo "installing libusb-1.0-0 (needed by open3d)"; \
+	  if [ "$$(id -u)" = 0 ]; then (apt-get update -qq && apt-get install -y -qq libusb-1.0-0) >/dev/null; \
+	  else sudo apt-get update -qq && sudo apt-get install -y -qq libusb-1.0-0; fi; \
+	fi
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+
+$(STAMP_RUNTIME): pyproject.toml | $(BIN)/python sysdeps
+	$(BIN)/pip install -q -e .
+	touch $@
+
+$(STAMP_DEV): pyproject.toml | $(BIN)/python sysdeps
+	$(BIN)/pip install -q $(TORCH_PIN)
+	$(BIN)/pip install -q -e '.[train,dev]'
+	touch $@
+
+demo: sysdeps $(STAMP_RUNTIME)
+	$(BIN)/matmap demo --out out/demo
+
+test: sysdeps $(STAMP_DEV)
+	$(BIN)/python -m pytest -q
+
+bench: sysdeps $(STAMP_DEV)
+	mkdir -p out/bench
+	$(BIN)/matmap bench all --json --out out/bench
+
+# Regenerate the Python stubs from protos/ (tests/test_protos.py fails if they drift).
+protos: $(STAMP_DEV)
+	$(BIN)/python -m service.protogen
+
+clean:
+	rm -rf out .pytest_cache

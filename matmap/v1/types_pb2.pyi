@@ -1,0 +1,89 @@
+from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class Encoding(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    ENCODING_UNSPECIFIED: _ClassVar[Encoding]
+    RGB8: _ClassVar[Encoding]
+    BGR8: _ClassVar[Encoding]
+    MONO8: _ClassVar[Encoding]
+    DEPTH_16UC1: _ClassVar[Encoding]
+    DEPTH_32FC1: _ClassVar[Encoding]
+    PNG: _ClassVar[Encoding]
+    JPEG: _ClassVar[Encoding]
+    LABELS_8UC1: _ClassVar[Encoding]
+ENCODING_UNSPECIFIED: Encoding
+RGB8: Encoding
+BGR8: Encoding
+MONO8: Encoding
+DEPTH_16UC1: Encoding
+DEPTH_32FC1: Encoding
+PNG: Encoding
+JPEG: Encoding
+LABELS_8UC1: Encoding
+
+class Image(_message.Message):
+    __slots__ = ("width", "height", "encoding", "data", "depth_scale")
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    ENCODING_FIELD_NUMBER: _ClassVar[int]
+    DATA_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_SCALE_FIELD_NUMBER: _ClassVar[int]
+    width: int
+    height: int
+    encoding: Encoding
+    data: bytes
+    depth_scale: float
+    def __init__(self, width: _Optional[int] = ..., height: _Optional[int] = ..., encoding: _Optional[_Union[Encoding, str]] = ..., data: _Optional[bytes] = ..., depth_scale: _Optional[float] = ...) -> None: ...
+
+class CameraIntrinsics(_message.Message):
+    __slots__ = ("width", "height", "fx", "fy", "cx", "cy", "skew")
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    FX_FIELD_NUMBER: _ClassVar[int]
+    FY_FIELD_NUMBER: _ClassVar[int]
+    CX_FIELD_NUMBER: _ClassVar[int]
+    CY_FIELD_NUMBER: _ClassVar[int]
+    SKEW_FIELD_NUMBER: _ClassVar[int]
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    skew: float
+    def __init__(self, width: _Optional[int] = ..., height: _Optional[int] = ..., fx: _Optional[float] = ..., fy: _Optional[float] = ..., cx: _Optional[float] = ..., cy: _Optional[float] = ..., skew: _Optional[float] = ...) -> None: ...
+
+class Pose(_message.Message):
+    __slots__ = ("matrix",)
+    MATRIX_FIELD_NUMBER: _ClassVar[int]
+    matrix: _containers.RepeatedScalarFieldContainer[float]
+    def __init__(self, matrix: _Optional[_Iterable[float]] = ...) -> None: ...
+
+class Frame(_message.Message):
+    __slots__ = ("color", "depth", "timestamp_ns", "sequence")
+    COLOR_FIELD_NUMBER: _ClassVar[int]
+    DEPTH_FIELD_NUMBER: _ClassVar[int]
+    TIMESTAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    color: Image
+    depth: Image
+    timestamp_ns: int
+    sequence: int
+    def __init__(self, color: _Optional[_Union[Image, _Mapping]] = ..., depth: _Optional[_Union[Image, _Mapping]] = ..., timestamp_ns: _Optional[int] = ..., sequence: _Optional[int] = ...) -> None: ...
+
+class Vector3(_message.Message):
+    __slots__ = ("x", "y", "z")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    x: float
+    y: float
+    z: float
+    def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ...) -> None: ...
