@@ -5,6 +5,9 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP_RUNTIME := $(VENV)/.stamp-runtime
 STAMP_DEV := $(VENV)/.stamp-dev
+# checkov pins old packaging/networkx that break pytest and scikit-image: it gets its own venv.
+TOOLS_VENV := .venv-tools
+STAMP_TOOLS := $(TOOLS_VENV)/.stamp-tools
 # torch is pinned to the CPU build on local disk; an unpinned torch would pull a CUDA build.
 TORCH_PIN := torch==2.13.0
 
@@ -31,10 +34,15 @@ $(STAMP_DEV): pyproject.toml | $(BIN)/python sysdeps
 	$(BIN)/pip install -q -e '.[train,dev]'
 	touch $@
 
+$(STAMP_TOOLS): deploy/requirements-tools.txt
+	$(PY) -m venv $(TOOLS_VENV)
+	$(TOOLS_VENV)/bin/pip install -q -r deploy/requirements-tools.txt
+	touch $@
+
 demo: sysdeps $(STAMP_RUNTIME)
 	$(BIN)/matmap demo --out out/demo
 
-test: sysdeps $(STAMP_DEV)
+test: sysdeps $(STAMP_DEV) $(STAMP_TOOLS)
 	$(BIN)/python -m pytest -q
 
 bench: sysdeps $(STAMP_DEV)

@@ -71,10 +71,12 @@ class SessionConfig(_message.Message):
     def __init__(self, intrinsics: _Optional[_Union[_types_pb2.CameraIntrinsics, _Mapping]] = ..., voxel_size_m: _Optional[float] = ..., min_depth_m: _Optional[float] = ..., max_depth_m: _Optional[float] = ..., pose_source: _Optional[_Union[PoseSource, str]] = ..., max_voxels: _Optional[int] = ..., measurement_confidence: _Optional[float] = ..., probability_floor: _Optional[float] = ..., pixel_stride: _Optional[int] = ..., clearing_radius_m: _Optional[float] = ..., enable_tsdf: _Optional[bool] = ..., name: _Optional[str] = ..., keyframes_only: _Optional[bool] = ...) -> None: ...
 
 class CreateSessionRequest(_message.Message):
-    __slots__ = ("config",)
+    __slots__ = ("config", "session_id")
     CONFIG_FIELD_NUMBER: _ClassVar[int]
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     config: SessionConfig
-    def __init__(self, config: _Optional[_Union[SessionConfig, _Mapping]] = ...) -> None: ...
+    session_id: str
+    def __init__(self, config: _Optional[_Union[SessionConfig, _Mapping]] = ..., session_id: _Optional[str] = ...) -> None: ...
 
 class MapStatistics(_message.Message):
     __slots__ = ("voxels", "blocks", "bytes", "frames_integrated", "frames_received")
@@ -283,10 +285,12 @@ class SaveSessionResponse(_message.Message):
     def __init__(self, snapshot_id: _Optional[str] = ..., bytes: _Optional[int] = ..., sha256: _Optional[str] = ...) -> None: ...
 
 class LoadSessionRequest(_message.Message):
-    __slots__ = ("snapshot_id",)
+    __slots__ = ("snapshot_id", "session_id")
     SNAPSHOT_ID_FIELD_NUMBER: _ClassVar[int]
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     snapshot_id: str
-    def __init__(self, snapshot_id: _Optional[str] = ...) -> None: ...
+    session_id: str
+    def __init__(self, snapshot_id: _Optional[str] = ..., session_id: _Optional[str] = ...) -> None: ...
 
 class CloseSessionRequest(_message.Message):
     __slots__ = ("session_id", "save")

@@ -25,7 +25,7 @@ _sym_db = _symbol_database.Default()
 from matmap.v1 import types_pb2 as matmap_dot_v1_dot_types__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1cmatmap/v1/segmentation.proto\x12\tmatmap.v1\x1a\x15matmap/v1/types.proto\"\xba\x01\n\x0eSegmentOptions\x12+\n\x0elabel_encoding\x18\x01 \x01(\x0e\x32\x13.matmap.v1.Encoding\x12\x1c\n\x14return_probabilities\x18\x02 \x01(\x08\x12\x19\n\x11return_confidence\x18\x03 \x01(\x08\x12\x15\n\rworking_width\x18\x04 \x01(\r\x12\x16\n\x0eworking_height\x18\x05 \x01(\r\x12\x13\n\x0b\x64isable_crf\x18\x06 \x01(\x08\"\x85\x01\n\x0eSegmentRequest\x12\x1f\n\x05image\x18\x01 \x01(\x0b\x32\x10.matmap.v1.Image\x12*\n\x07options\x18\x02 \x01(\x0b\x32\x19.matmap.v1.SegmentOptions\x12\x14\n\x0ctimestamp_ns\x18\x03 \x01(\x03\x12\x10\n\x08sequence\x18\x04 \x01(\x04\"a\n\x0cStageTimings\x12\x11\n\tdecode_ms\x18\x01 \x01(\x01\x12\x14\n\x0cinference_ms\x18\x02 \x01(\x01\x12\x16\n\x0eintegration_ms\x18\x03 \x01(\x01\x12\x10\n\x08total_ms\x18\x04 \x01(\x01\"\xf0\x01\n\x0fSegmentResponse\x12 \n\x06labels\x18\x01 \x01(\x0b\x32\x10.matmap.v1.Image\x12\x15\n\rprobabilities\x18\x02 \x01(\x0c\x12\x13\n\x0bnum_classes\x18\x03 \x01(\r\x12$\n\nconfidence\x18\x04 \x01(\x0b\x32\x10.matmap.v1.Image\x12(\n\x07timings\x18\x05 \x01(\x0b\x32\x17.matmap.v1.StageTimings\x12\x14\n\x0ctimestamp_ns\x18\x06 \x01(\x03\x12\x10\n\x08sequence\x18\x07 \x01(\x04\x12\x17\n\x0f\x63lass_fractions\x18\x08 \x03(\x02\"\x15\n\x13GetModelInfoRequest\"(\n\x05\x43olor\x12\t\n\x01r\x18\x01 \x01(\r\x12\t\n\x01g\x18\x02 \x01(\r\x12\t\n\x01\x62\x18\x03 \x01(\r\"\xa2\x02\n\tModelInfo\x12\x0f\n\x07\x63lasses\x18\x01 \x03(\t\x12!\n\x07palette\x18\x02 \x03(\x0b\x32\x10.matmap.v1.Color\x12\x0c\n\x04\x61rch\x18\x03 \x01(\t\x12\x16\n\x0e\x63rf_iterations\x18\x04 \x01(\r\x12\x15\n\rworking_width\x18\x05 \x01(\r\x12\x16\n\x0eworking_height\x18\x06 \x01(\r\x12\x12\n\nmax_pixels\x18\x07 \x01(\r\x12\x10\n\x08training\x18\x08 \x01(\t\x12\x16\n\x0eserver_version\x18\t \x01(\t\x12\x1b\n\x13onnxruntime_version\x18\n \x01(\t\x12\x14\n\x0cmodel_sha256\x18\x0b \x01(\t\x12\x1b\n\x13\x65xecution_providers\x18\x0c \x03(\t2\xe2\x01\n\x0cSegmentation\x12@\n\x07Segment\x12\x19.matmap.v1.SegmentRequest\x1a\x1a.matmap.v1.SegmentResponse\x12J\n\rStreamSegment\x12\x19.matmap.v1.SegmentRequest\x1a\x1a.matmap.v1.SegmentResponse(\x01\x30\x01\x12\x44\n\x0cGetModelInfo\x12\x1e.matmap.v1.GetModelInfoRequest\x1a\x14.matmap.v1.ModelInfoB%\n\rdev.matmap.v1P\x01Z\x12matmap/v1;matmapv1b\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x1cmatmap/v1/segmentation.proto\x12\tmatmap.v1\x1a\x15matmap/v1/types.proto\"\xba\x01\n\x0eSegmentOptions\x12+\n\x0elabel_encoding\x18\x01 \x01(\x0e\x32\x13.matmap.v1.Encoding\x12\x1c\n\x14return_probabilities\x18\x02 \x01(\x08\x12\x19\n\x11return_confidence\x18\x03 \x01(\x08\x12\x15\n\rworking_width\x18\x04 \x01(\r\x12\x16\n\x0eworking_height\x18\x05 \x01(\r\x12\x13\n\x0b\x64isable_crf\x18\x06 \x01(\x08\"\x85\x01\n\x0eSegmentRequest\x12\x1f\n\x05image\x18\x01 \x01(\x0b\x32\x10.matmap.v1.Image\x12*\n\x07options\x18\x02 \x01(\x0b\x32\x19.matmap.v1.SegmentOptions\x12\x14\n\x0ctimestamp_ns\x18\x03 \x01(\x03\x12\x10\n\x08sequence\x18\x04 \x01(\x04\"a\n\x0cStageTimings\x12\x11\n\tdecode_ms\x18\x01 \x01(\x01\x12\x14\n\x0cinference_ms\x18\x02 \x01(\x01\x12\x16\n\x0eintegration_ms\x18\x03 \x01(\x01\x12\x10\n\x08total_ms\x18\x04 \x01(\x01\"\xab\x02\n\x0fSegmentResponse\x12 \n\x06labels\x18\x01 \x01(\x0b\x32\x10.matmap.v1.Image\x12\x15\n\rprobabilities\x18\x02 \x01(\x0c\x12\x13\n\x0bnum_classes\x18\x03 \x01(\r\x12$\n\nconfidence\x18\x04 \x01(\x0b\x32\x10.matmap.v1.Image\x12(\n\x07timings\x18\x05 \x01(\x0b\x32\x17.matmap.v1.StageTimings\x12\x14\n\x0ctimestamp_ns\x18\x06 \x01(\x03\x12\x10\n\x08sequence\x18\x07 \x01(\x04\x12\x17\n\x0f\x63lass_fractions\x18\x08 \x03(\x02\x12\x1b\n\x13probabilities_width\x18\t \x01(\r\x12\x1c\n\x14probabilities_height\x18\n \x01(\r\"\x15\n\x13GetModelInfoRequest\"(\n\x05\x43olor\x12\t\n\x01r\x18\x01 \x01(\r\x12\t\n\x01g\x18\x02 \x01(\r\x12\t\n\x01\x62\x18\x03 \x01(\r\"\xa2\x02\n\tModelInfo\x12\x0f\n\x07\x63lasses\x18\x01 \x03(\t\x12!\n\x07palette\x18\x02 \x03(\x0b\x32\x10.matmap.v1.Color\x12\x0c\n\x04\x61rch\x18\x03 \x01(\t\x12\x16\n\x0e\x63rf_iterations\x18\x04 \x01(\r\x12\x15\n\rworking_width\x18\x05 \x01(\r\x12\x16\n\x0eworking_height\x18\x06 \x01(\r\x12\x12\n\nmax_pixels\x18\x07 \x01(\r\x12\x10\n\x08training\x18\x08 \x01(\t\x12\x16\n\x0eserver_version\x18\t \x01(\t\x12\x1b\n\x13onnxruntime_version\x18\n \x01(\t\x12\x14\n\x0cmodel_sha256\x18\x0b \x01(\t\x12\x1b\n\x13\x65xecution_providers\x18\x0c \x03(\t2\xe2\x01\n\x0cSegmentation\x12@\n\x07Segment\x12\x19.matmap.v1.SegmentRequest\x1a\x1a.matmap.v1.SegmentResponse\x12J\n\rStreamSegment\x12\x19.matmap.v1.SegmentRequest\x1a\x1a.matmap.v1.SegmentResponse(\x01\x30\x01\x12\x44\n\x0cGetModelInfo\x12\x1e.matmap.v1.GetModelInfoRequest\x1a\x14.matmap.v1.ModelInfoB%\n\rdev.matmap.v1P\x01Z\x12matmap/v1;matmapv1b\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -40,13 +40,13 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_STAGETIMINGS']._serialized_start=391
   _globals['_STAGETIMINGS']._serialized_end=488
   _globals['_SEGMENTRESPONSE']._serialized_start=491
-  _globals['_SEGMENTRESPONSE']._serialized_end=731
-  _globals['_GETMODELINFOREQUEST']._serialized_start=733
-  _globals['_GETMODELINFOREQUEST']._serialized_end=754
-  _globals['_COLOR']._serialized_start=756
-  _globals['_COLOR']._serialized_end=796
-  _globals['_MODELINFO']._serialized_start=799
-  _globals['_MODELINFO']._serialized_end=1089
-  _globals['_SEGMENTATION']._serialized_start=1092
-  _globals['_SEGMENTATION']._serialized_end=1318
+  _globals['_SEGMENTRESPONSE']._serialized_end=790
+  _globals['_GETMODELINFOREQUEST']._serialized_start=792
+  _globals['_GETMODELINFOREQUEST']._serialized_end=813
+  _globals['_COLOR']._serialized_start=815
+  _globals['_COLOR']._serialized_end=855
+  _globals['_MODELINFO']._serialized_start=858
+  _globals['_MODELINFO']._serialized_end=1148
+  _globals['_SEGMENTATION']._serialized_start=1151
+  _globals['_SEGMENTATION']._serialized_end=1377
 # @@protoc_insertion_point(module_scope)

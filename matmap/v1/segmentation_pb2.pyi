@@ -48,7 +48,7 @@ class StageTimings(_message.Message):
     def __init__(self, decode_ms: _Optional[float] = ..., inference_ms: _Optional[float] = ..., integration_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
 
 class SegmentResponse(_message.Message):
-    __slots__ = ("labels", "probabilities", "num_classes", "confidence", "timings", "timestamp_ns", "sequence", "class_fractions")
+    __slots__ = ("labels", "probabilities", "num_classes", "confidence", "timings", "timestamp_ns", "sequence", "class_fractions", "probabilities_width", "probabilities_height")
     LABELS_FIELD_NUMBER: _ClassVar[int]
     PROBABILITIES_FIELD_NUMBER: _ClassVar[int]
     NUM_CLASSES_FIELD_NUMBER: _ClassVar[int]
@@ -57,6 +57,8 @@ class SegmentResponse(_message.Message):
     TIMESTAMP_NS_FIELD_NUMBER: _ClassVar[int]
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     CLASS_FRACTIONS_FIELD_NUMBER: _ClassVar[int]
+    PROBABILITIES_WIDTH_FIELD_NUMBER: _ClassVar[int]
+    PROBABILITIES_HEIGHT_FIELD_NUMBER: _ClassVar[int]
     labels: _types_pb2.Image
     probabilities: bytes
     num_classes: int
@@ -65,7 +67,9 @@ class SegmentResponse(_message.Message):
     timestamp_ns: int
     sequence: int
     class_fractions: _containers.RepeatedScalarFieldContainer[float]
-    def __init__(self, labels: _Optional[_Union[_types_pb2.Image, _Mapping]] = ..., probabilities: _Optional[bytes] = ..., num_classes: _Optional[int] = ..., confidence: _Optional[_Union[_types_pb2.Image, _Mapping]] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., timestamp_ns: _Optional[int] = ..., sequence: _Optional[int] = ..., class_fractions: _Optional[_Iterable[float]] = ...) -> None: ...
+    probabilities_width: int
+    probabilities_height: int
+    def __init__(self, labels: _Optional[_Union[_types_pb2.Image, _Mapping]] = ..., probabilities: _Optional[bytes] = ..., num_classes: _Optional[int] = ..., confidence: _Optional[_Union[_types_pb2.Image, _Mapping]] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., timestamp_ns: _Optional[int] = ..., sequence: _Optional[int] = ..., class_fractions: _Optional[_Iterable[float]] = ..., probabilities_width: _Optional[int] = ..., probabilities_height: _Optional[int] = ...) -> None: ...
 
 class GetModelInfoRequest(_message.Message):
     __slots__ = ()

@@ -1,0 +1,69 @@
+# syntax=docker/dockerfile:1.7
+# matmap runtime image (CPU, onnxruntime). Build from the repository root:
+#   docker build -f deploy/Dockerfile -t matmap:0.1.0 .
+# The GPU variant is deploy/Dockerfile.gpu. deploy/README.md explains the layout.
+#
+# tests/deploy/test_image_install.py replays this file's builder-stage COPY/RUN steps and the
+# runtime stage's ENV/ENTRYPOINT/HEALTHCHECK in a fresh virtual environment (no Docker engine
+# in CI), so keep install steps as plain COPY and RUN lines under the paths used here.
+
+# ---------------------------------------------------------------------------------------------
+# builder: the pinned runtime dependency set + matmap itself, in a venv at its final path.
+FROM python:3.11-slim-bookworm AS builder
+ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PYTHONDONTWRITEBYTECODE=1
+WORKDIR /src
+COPY deploy/requirements-runtime.txt deploy/requirements-runtime.txt
+RUN python -m venv /opt/matmap/venv
+# --no-deps: the lock is the whole closure (pip check below proves it); wheels only, no builds.
+RUN --mount=type=cache,target=/root/.cache/pip \
+    /opt/matmap/venv/bin/pip install --no-deps --only-binary=:all: -r deploy/requirements-runtime.txt
+COPY pyproject.toml README.md ./
+COPY matmap matmap
+COPY service service
+COPY mapper mapper
+COPY export export
+# setuptools comes pinned from the lock, so the build needs no isolation download.
+RUN /opt/matmap/venv/bin/pip install --no-deps --no-build-isolation .
+RUN /opt/matmap/venv/bin/pip check
+
+# ---------------------------------------------------------------------------------------------
+# runtime: slim Python + the shared libraries the wheels load (open3d: libusb, libudev, GL/EGL
+# loaders, X11 client libs; onnxruntime/opencv: libgomp), nothing else.
+FROM python:3.11-slim-bookworm AS runtime
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends \
+        libusb-1.0-0 libudev1 libgomp1 libgl1 libegl1 libx11-6 \
+    && rm -rf /var/lib/apt/lists/*
+RUN groupadd --system --gid 10001 matmap \
+    && useradd --system --uid 10001 --gid 10001 --no-create-home \
+        --home-dir /nonexistent --shell /usr/sbin/nologin matmap
+COPY --from=builder /opt/matmap/venv /opt/matmap/venv
+COPY deploy/models/default /opt/matmap/models/default
+COPY deploy/healthcheck.py /opt/matmap/healthcheck.py
+RUN mkdir -p /var/lib/matmap/snapshots \
+    && chown 10001:10001 /var/lib/matmap/snapshots
+
+# Everything the process writes goes to the snapshot volume or /tmp (an emptyDir/tmpfs when the
+# root filesystem is read-only); byte-code is precompiled by pip, caches point at /tmp.
+ENV PATH=/opt/matmap/venv/bin:${PATH} \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    HOME=/tmp \
+    MPLCONFIGDIR=/tmp/matplotlib \
+    MATMAP_HOST=0.0.0.0 \
+    MATMAP_PORT=50051 \
+    MATMAP_METRICS_PORT=9100 \
+    MATMAP_MODEL_DIR=/opt/matmap/models/default \
+    MATMAP_SNAPSHOT_DIR=/var/lib/matmap/snapshots \
+    MATMAP_LOG_JSON=1
+VOLUME ["/var/lib/matmap/snapshots"]
+WORKDIR /var/lib/matmap
+USER 10001:10001
+EXPOSE 50051 9100
+# start-period covers model load + warm-up (NOT_SERVING until then).
+HEALTHCHECK --interval=15s --timeout=5s --start-period=120s --retries=3 \
+    CMD ["python", "/opt/matmap/healthcheck.py"]
+# Kubernetes and compose send SIGTERM: the server drains and snapshots sessions.
+STOPSIGNAL SIGTERM
+ENTRYPOINT ["matmap", "serve"]

@@ -1,0 +1,19 @@
+# matmap and Envoy never talk to the Kubernetes API: no token is mounted into their pods.
+apiVersion: v1
+kind: ServiceAccount
+metadata:
+  name: matmap
+  namespace: matmap
+  labels:
+    app.kubernetes.io/part-of: matmap
+automountServiceAccountToken: false
+---
+apiVersion: v1
+kind: ServiceAccount
+metadata:
+  name: matmap-gateway
+  namespace: matmap
+  labels:
+    app.kubernetes.io/part-of: matmap
+    app.kubernetes.io/component: gateway
+automountServiceAccountToken: false

@@ -1,0 +1,177 @@
+"""FCN-32s/16s/8s heads (Long et al. 2015) on EfficientNet-Lite0 or VGG-16, followed by CRF-RNN.
+
+`Segmenter.forward(x float32 [N,3,H,W] RGB 0..255)` -> dict:
+  `logits` [N,C,H,W]  FCN log-marginals at the input size,
+  `scores` [N,C,H,W]  log-marginals after T mean-field iterations (== logits when T == 0),
+  `probs`  [N,C,H,W]  softmax(scores) == exp(scores).
+Marginals are computed on the coarse grid and upsampled bilinearly (probabilities, not
+logits, are interpolated), so no softmax runs at full resolution; see docs/crf.md.
+
+FCN details (and where we differ from the Caffe FCN): skips are 1x1 score convolutions at
+strides 8/16/32, fused by addition after *fixed bilinear* upsampling to the skip's size (Caffe
+learns 2x deconvolutions initialised bilinear and crops); new score layers start at zero so a
+finer net starts equal to the coarser one it is initialised from (`init_from`), which is the
+paper's staged FCN-32s -> 16s -> 8s training. (They start equal up to bilinear re-sampling:
+upsampling 32 -> 16 -> 8 -> 1 is not exactly one 32 -> 1 bilinear step.)
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+from export.models import efficientnet_lite as effnet
+from export.models import vgg
+from export.models.crf_rnn import CrfRnn, upsample_probs
+
+FCN_VARIANTS = {"fcn32s": 32, "fcn16s": 16, "fcn8s": 8}
+BACKBONES = ("effnet_lite0", "vgg16")
+ARCHS = tuple(f"{b}_{v}" for b in BACKBONES for v in FCN_VARIANTS)
+_TINY = 1e-30  # floor before log: softmax can underflow to 0 for very confident nets
+
+
+def parse_arch(arch: str) -> tuple[str, int]:
+    """'effnet_lite0_fcn8s' -> ('effnet_lite0', 8); raises ValueError naming the valid archs."""
+    for backbone in BACKBONES:
+        for variant, stride in FCN_VARIANTS.items():
+            if arch == f"{backbone}_{variant}":
+                return backbone, stride
+    raise ValueError(f"arch must be one of {', '.join(ARCHS)}; got {arch!r}")
+
+
+class FCNHead(nn.Module):
+    """Score layers at strides 32 (always), 16 (FCN-16s, 8s) and 8 (FCN-8s)."""
+
+    def __init__(self, num_classes: int, channels: tuple[int, int, int], output_stride: int, dropout: float):
+        super().__init__()
+        c8, c16, c32 = channels
+        self.output_stride = output_stride
+        self.dropout = nn.Dropout2d(dropout) if dropout > 0 else nn.Identity()
+        self.score32 = nn.Conv2d(c32, num_classes, 1)
+        self.score16 = nn.Conv2d(c16, num_classes, 1) if output_stride <= 16 else None
+        self.score8 = nn.Conv2d(c8, num_classes, 1) if output_stride <= 8 else None
+        for layer in (self.score16, self.score8):
+            if layer is not None:  # zero: a finer head starts as its coarser parent
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
+
+    def forward(self, s8: torch.Tensor, s16: torch.Tensor, s32: torch.Tensor) -> torch.Tensor:
+        score = self.score32(self.dropout(s32))
+        if self.score16 is not None:
+            score = _resize(score, s16) + self.score16(s16)
+        if self.score8 is not None:
+            score = _resize(score, s8) + self.score8(s8)
+        return score
+
+
+def _resize(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    return F.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=False)
+
+
+class Segmenter(nn.Module):
+    def __init__(self, arch: str, num_classes: int, backbone: nn.Module, crf: CrfRnn, dropout: float = 0.2):
+        super().__init__()
+        self.arch = arch
+        self.backbone_name, output_stride = parse_arch(arch)
+        self.num_classes = num_classes
+        self.backbone = backbone
+        if self.backbone_name == "effnet_lite0":
+            channels = (effnet.STRIDE8_CHANNELS, effnet.STRIDE16_CHANNELS, effnet.STRIDE32_CHANNELS)
+        else:
+            channels = (vgg.STRIDE8_CHANNELS, vgg.STRIDE16_CHANNELS, vgg.STRIDE32_CHANNELS)
+        self.head = FCNHead(num_classes, channels, output_stride, dropout)
+        self.crf = crf
+
+    def config(self) -> dict:
+        """Constructor arguments of build_segmenter that rebuild this net (weights aside)."""
+        return {"arch": self.arch, "num_classes": self.num_classes, "crf_iterations": self.crf.iterations,
+                "grid_stride": self.crf.grid_stride, "window": self.crf.window,
+                "spatial_radius": self.crf.spatial_radius}
+
+    @property
+    def crf_iterations(self) -> int:
+        return self.crf.iterations
+
+    def set_crf_iterations(self, iterations: int) -> None:
+        """Change T after construction (train the FCN with T=0, then fine-tune end to end with T=5)."""
+        self.crf.set_iterations(iterations)
+
+    def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        if self.backbone_name == "effnet_lite0":
+            return effnet.normalize_rgb255(x)
+        return self.backbone.normalize(x)
+
+    def coarse_logits(self, x: torch.Tensor) -> torch.Tensor:
+        """FCN scores at the head's output stride, [N,C,~H/s,~W/s]."""
+        return self.head(*self.backbone.forward_features(self.normalize(x)))
+
+    def grid_scores(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(coarse FCN logits, scores after the CRF on its grid); equal when T == 0."""
+        _check_image(x)
+        coarse = self.coarse_logits(x)
+        if self.crf.iterations == 0:
+            return coarse, coarse
+        return coarse, self.crf(x, coarse_logits=coarse)
+
+    def forward_probs(self, x: torch.Tensor) -> torch.Tensor:
+        """Marginals [N,C,H,W] at input size (what the ONNX export computes)."""
+        return upsample_probs(self.grid_scores(x)[1], x.shape[-2:])
+
+    def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
+        """logits/scores are log-marginals at input size (log of the bilinearly upsampled softmax
+        of the coarse FCN / CRF scores), so softmax(scores) == probs and F.cross_entropy applies."""
+        coarse, grid = self.grid_scores(x)
+        size = x.shape[-2:]
+        probs = upsample_probs(grid, size)
+        scores = probs.clamp_min(_TINY).log()
+        logits = scores if grid is coarse else upsample_probs(coarse, size).clamp_min(_TINY).log()
+        return {"logits": logits, "scores": scores, "probs": probs}
+
+    # ----------------------------------------------------------------------------- staged training
+    def load_backbone_from_classifier(self, classifier: nn.Module) -> None:
+        """Copy the backbone of an `export.models.Classifier` (MINC patch classifier stage)."""
+        source = getattr(classifier, "backbone", None)
+        if self.backbone_name != "effnet_lite0" or not isinstance(source, effnet.EfficientNetLite0):
+            raise TypeError(f"load_backbone_from_classifier needs an EfficientNet-Lite0 classifier and segmenter; "
+                            f"got segmenter {self.arch} and {type(classifier).__name__}")
+        self.backbone.load_state_dict(source.state_dict(), strict=True)
+
+    def init_from(self, coarser: "Segmenter") -> None:
+        """FCN-32s -> 16s -> 8s: copy backbone, shared score layers and CRF from a coarser net.
+
+        Score layers the coarser net lacks keep their zero init, so the outputs start equal.
+        """
+        if not isinstance(coarser, Segmenter) or coarser.backbone_name != self.backbone_name:
+            raise TypeError(f"init_from needs a {self.backbone_name} Segmenter, got "
+                            f"{getattr(coarser, 'arch', type(coarser).__name__)}")
+        if coarser.num_classes != self.num_classes:
+            raise ValueError(f"init_from: num_classes differ ({coarser.num_classes} vs {self.num_classes})")
+        if coarser.head.output_stride < self.head.output_stride:
+            raise ValueError(f"init_from: {coarser.arch} is finer than {self.arch}")
+        missing, unexpected = self.load_state_dict(coarser.state_dict(), strict=False)
+        if unexpected or any(not k.startswith(("head.score16.", "head.score8.")) for k in missing):
+            raise ValueError(f"init_from: unexpected state mismatch (missing {missing}, unexpected {unexpected})")
+
+
+def _check_image(x: torch.Tensor) -> None:
+    if x.dim() != 4 or x.shape[1] != 3:
+        raise ValueError(f"image must be float [N,3,H,W] RGB 0..255, got shape {tuple(x.shape)}")
+
+
+class Classifier(nn.Module):
+    """Material patch classifier (the paper's first stage): EfficientNet-Lite0 + global pool + linear.
+
+    forward(x float32 [N,3,H,W] RGB 0..255) -> logits [N,C].
+    """
+
+    def __init__(self, num_classes: int, backbone: effnet.EfficientNetLite0, dropout: float = 0.2):
+        super().__init__()
+        self.num_classes = num_classes
+        self.backbone = backbone
+        self.dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
+        self.fc = nn.Linear(effnet.STRIDE32_CHANNELS, num_classes)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        _check_image(x)
+        features = self.backbone.forward_features(effnet.normalize_rgb255(x))[2]
+        return self.fc(self.dropout(features.mean(dim=(2, 3))))

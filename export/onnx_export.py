@@ -1,0 +1,184 @@
+"""ONNX export with the model contract of docs/interfaces.md.
+
+Segmenter graph: `image` uint8 [N,H,W,3] RGB -> `labels` uint8 [N,H,W], `probs` float32
+[N,C,H,W]; classifier graph: `image` uint8 [N,H,W,3] -> `probs` float32 [N,C]. N, H, W are
+dynamic, opset 17, metadata_props `classes`, `palette`, `crf_iterations`, `arch`, `training`.
+
+Exporter: the TorchScript exporter (`dynamo=False`). On this model the dynamo exporter of torch
+2.13 also works, but it needs `dynamic_shapes` specs plus guards on every Slice of the CRF
+window and leaves Shape/Gather chains that ORT's optimiser folds less well; the TorchScript
+graph is smaller and exports in seconds (measured in docs/crf.md). Both use standard ops only.
+"""
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from export.models.crf_rnn import manual_softmax
+
+OPSET = 17
+
+
+class SegmenterContract(nn.Module):
+    """uint8 NHWC `image` -> (`labels` uint8 [N,H,W], `probs` float32 [N,C,H,W])."""
+
+    def __init__(self, segmenter: nn.Module):
+        super().__init__()
+        self.segmenter = segmenter
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = image.permute(0, 3, 1, 2).to(torch.float32)
+        probs = self.segmenter.forward_probs(x)
+        return probs.argmax(dim=1).to(torch.uint8), probs
+
+
+class ClassifierContract(nn.Module):
+    """uint8 NHWC `image` -> `probs` float32 [N,C]."""
+
+    def __init__(self, classifier: nn.Module):
+        super().__init__()
+        self.classifier = classifier
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        x = image.permute(0, 3, 1, 2).to(torch.float32)
+        return manual_softmax(self.classifier(x), dim=1)
+
+
+def contract_metadata(*, arch: str, crf_iterations: int, training: str,
+                      classes: tuple[str, ...] | None = None,
+                      palette: tuple[tuple[int, int, int], ...] | None = None,
+                      extra: dict[str, str] | None = None) -> dict[str, str]:
+    """metadata_props of the contract (JSON strings), MINC classes and palette by default."""
+    from mapper.classes import MINC_CLASSES, MINC_PALETTE
+
+    classes = tuple(MINC_CLASSES if classes is None else classes)
+    palette = tuple(MINC_PALETTE if palette is None else palette)
+    if len(palette) != len(classes):
+        raise ValueError(f"palette has {len(palette)} colours for {len(classes)} classes")
+    meta = {"classes": json.dumps(list(classes)), "palette": json.dumps([list(map(int, c)) for c in palette]),
+            "crf_iterations": str(int(crf_iterations)), "arch": arch, "training": " ".join(training.split())}
+    meta.update(extra or {})
+    return meta
+
+
+def _export(module: nn.Module, path: Path, example: torch.Tensor, output_names: list[str],
+            dynamic_axes: dict[str, dict[int, str]], metadata: dict[str, str]) -> Path:
+    import onnx
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    module = module.eval()
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # TracerWarnings on shape arithmetic; the graph is checked below
+        torch.onnx.export(module, (example,), str(path), input_names=["image"], output_names=output_names,
+                          dynamic_axes=dynamic_axes, opset_version=OPSET, do_constant_folding=True,
+                          dynamo=False)
+    model = onnx.load(str(path))
+    classes = json.loads(metadata["classes"])
+    for output in model.graph.output:  # the tracer leaves the class axis symbolic; it is fixed
+        if output.name == "probs":
+            output.type.tensor_type.shape.dim[1].dim_value = len(classes)
+    del model.metadata_props[:]
+    for key, value in metadata.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, str(value)
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save(model, str(path))
+    return path
+
+
+def export_segmenter(model: nn.Module, path: str | Path, *, metadata: dict[str, str],
+                     example_size: tuple[int, int] = (224, 288)) -> Path:
+    """Write `model` (an export.models.Segmenter, CRF iterations as currently set) to `path`."""
+    for key in ("classes", "palette", "crf_iterations", "arch", "training"):
+        if key not in metadata:
+            raise ValueError(f"metadata is missing {key!r} (contract: classes, palette, crf_iterations, arch, training)")
+    if int(metadata["crf_iterations"]) != model.crf_iterations:
+        raise ValueError(f"metadata crf_iterations={metadata['crf_iterations']} but the model runs "
+                         f"{model.crf_iterations}")
+    example = torch.randint(0, 256, (1, *example_size, 3), dtype=torch.uint8)
+    axes = {"image": {0: "N", 1: "H", 2: "W"}, "labels": {0: "N", 1: "H", 2: "W"},
+            "probs": {0: "N", 2: "H", 3: "W"}}
+    return _export(SegmenterContract(model), Path(path), example, ["labels", "probs"], axes, metadata)
+
+
+def export_classifier(model: nn.Module, path: str | Path, *, metadata: dict[str, str],
+                      example_size: tuple[int, int] = (224, 224)) -> Path:
+    """Write an export.models.Classifier to `path` (probs = softmax of its logits)."""
+    for key in ("classes", "palette", "arch", "training"):
+        if key not in metadata:
+            raise ValueError(f"metadata is missing {key!r}")
+    metadata = {"crf_iterations": "0", **metadata}
+    example = torch.randint(0, 256, (1, *example_size, 3), dtype=torch.uint8)
+    axes = {"image": {0: "N", 1: "H", 2: "W"}, "probs": {0: "N"}}
+    return _export(ClassifierContract(model), Path(path), example, ["probs"], axes, metadata)
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    import onnx
+
+    model = onnx.load(str(path), load_external_data=False)
+    return {p.key: p.value for p in model.metadata_props}
+
+
+def export_all(out_dir: str | Path, *, checkpoint: str | Path | None = None, arch: str = "effnet_lite0_fcn8s",
+               crf_iterations: int = 5, also_iterations: list[int] | tuple[int, ...] = (), int8: bool = False,
+               calib_dir: str | Path | None = None, calib_count: int = 16, training: str | None = None,
+               default_training: str = "untrained") -> list[Path]:
+    """What `matmap export` does: segmenter.onnx (T=crf_iterations), fcn.onnx (T=0), classifier.onnx,
+    optional segmenter_t{T}.onnx and *.int8.onnx; returns the paths written."""
+    from export.models import build_classifier, build_segmenter, load_checkpoint
+
+    out_dir = Path(out_dir)
+    if int8 and calib_dir is None:
+        raise ValueError("int8 export needs calib_dir (a folder of real images)")
+    if checkpoint is not None:
+        ckpt = load_checkpoint(checkpoint)
+        segmenter = ckpt.segmenter
+        if segmenter is None:
+            raise ValueError(f"checkpoint {checkpoint} holds no segmenter")
+        classifier = ckpt.classifier
+        if classifier is None:  # classifier from the segmenter's backbone, head untrained
+            classifier = build_classifier(num_classes=segmenter.num_classes, pretrained=False)
+            if segmenter.backbone_name == "effnet_lite0":
+                classifier.backbone.load_state_dict(segmenter.backbone.state_dict())
+        training = training or ckpt.training or "trained (no recipe recorded in the checkpoint)"
+    else:
+        segmenter = build_segmenter(arch, crf_iterations=crf_iterations,
+                                    backbone_weights="imagenet" if arch.startswith("effnet") else None)
+        classifier = build_classifier()
+        training = training or default_training
+    segmenter.eval()
+    classifier.eval()
+    written: list[Path] = []
+    original_t = segmenter.crf_iterations
+    try:
+        for name, t in [("segmenter", crf_iterations), ("fcn", 0)] + [(f"segmenter_t{t}", t) for t in also_iterations]:
+            segmenter.set_crf_iterations(t)
+            meta = contract_metadata(arch=segmenter.arch, crf_iterations=t, training=training,
+                                     extra={"crf": json.dumps(_crf_summary(segmenter))})
+            written.append(export_segmenter(segmenter, out_dir / f"{name}.onnx", metadata=meta))
+    finally:
+        segmenter.set_crf_iterations(original_t)
+    meta = contract_metadata(arch="effnet_lite0_classifier", crf_iterations=0, training=training)
+    written.append(export_classifier(classifier, out_dir / "classifier.onnx", metadata=meta))
+    if int8:
+        from export.quantize import calibration_images, quantize_model
+
+        seg_images = calibration_images(calib_dir, count=calib_count, size=(384, 384))
+        clf_images = calibration_images(calib_dir, count=calib_count, size=(224, 224))
+        for path in list(written):
+            images = clf_images if path.stem == "classifier" else seg_images
+            written.append(quantize_model(path, path.with_suffix(".int8.onnx"), images))
+    return written
+
+
+def _crf_summary(segmenter) -> dict:
+    crf = segmenter.crf
+    return {"grid_stride": crf.grid_stride, "window": crf.window, "spatial_radius": crf.spatial_radius,
+            "theta_alpha": round(crf.theta_alpha.item(), 4), "theta_beta": round(crf.theta_beta.item(), 4),
+            "theta_gamma": round(crf.theta_gamma.item(), 4)}

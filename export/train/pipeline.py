@@ -1,0 +1,90 @@
+"""The whole recipe in one call: classify -> fcn32s -> fcn16s -> fcn8s -> crf -> final checkpoint.
+
+`run_all` writes into out_dir: one resumable checkpoint per stage (classifier.pt, fcn32s.pt,
+..., crf.pt), history.json + loss_curves.png, train_log.txt, stage_times.json, and
+`final.ckpt`, the matmap checkpoint (export/models/checkpoint.py) that `matmap export
+--checkpoint` turns into segmenter.onnx / fcn.onnx / classifier.onnx.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from export.train.classify import ClassifierConfig, train_classifier
+from export.train.common import get_logger
+from export.train.segment import FCN_STAGES, SegmenterConfig, StageSchedule, default_schedules, train_stage
+
+TRAINING_LINE = ("matmap staged recipe on ../shared/data: ImageNet EfficientNet-Lite0 -> patch classifier "
+                 "(TrashNet train + SMDRA train patches + skimage brick/grass/gravel) -> FCN-32s/16s/8s -> "
+                 "FCN-8s + CRF-RNN T={t} end to end on SMDRA train photos + composite heaps; held out: "
+                 "SMDRA every 5th image by id, TrashNet val")
+
+
+@dataclass
+class RecipeConfig:
+    data_root: Path
+    out_dir: Path
+    seed: int = 0
+    threads: int = 2
+    classifier: dict = field(default_factory=dict)    # ClassifierConfig overrides
+    segmenter: dict = field(default_factory=dict)     # SegmenterConfig overrides
+    schedules: dict[str, StageSchedule] = field(default_factory=default_schedules)
+
+
+def run_all(cfg: RecipeConfig) -> Path:
+    """Run (or resume) every stage; returns the path of final.ckpt."""
+    from export.models.checkpoint import save_checkpoint
+
+    out = Path(cfg.out_dir)
+    log = get_logger(out)
+    times_path = out / "stage_times.json"
+    times = json.loads(times_path.read_text()) if times_path.is_file() else {}
+
+    def timed(name, fn):
+        t0 = time.perf_counter()
+        result = fn()
+        spent = time.perf_counter() - t0
+        if spent > 1.0:  # a skipped (already trained) stage costs < 1 s; keep its first time
+            times[name] = times.get(name, 0.0) + spent
+        times_path.write_text(json.dumps(times, indent=1))
+        return result
+
+    ccfg = ClassifierConfig(data_root=Path(cfg.data_root), out_dir=out, seed=cfg.seed, threads=cfg.threads,
+                            **cfg.classifier)
+    classifier, _ = timed("classify", lambda: train_classifier(ccfg))
+    scfg = SegmenterConfig(data_root=Path(cfg.data_root), out_dir=out, seed=cfg.seed, threads=cfg.threads,
+                           schedules=cfg.schedules, **cfg.segmenter)
+    prev, data = classifier, None
+    for stage in FCN_STAGES + ("crf",):
+        prev, _, data = timed(stage, lambda s=stage, p=prev, d=data: train_stage(s, scfg, p, d))
+    final = out / "final.ckpt"
+    save_checkpoint(final, segmenter=prev, classifier=classifier,
+                    training=TRAINING_LINE.format(t=prev.crf_iterations),
+                    extra={"stage_seconds": times, "seed": cfg.seed})
+    log.info("recipe done: %s (stage seconds %s)", final, {k: round(v) for k, v in times.items()})
+    return final
+
+
+def stage_checkpoint_to_matmap(stage_ckpt: Path, out: Path, training: str) -> Path:
+    """Wrap one stage checkpoint (e.g. fcn8s.pt, the FCN trained alone) as a matmap checkpoint,
+    so `matmap export` can write its ONNX for the FCN-alone baseline."""
+    from export.models.checkpoint import save_checkpoint
+    from export.train.segment import load_segmenter
+
+    return save_checkpoint(out, segmenter=load_segmenter(stage_ckpt), training=training)
+
+
+def export_recipe(run_dir: Path, export_dir: Path, *, int8_calib_dir: Path | None = None) -> list[Path]:
+    """ONNX of final.ckpt into export_dir (segmenter T=5, fcn, classifier; int8 if calib dir given),
+    and the FCN-8s trained alone (before the CRF stage) into run_dir/fcn8s_alone/fcn.onnx."""
+    from export.onnx_export import export_all
+
+    run_dir, export_dir = Path(run_dir), Path(export_dir)
+    written = export_all(export_dir, checkpoint=run_dir / "final.ckpt", crf_iterations=5,
+                         int8=int8_calib_dir is not None, calib_dir=int8_calib_dir)
+    alone = stage_checkpoint_to_matmap(run_dir / "fcn8s.pt", run_dir / "fcn8s_alone.ckpt",
+                                       training="FCN-8s stage alone (before CRF-RNN end-to-end training)")
+    written += export_all(run_dir / "fcn8s_alone", checkpoint=alone, crf_iterations=5)
+    return written

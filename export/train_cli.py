@@ -1,0 +1,137 @@
+"""`matmap train classify|fcn|crf|all` and `matmap eval`. torch is imported inside command
+bodies only (`matmap eval` needs no torch at all: it runs the ONNX file with onnxruntime)."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+train_app = typer.Typer(help="Staged training on real data (ImageNet -> patches -> FCN -> FCN + CRF-RNN).",
+                        no_args_is_help=True)
+
+DATA_HELP = "Data folder with smdra/ and trashnet/ (e.g. ../shared/data)."
+OUT_HELP = "Run folder: stage checkpoints, train_log.txt, loss_curves.png (resumes if present)."
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    app.add_typer(train_app, name="train")
+    app.command("eval")(eval_command)
+
+
+def _check_data(data: Path) -> None:
+    for sub in ("smdra", "trashnet"):
+        if not (data / sub).is_dir():
+            raise typer.BadParameter(f"{data} has no {sub}/ folder", param_hint="--data")
+
+
+def _quick_overrides(quick: bool):
+    """Tiny settings for smoke runs and tests (seconds, not minutes)."""
+    if not quick:
+        return {}, {}, None
+    from export.train.segment import StageSchedule
+
+    sched = {s: StageSchedule(1, 2, 1e-3) for s in ("fcn32s", "fcn16s", "fcn8s", "crf")}
+    return ({"size": 64, "batch_size": 4, "epochs": 1, "iters_per_epoch": 2, "max_trashnet": 24,
+             "smdra_points_per_class": 1, "texture_entries": 6},
+            {"crop": 64, "batch_size": 2, "trashnet_per_class": 3, "max_smdra": 6}, sched)
+
+
+@train_app.command("classify")
+def classify_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = typer.Option(..., help=OUT_HELP),
+                     epochs: int = typer.Option(5, min=1), iters_per_epoch: int = typer.Option(100, min=1),
+                     size: int = typer.Option(192, min=32, help="Input side in px."),
+                     batch_size: int = typer.Option(16, min=1), seed: int = typer.Option(0),
+                     threads: int = typer.Option(2, min=1), quick: bool = typer.Option(False, "--quick")):
+    """Stage 1: ImageNet EfficientNet-Lite0 -> 23-class material patch classifier (classifier.pt)."""
+    _check_data(data)
+    from export.train.classify import ClassifierConfig, train_classifier
+
+    over = _quick_overrides(quick)[0] or {"epochs": epochs, "iters_per_epoch": iters_per_epoch, "size": size,
+                                          "batch_size": batch_size}
+    train_classifier(ClassifierConfig(data_root=data, out_dir=out, seed=seed, threads=threads, **over))
+
+
+@train_app.command("fcn")
+def fcn_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = typer.Option(..., help=OUT_HELP),
+                seed: int = typer.Option(0), threads: int = typer.Option(2, min=1),
+                quick: bool = typer.Option(False, "--quick")):
+    """Stage 2: FCN-32s -> 16s -> 8s from the classifier's convolution stack (needs classifier.pt in --out)."""
+    _check_data(data)
+    from export.train.classify import load_classifier
+    from export.train.segment import FCN_STAGES, SegmenterConfig, default_schedules, train_stage
+
+    _, seg_over, sched = _quick_overrides(quick)
+    cfg = SegmenterConfig(data_root=data, out_dir=out, seed=seed, threads=threads,
+                          schedules=sched or default_schedules(), **seg_over)
+    prev, d = load_classifier(out / "classifier.pt"), None
+    for stage in FCN_STAGES:
+        prev, _, d = train_stage(stage, cfg, prev, d)
+
+
+@train_app.command("crf")
+def crf_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = typer.Option(..., help=OUT_HELP),
+                crf_iterations: int = typer.Option(5, min=1), seed: int = typer.Option(0),
+                threads: int = typer.Option(2, min=1), quick: bool = typer.Option(False, "--quick")):
+    """Stage 3: FCN-8s + CRF-RNN end to end (needs fcn8s.pt in --out); writes final.ckpt."""
+    _check_data(data)
+    from export.models.checkpoint import save_checkpoint
+    from export.train.classify import load_classifier
+    from export.train.pipeline import TRAINING_LINE
+    from export.train.segment import SegmenterConfig, default_schedules, load_segmenter, train_stage
+
+    _, seg_over, sched = _quick_overrides(quick)
+    cfg = SegmenterConfig(data_root=data, out_dir=out, seed=seed, threads=threads, crf_iterations=crf_iterations,
+                          schedules=sched or default_schedules(), **seg_over)
+    model, _, _ = train_stage("crf", cfg, load_segmenter(out / "fcn8s.pt"))
+    save_checkpoint(out / "final.ckpt", segmenter=model, classifier=load_classifier(out / "classifier.pt"),
+                    training=TRAINING_LINE.format(t=model.crf_iterations))
+
+
+@train_app.command("all")
+def all_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = typer.Option(..., help=OUT_HELP),
+                export_dir: Optional[Path] = typer.Option(None, "--export",
+                                                          help="Also export the ONNX models into this folder."),
+                seed: int = typer.Option(0), threads: int = typer.Option(2, min=1),
+                quick: bool = typer.Option(False, "--quick", help="Tiny smoke run (seconds).")):
+    """The whole recipe: classify -> fcn32s -> fcn16s -> fcn8s -> crf -> final.ckpt [-> ONNX]."""
+    _check_data(data)
+    from export.train.pipeline import RecipeConfig, export_recipe, run_all
+    from export.train.segment import default_schedules
+
+    clf_over, seg_over, sched = _quick_overrides(quick)
+    final = run_all(RecipeConfig(data_root=data, out_dir=out, seed=seed, threads=threads, classifier=clf_over,
+                                 segmenter=seg_over, schedules=sched or default_schedules()))
+    typer.echo(str(final))
+    if export_dir is not None:
+        for path in export_recipe(out, export_dir):
+            typer.echo(str(path))
+
+
+def eval_command(
+    model: Path = typer.Option(..., help="ONNX file (segmenter, fcn or classifier)."),
+    dataset: str = typer.Option(..., help="smdra | trashnet | minc"),
+    root: Path = typer.Option(..., help="Dataset folder (e.g. ../shared/data/smdra)."),
+    split: Optional[str] = typer.Option(None, help="smdra: holdout (default) | train | all; trashnet: val "
+                                        "(default) | train; minc: list file name."),
+    size: Optional[int] = typer.Option(None, min=16, help="Input side in px (default 500 segmenter, 192 classifier)."),
+    json_output: bool = typer.Option(False, "--json", help="Print the JSON result."),
+    out: Optional[Path] = typer.Option(None, help="Write metrics.json and confusion.png here."),
+):
+    """Evaluate an ONNX model with onnxruntime: pixel_acc, mean_acc, mean_iou, fw_iou, per_class (accuracy)."""
+    from export.evaluate import DATASETS, evaluate, per_class_table
+
+    if dataset not in DATASETS:
+        raise typer.BadParameter(f"must be one of {', '.join(DATASETS)}", param_hint="--dataset")
+    try:
+        result = evaluate(model, dataset, root, split=split, size=size, out_dir=out)
+    except (FileNotFoundError, ValueError, KeyError) as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(2)
+    if json_output:
+        typer.echo(json.dumps({k: v for k, v in result.items() if k not in ("confusion", "image_ids")}, indent=1))
+    else:
+        from rich.console import Console
+
+        Console().print(per_class_table(result))

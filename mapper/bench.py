@@ -1,0 +1,251 @@
+"""`matmap bench map`: the mapper's targets measured in one run, with baselines from the same run.
+
+- integrate: one 640x480 frame, 23-class soft probabilities, 2 cm voxels, vs Open3D
+  VoxelBlockGrid TSDF + colour integrate of the same frame (target ratio <= 1.0);
+- query: region queries on a 1 M-voxel map (target median <= 5 ms);
+- memory: bytes per voxel (every array, keys included; target <= 32) and argmax agreement of
+  the uint8 store with float32 fusion of the same frames (target >= 99.9 %);
+- fusion gain: synthetic multi-view sequence, fused voxel accuracy minus single-frame pixel
+  accuracy (target >= 8 points);
+- odometry: drift against trajectory.log on ../shared/data/rgbd/redwood_livingroom (reported).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mapper.classes import MINC_CLASSES
+
+REDWOOD = "rgbd/redwood_livingroom"
+
+
+def shared_data_dir() -> Path | None:
+    """../shared/data relative to the repository root, or None when absent."""
+    p = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+    return p if p.is_dir() else None
+
+
+def _stats(ms: list[float]) -> dict:
+    a = np.asarray(ms)
+    return {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)),
+            "min_ms": float(a.min()), "runs": int(a.size)}
+
+
+def _timed(fn, repeats: int) -> list[float]:
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append((time.perf_counter() - t0) * 1e3)
+    return out
+
+
+def soft_probs(rng, shape_hw, c: int = len(MINC_CLASSES)) -> np.ndarray:
+    """Peaky random softmax probabilities float32 [C,H,W] (like a segmenter's output)."""
+    logits = rng.standard_normal((c,) + tuple(shape_hw)).astype(np.float32) * 2.0
+    logits -= logits.max(axis=0, keepdims=True)
+    p = np.exp(logits)
+    return (p / p.sum(axis=0, keepdims=True)).astype(np.float32)
+
+
+def _test_frame():
+    """(rgb, depth_m, intrinsics, source) 640x480: Redwood frame 0 or a synthetic view."""
+    from mapper.geometry import Intrinsics
+    data = shared_data_dir()
+    if data is not None and (data / REDWOOD).is_dir():
+        from mapper.sequences import open_sequence
+        seq = open_sequence(data / REDWOOD)
+        f = seq[0]
+        return f.rgb, f.depth_m, seq.intrinsics, "redwood_livingroom frame 0"
+    from mapper.synthetic import make_scene, orbit_poses
+    k = Intrinsics(640, 480, 525.0, 525.0, 319.5, 239.5)
+    f = make_scene(0).render(orbit_poses(1)[0], k)
+    return f.rgb, f.depth_m, k, "synthetic scene (shared data absent)"
+
+
+def bench_integrate(repeats: int = 15) -> dict:
+    import open3d as o3d
+    import open3d.core as o3c
+    from mapper.voxel_map import SemanticVoxelMap
+    rgb, depth, k, source = _test_frame()
+    probs = soft_probs(np.random.default_rng(0), depth.shape)
+    pose = np.eye(4)
+    vmap = SemanticVoxelMap(MINC_CLASSES, 0.02)
+    vmap.integrate_frame(depth, probs, k, pose, color=rgb)  # warm-up (imports, caches)
+    fresh = []
+    for _ in range(repeats):
+        m = SemanticVoxelMap(MINC_CLASSES, 0.02)
+        t0 = time.perf_counter()
+        m.integrate_frame(depth, probs, k, pose, color=rgb)
+        fresh.append((time.perf_counter() - t0) * 1e3)
+    again = _timed(lambda: vmap.integrate_frame(depth, probs, k, pose, color=rgb), repeats)
+    stride2 = _timed(lambda: vmap.integrate_frame(depth, probs, k, pose, color=rgb, stride=2), repeats)
+    # Open3D baseline: TSDF + colour VoxelBlockGrid, 16^3 blocks, same frame and pose
+    dev = o3c.Device("CPU:0")
+    grid = o3d.t.geometry.VoxelBlockGrid(("tsdf", "weight", "color"), (o3c.float32, o3c.float32, o3c.float32),
+                                         ((1,), (1,), (3,)), 0.02, 16, 4000, dev)
+    depth_mm = np.rint(depth * 1000.0).astype(np.uint16)  # Open3D takes (uint16, uint8) or (float, float)
+    depth_img = o3d.t.geometry.Image(o3c.Tensor(depth_mm))
+    color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb)))
+    kt = o3c.Tensor(k.matrix())
+    ext = o3c.Tensor(np.linalg.inv(pose))
+
+    def o3d_integrate():
+        blocks = grid.compute_unique_block_coordinates(depth_img, kt, ext, 1000.0, 4.0)
+        grid.integrate(blocks, depth_img, color_img, kt, ext, 1000.0, 4.0)
+
+    o3d_integrate()
+    base = _timed(o3d_integrate, repeats)
+    ours = _stats(again)
+    ref = _stats(base)
+    return {
+        "frame": source, "resolution": [int(depth.shape[1]), int(depth.shape[0])],
+        "classes": len(MINC_CLASSES), "voxel_size_m": 0.02,
+        "points": int(np.count_nonzero((depth >= 0.1) & (depth <= 4.0))),
+        "voxels_per_frame": len(vmap),
+        "ours_update_existing": ours, "ours_into_empty_map": _stats(fresh),
+        "ours_stride2": _stats(stride2),
+        "open3d_vbg_tsdf_color": ref,
+        "ratio_median": ours["median_ms"] / ref["median_ms"],
+        "ratio_stride2_median": _stats(stride2)["median_ms"] / ref["median_ms"],
+        "target_ratio": 1.0,
+    }
+
+
+def build_million_voxel_map(n_side: int = 1000, voxel_size_m: float = 0.02, seed: int = 0):
+    """A 1 M-voxel map: a rolling 20 m x 20 m terrain surface, one voxel per (x, y) column."""
+    from mapper.voxel_map import SemanticVoxelMap
+    rng = np.random.default_rng(seed)
+    vmap = SemanticVoxelMap(MINC_CLASSES, voxel_size_m)
+    x, y = np.meshgrid(np.arange(n_side), np.arange(n_side), indexing="ij")
+    z = np.rint(20 * np.sin(x / 80.0) * np.cos(y / 60.0)).astype(np.int64)
+    pts = (np.stack([x.ravel(), y.ravel(), z.ravel()], 1) + 0.5) * voxel_size_m
+    for chunk in np.array_split(np.arange(pts.shape[0]), 8):
+        probs = soft_probs(rng, (chunk.size,)).T.copy()  # [N,C]
+        vmap.integrate_points(pts[chunk], probs)
+    return vmap
+
+
+def bench_query(repeats: int = 200) -> dict:
+    t0 = time.perf_counter()
+    vmap = build_million_voxel_map()
+    build_s = time.perf_counter() - t0
+    rng = np.random.default_rng(1)
+    extent = 1000 * vmap.voxel_size_m
+    res = {"map_voxels": len(vmap), "build_s": build_s}
+    kinds = {
+        "aabb_1m": lambda c: vmap.query_aabb(c - 0.5, c + 0.5),
+        "aabb_4m": lambda c: vmap.query_aabb(c - 2.0, c + 2.0),
+        "obb_1m": lambda c: vmap.query_obb(c, (1.0, 1.0, 1.0), _rot_z(0.6)),
+        "sphere_r0.5m": lambda c: vmap.query_sphere(c, 0.5),
+        "point": lambda c: vmap.query_point(c),
+    }
+    for name, q in kinds.items():
+        ms, counts = [], []
+        for _ in range(repeats):
+            c = np.array([rng.uniform(1, extent - 1), rng.uniform(1, extent - 1), 0.0])
+            t1 = time.perf_counter()
+            ans = q(c)
+            ms.append((time.perf_counter() - t1) * 1e3)
+            counts.append(ans.voxel_count)
+        res[name] = {**_stats(ms), "mean_voxels_answered": float(np.mean(counts))}
+    res["target_median_ms"] = 5.0
+    return res
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def bench_fusion(frames: int = 24, width: int = 320, height: int = 240, seed: int = 0, progress: bool = True) -> dict:
+    """Synthetic multi-view run: single-frame accuracy vs fused, and uint8 vs float32 storage."""
+    from mapper.geometry import Intrinsics
+    from mapper.synthetic import corrupt_probabilities, make_scene, orbit_poses
+    from mapper.voxel_map import SemanticVoxelMap
+    k = Intrinsics(width, height, 0.82 * width, 0.82 * width, width / 2 - 0.5, height / 2 - 0.5)
+    scene = make_scene(seed)
+    rng = np.random.default_rng(seed + 1)
+    q_map = SemanticVoxelMap(MINC_CLASSES, 0.02)
+    f_map = SemanticVoxelMap(MINC_CLASSES, 0.02, log_storage="float32")
+    single_map = SemanticVoxelMap(MINC_CLASSES, 0.02)
+    pixel_acc, single_voxel_acc = [], []
+    it = orbit_poses(frames)
+    if progress:
+        from tqdm import tqdm
+        it = tqdm(it, desc="fusion bench", unit="frame")
+    for i, pose in enumerate(it):
+        f = scene.render(pose, k)
+        probs = corrupt_probabilities(f.labels, rng)
+        valid = f.labels != 255
+        pixel_acc.append(float(np.mean(probs.argmax(0)[valid] == f.labels[valid])))
+        q_map.integrate_frame(f.depth_m, probs, k, pose, color=f.rgb)
+        f_map.integrate_frame(f.depth_m, probs, k, pose, color=f.rgb)
+        if i % 6 == 0:  # a one-frame map: voxel accuracy without fusion
+            single_map = SemanticVoxelMap(MINC_CLASSES, 0.02)
+            single_map.integrate_frame(f.depth_m, probs, k, pose)
+            sv = single_map.voxel_arrays()
+            single_voxel_acc.append(float(np.mean(sv.labels == scene.surface_labels(sv.centers))))
+    qv, fv = q_map.voxel_arrays(), f_map.voxel_arrays()
+    gt = scene.surface_labels(qv.centers)
+    assert np.array_equal(qv.centers, fv.centers)
+    fused = float(np.mean(qv.labels == gt))
+    fused_f32 = float(np.mean(fv.labels == gt))
+    multi = qv.observations >= 3
+    st = q_map.stats()
+    return {
+        "frames": frames, "resolution": [width, height], "voxels": st.voxels,
+        "single_frame_pixel_accuracy": float(np.mean(pixel_acc)),
+        "single_frame_voxel_accuracy": float(np.mean(single_voxel_acc)),
+        "fused_voxel_accuracy": fused, "fused_voxel_accuracy_float32": fused_f32,
+        "fused_voxel_accuracy_seen_3plus": float(np.mean(qv.labels[multi] == gt[multi])),
+        "gain_points": 100 * (fused - float(np.mean(pixel_acc))), "target_gain_points": 8.0,
+        "memory": {"bytes": st.bytes, "bytes_per_voxel": st.bytes_per_voxel, "target_bytes_per_voxel": 32.0,
+                   "float32_reference_bytes_per_voxel": f_map.stats().bytes_per_voxel,
+                   "argmax_agreement_uint8_vs_float32": float(np.mean(qv.labels == fv.labels)),
+                   "target_agreement": 0.999},
+    }
+
+
+def bench_odometry() -> dict:
+    from mapper.odometry import OdometryTracker, trajectory_errors
+    from mapper.sequences import open_sequence
+    data = shared_data_dir()
+    if data is None or not (data / REDWOOD).is_dir():
+        return {"skipped": "../shared/data/rgbd/redwood_livingroom is absent"}
+    seq = open_sequence(data / REDWOOD)
+    tracker = OdometryTracker(seq.intrinsics, initial_pose=seq.poses[0],
+                              keyframe_translation_m=0.0, keyframe_rotation_deg=0.0)
+    est, ms, ok = [], [], []
+    for f in seq:
+        t0 = time.perf_counter()
+        r = tracker.track(f.rgb, f.depth_m)
+        ms.append((time.perf_counter() - t0) * 1e3)
+        est.append(r.camera_to_world)
+        ok.append(r.success)
+    out = trajectory_errors(est, seq.poses)
+    out.update({"sequence": "redwood_livingroom (5 frames, frame-to-frame: every frame a keyframe)",
+                "tracked": int(sum(ok)), "ms_per_frame": _stats(ms[1:])})
+    return out
+
+
+def run(progress: bool = True, quick: bool = False) -> dict:
+    t0 = time.perf_counter()
+    out = {"bench": "map"}
+    out["integrate"] = bench_integrate(repeats=5 if quick else 15)
+    out["query"] = bench_query(repeats=30 if quick else 200)
+    fusion = bench_fusion(frames=8 if quick else 24, progress=progress)
+    out["memory"] = fusion.pop("memory")
+    out["fusion"] = fusion
+    out["odometry"] = bench_odometry()
+    out["targets_met"] = {
+        "integrate_ratio_le_1": out["integrate"]["ratio_median"] <= 1.0,
+        "query_median_le_5ms": out["query"]["aabb_1m"]["median_ms"] <= 5.0,
+        "bytes_per_voxel_le_32": out["memory"]["bytes_per_voxel"] <= 32.0,
+        "argmax_agreement_ge_99.9": out["memory"]["argmax_agreement_uint8_vs_float32"] >= 0.999,
+        "fusion_gain_ge_8_points": out["fusion"]["gain_points"] >= 8.0,
+    }
+    out["seconds"] = time.perf_counter() - t0
+    return out

@@ -1,0 +1,320 @@
+"""SemanticVoxelMap: sparse voxels carrying a Bayesian distribution over material classes.
+
+Each frame: back-project valid depth pixels (eq. 4), bin them into voxels, average the class
+probabilities of the pixels in each voxel (one measurement per voxel per frame), and apply
+eq. 5 in log space (see mapper.fusion). Storage: mapper.voxel_store (31 B/voxel at 23 classes
+with the default uint8 log storage).
+
+Bounded memory: `max_voxels` caps the map. When a frame would exceed it, eviction='farthest'
+drops the voxels farthest from the current camera (a robot's workspace is around it; this
+needs no per-voxel timestamp, which would break the 32 B budget), eviction='refuse' keeps
+the map as is and refuses the new voxels that do not fit (nearest to the camera are admitted
+first). `clearing_radius_m` (optional) clears voxels farther than that from the camera
+after each frame, keeping a local map.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mapper.fusion import LogCodec, aggregate_frame, measurement_log_likelihood, softmax_rows
+from mapper.geometry import Intrinsics, _rays_times_depth, check_pose, valid_pixels
+from mapper.voxel_store import COUNT_MAX, VoxelStore, sort_keys
+
+
+@dataclass(frozen=True)
+class FrameStats:
+    points: int            # valid depth pixels used
+    voxels_updated: int    # voxels that received this frame's measurement (old + new)
+    voxels_created: int = 0
+    voxels_evicted: int = 0
+    voxels_refused: int = 0
+
+
+@dataclass(frozen=True)
+class MapStats:
+    voxels: int
+    blocks: int            # occupied 8x8x8-voxel blocks (for comparison with block-hash maps)
+    bytes: int             # every array the map holds, keys and index included
+    bytes_per_voxel: float
+    frames: int
+
+
+@dataclass
+class VoxelArrays:
+    """Per-voxel arrays: centres float32 [K,3] (m), labels uint8 [K], confidence float32 [K]
+    (posterior of the label), observations uint8 [K] (saturating at 255), colors uint8 [K,3],
+    probabilities float32 [K,C] (posteriors)."""
+
+    centers: np.ndarray
+    labels: np.ndarray
+    confidence: np.ndarray
+    observations: np.ndarray
+    colors: np.ndarray
+    probabilities: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.labels.size)
+
+
+def probs_to_rows(probs: np.ndarray) -> np.ndarray:
+    """float32 [C,h,w] -> C-contiguous [h*w, C]."""
+    c, h, w = probs.shape
+    if c <= 512:  # cv2.merge's channel limit
+        return cv2.merge([np.ascontiguousarray(probs[k]) for k in range(c)]).reshape(h * w, c)
+    return np.ascontiguousarray(probs.reshape(c, -1).T)
+
+
+class SemanticVoxelMap:
+    """Sparse semantic voxel map (see module docstring). Coordinates in metres, world frame."""
+
+    SNAPSHOT_VERSION = 1
+
+    def __init__(self, class_names, voxel_size_m: float = 0.02, *, probability_floor: float = 1e-3,
+                 measurement_confidence: float = 1.0, max_voxels: int | None = None,
+                 eviction: str = "farthest", clearing_radius_m: float | None = None,
+                 log_storage: str = "uint8", log_range: float = 40.0) -> None:
+        self.class_names = tuple(str(c) for c in class_names)
+        if len(self.class_names) < 2:
+            raise ValueError(f"class_names needs at least 2 classes, got {len(self.class_names)}")
+        if not (np.isfinite(voxel_size_m) and voxel_size_m > 0):
+            raise ValueError(f"voxel_size_m must be > 0 metres, got {voxel_size_m!r}")
+        if not (0 < probability_floor < 1.0 / len(self.class_names)):
+            raise ValueError(f"probability_floor must be in (0, 1/C), got {probability_floor!r}")
+        if not (0 < measurement_confidence <= 1):
+            raise ValueError(f"measurement_confidence must be in (0, 1], got {measurement_confidence!r}")
+        if max_voxels is not None and max_voxels < 0:
+            raise ValueError(f"max_voxels must be >= 0 (0 or None = unlimited), got {max_voxels!r}")
+        if eviction not in ("farthest", "refuse"):
+            raise ValueError(f"eviction must be 'farthest' or 'refuse', got {eviction!r}")
+        if clearing_radius_m is not None and not clearing_radius_m > 0:
+            raise ValueError(f"clearing_radius_m must be > 0 or None, got {clearing_radius_m!r}")
+        self.voxel_size_m = float(voxel_size_m)
+        self.probability_floor = float(probability_floor)
+        self.measurement_confidence = float(measurement_confidence)
+        self.max_voxels = int(max_voxels) if max_voxels else None
+        self.eviction = eviction
+        self.clearing_radius_m = None if clearing_radius_m is None else float(clearing_radius_m)
+        self.codec = LogCodec(log_storage, log_range)
+        self.store = VoxelStore(len(self.class_names), self.codec.dtype)
+        self.frames = 0
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.class_names)
+
+    def __len__(self) -> int:
+        return len(self.store)
+
+    # ------------------------------------------------------------------ integration
+    def integrate_frame(self, depth_m: np.ndarray, probs: np.ndarray, intrinsics: Intrinsics,
+                        camera_to_world: np.ndarray, *, color: np.ndarray | None = None,
+                        min_depth: float = 0.1, max_depth: float = 4.0, stride: int = 1) -> FrameStats:
+        """Fuse one RGB-D frame. depth_m float32 [H,W] metres (0/NaN invalid), probs float32
+        [C,h,w] at any size (each depth pixel reads its nearest probs pixel), color uint8
+        [H,W,3] | None, camera_to_world 4x4."""
+        depth_m = np.asarray(depth_m)
+        if depth_m.dtype not in (np.float32, np.float64) or depth_m.ndim != 2:
+            raise ValueError(f"depth_m must be float32 [H,W] metres (use depth_to_metres), got "
+                             f"{depth_m.dtype} {depth_m.shape}")
+        if depth_m.shape != (intrinsics.height, intrinsics.width):
+            raise ValueError(f"depth_m shape {depth_m.shape} does not match intrinsics "
+                             f"{intrinsics.height}x{intrinsics.width}")
+        probs = self._check_probs(probs, ndim=3)
+        pose = check_pose(camera_to_world)
+        if color is not None:
+            color = np.asarray(color)
+            if color.dtype != np.uint8 or color.shape != depth_m.shape + (3,):
+                raise ValueError(f"color must be uint8 [H,W,3] matching depth {depth_m.shape}, got "
+                                 f"{color.dtype} {color.shape}")
+        flat = valid_pixels(depth_m, min_depth=min_depth, max_depth=max_depth, stride=stride)
+        if flat.size == 0:
+            self.frames += 1
+            return FrameStats(points=0, voxels_updated=0)
+        h, w = depth_m.shape
+        ph, pw = probs.shape[1:]
+        rows, cols = np.divmod(flat, w)
+        if (ph, pw) == (h, w):
+            prob_index = flat
+        else:  # nearest probs pixel, centre-aligned
+            row_map = np.minimum(((np.arange(h) + 0.5) * (ph / h)).astype(np.int64), ph - 1)
+            col_map = np.minimum(((np.arange(w) + 0.5) * (pw / w)).astype(np.int64), pw - 1)
+            prob_index = row_map[rows] * pw + col_map[cols]
+        points = _rays_times_depth(flat, depth_m, intrinsics)
+        # [C,h,w] -> [h*w,C] rows (cv2.merge: ~3x faster than a numpy transpose copy)
+        features = probs_to_rows(probs)
+        colors = None if color is None else color.reshape(-1, 3)
+        return self._integrate(points, pose, features, prob_index, colors, flat)
+
+    def integrate_points(self, points_world: np.ndarray, probs: np.ndarray,
+                         colors: np.ndarray | None = None, *, camera_position=None) -> FrameStats:
+        """Fuse one observation set: points_world float [N,3] metres, probs float32 [N,C],
+        colors uint8 [N,3] | None. Counts as one frame (one measurement per voxel)."""
+        pts = np.asarray(points_world, dtype=np.float32)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points_world must be [N,3], got shape {pts.shape}")
+        probs = self._check_probs(probs, ndim=2, channel_axis=1)
+        if probs.shape[0] != pts.shape[0]:
+            raise ValueError(f"probs has {probs.shape[0]} rows but points_world has {pts.shape[0]}")
+        if colors is not None:
+            colors = np.asarray(colors)
+            if colors.dtype != np.uint8 or colors.shape != pts.shape:
+                raise ValueError(f"colors must be uint8 [N,3], got {colors.dtype} {colors.shape}")
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("points_world contains NaN or inf")
+        pose = np.eye(4)
+        if camera_position is not None:
+            pose[:3, 3] = np.asarray(camera_position, dtype=np.float64)
+        if pts.shape[0] == 0:
+            self.frames += 1
+            return FrameStats(points=0, voxels_updated=0)
+        index = np.arange(pts.shape[0])
+        return self._integrate(pts, pose, probs, index, colors, index, already_world=True)
+
+    def _check_probs(self, probs, *, ndim: int, channel_axis: int = 0) -> np.ndarray:
+        probs = np.asarray(probs)
+        if probs.ndim != ndim or probs.shape[channel_axis] != self.num_classes:
+            want = "[C,h,w]" if ndim == 3 else "[N,C]"
+            raise ValueError(f"probs must be {want} with C={self.num_classes}, got shape {probs.shape}")
+        if probs.dtype != np.float32:
+            probs = probs.astype(np.float32)
+        return probs
+
+    def _integrate(self, points: np.ndarray, pose: np.ndarray, features: np.ndarray,
+                   prob_index: np.ndarray, colors: np.ndarray | None, color_index: np.ndarray,
+                   already_world: bool = False) -> FrameStats:
+        if not already_world:
+            r = pose[:3, :3].astype(np.float32)
+            points = points @ r.T + pose[:3, 3].astype(np.float32)
+        xyz = np.floor(points * np.float32(1.0 / self.voxel_size_m)).astype(np.int32)
+        VoxelStore.check_range(xyz)
+        keys = sort_keys(xyz)
+        _, first, mean_probs, mean_color = aggregate_frame(keys, features, prob_index, colors, color_index)
+        xyz_u = xyz[first]
+        meas = measurement_log_likelihood(mean_probs, confidence=self.measurement_confidence,
+                                          floor=self.probability_floor)
+        if mean_color is None:
+            mean_color = np.full((xyz_u.shape[0], 3), 128, np.uint8)
+        stats = self._update(xyz_u, meas, mean_color, pose[:3, 3])
+        self.frames += 1
+        return FrameStats(points=int(points.shape[0]), **stats)
+
+    def _update(self, xyz: np.ndarray, meas: np.ndarray, color: np.ndarray, cam: np.ndarray) -> dict:
+        store = self.store
+        index, pos = store.find(xyz)
+        hit = index >= 0
+        idx = index[hit]
+        if idx.size:
+            store.logp[idx] = self.codec.encode(self.codec.decode(store.logp[idx]) + meas[hit])
+            n_old = store.count[idx].astype(np.int32)
+            w_old = np.minimum(n_old, 255).astype(np.float32)[:, None]
+            store.color[idx] = np.rint((store.color[idx] * w_old + color[hit]) / (w_old + 1)).astype(np.uint8)
+            store.count[idx] = np.minimum(n_old + 1, COUNT_MAX).astype(np.uint8)
+        new = np.flatnonzero(~hit)
+        refused = evicted = 0
+        if self.max_voxels is not None and self.eviction == "refuse":
+            room = max(self.max_voxels - len(store), 0)
+            if new.size > room:
+                d = np.linalg.norm(self._centers(xyz[new]) - cam, axis=1)
+                keep = np.sort(np.argsort(d, kind="stable")[:room])
+                refused = int(new.size - keep.size)
+                new = new[keep]
+        store.insert(xyz[new], pos[new], self.codec.encode(meas[new]), color[new],
+                     np.ones(new.size, np.uint8))
+        if self.max_voxels is not None and self.eviction == "farthest" and len(store) > self.max_voxels:
+            d = np.linalg.norm(self._centers(store.coords()) - cam, axis=1)
+            drop = np.argpartition(-d, len(store) - self.max_voxels - 1)[: len(store) - self.max_voxels]
+            mask = np.ones(len(store), bool)
+            mask[drop] = False
+            evicted += store.keep(mask)
+        if self.clearing_radius_m is not None and len(store):
+            d = np.linalg.norm(self._centers(store.coords()) - cam, axis=1)
+            evicted += store.keep(d <= self.clearing_radius_m)
+        return dict(voxels_updated=int(idx.size + new.size), voxels_created=int(new.size),
+                    voxels_evicted=int(evicted), voxels_refused=refused)
+
+    # ------------------------------------------------------------------ read access
+    def _centers(self, xyz: np.ndarray) -> np.ndarray:
+        return ((xyz.astype(np.float64) + 0.5) * self.voxel_size_m).astype(np.float32)
+
+    def voxel_arrays(self, index: np.ndarray | None = None) -> VoxelArrays:
+        """Per-voxel arrays for the given voxel indices (all voxels if None)."""
+        store = self.store
+        sel = slice(None) if index is None else np.asarray(index, np.int64)
+        post = softmax_rows(self.codec.decode(store.logp[sel]))
+        labels = post.argmax(axis=1).astype(np.uint8)
+        return VoxelArrays(centers=self._centers(store.coords(None if index is None else sel)),
+                           labels=labels, confidence=post[np.arange(labels.size), labels],
+                           observations=store.count[sel].copy(), colors=store.color[sel].copy(),
+                           probabilities=post)
+
+    def lookup(self, points_world: np.ndarray) -> np.ndarray:
+        """Voxel index (int64, -1 where unmapped) of the voxel containing each point [N,3]."""
+        pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+        xyz = np.floor(pts / self.voxel_size_m).astype(np.int64)
+        inside = np.all((xyz[:, 1:] >= -32768) & (xyz[:, 1:] <= 32767), axis=1)
+        out = np.full(pts.shape[0], -1, np.int64)
+        xyz = xyz[inside].astype(np.int32)
+        order = np.argsort(sort_keys(xyz), kind="stable")
+        index, _ = self.store.find(xyz[order])
+        res = np.empty_like(index)
+        res[order] = index
+        out[np.flatnonzero(inside)] = res
+        return out
+
+    def stats(self) -> MapStats:
+        n = len(self.store)
+        blocks = 0
+        if n:
+            b = self.store.coords() >> 3
+            blocks = int(np.unique(sort_keys(b.astype(np.int32))).size)
+        nbytes = self.store.nbytes
+        return MapStats(voxels=n, blocks=blocks, bytes=nbytes,
+                        bytes_per_voxel=float(nbytes / n) if n else 0.0, frames=self.frames)
+
+    # ------------------------------------------------------------------ queries
+    def query_aabb(self, min_xyz, max_xyz, **kw):
+        from mapper import queries
+        return queries.query_aabb(self, min_xyz, max_xyz, **kw)
+
+    def query_obb(self, center, extent, rotation, **kw):
+        from mapper import queries
+        return queries.query_obb(self, center, extent, rotation, **kw)
+
+    def query_sphere(self, center, radius, **kw):
+        from mapper import queries
+        return queries.query_sphere(self, center, radius, **kw)
+
+    def query_point(self, xyz, **kw):
+        from mapper import queries
+        return queries.query_point(self, xyz, **kw)
+
+    # ------------------------------------------------------------------ persistence
+    def to_bytes(self) -> bytes:
+        from mapper import persistence
+        return persistence.map_to_bytes(self)
+
+    @classmethod
+    def from_bytes(cls, data: bytes) -> "SemanticVoxelMap":
+        from mapper import persistence
+        return persistence.map_from_bytes(data)
+
+    def save(self, path: str | Path) -> None:
+        from mapper import persistence
+        persistence.save_map(self, path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "SemanticVoxelMap":
+        from mapper import persistence
+        return persistence.load_map(path)
+
+    def export_ply(self, path: str | Path, *, color_by: str = "material", min_observations: int = 1,
+                   palette=None) -> int:
+        """Write a binary PLY point cloud (x, y, z, red, green, blue, label, confidence,
+        observations, rgb_red/green/blue); returns the number of points."""
+        from mapper import ply
+        return ply.export_map_ply(self, path, color_by=color_by, min_observations=min_observations,
+                                  palette=palette)

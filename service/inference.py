@@ -1,0 +1,170 @@
+"""onnxruntime inference of the segmenter (docs/interfaces.md model contract).
+
+`SegmenterEngine(model_dir_or_file)` loads `segmenter.onnx` (FCN-8s + CRF-RNN) and, when
+present next to it, `fcn.onnx` (the same network without the CRF, for `disable_crf`). Both
+take `image` uint8 [N, H, W, 3] RGB and give `labels` uint8 [N, H, W] and `probs` float32
+[N, C, H, W]. Images are resized to the working size (the paper ran at 500x500) and labels
+come back at the input size with nearest-neighbour resampling. ORT threads are sized from the
+CPUs the process may use (cgroup quota and affinity), since ORT's default ignores quotas.
+`InferenceSession.run` is thread-safe, so one engine serves all request threads.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+
+from service.config import usable_cpus
+
+log = logging.getLogger(__name__)
+
+
+class ModelError(RuntimeError):
+    """The model file is missing or does not follow the contract."""
+
+
+@dataclass
+class SegmentResult:
+    labels: np.ndarray                 # uint8 [H, W] at the input size
+    probs: np.ndarray                  # float32 [C, h, w] at the working size
+    timings: dict[str, float] = field(default_factory=dict)  # milliseconds per step
+
+    def confidence(self) -> np.ndarray:
+        """Max class probability as uint8 0..255 [H, W] at the input size."""
+        conf = (self.probs.max(axis=0) * 255.0 + 0.5).astype(np.uint8)
+        height, width = self.labels.shape
+        if conf.shape != (height, width):
+            conf = cv2.resize(conf, (width, height), interpolation=cv2.INTER_NEAREST)
+        return conf
+
+    def class_fractions(self, num_classes: int) -> np.ndarray:
+        counts = np.bincount(self.labels.reshape(-1), minlength=num_classes)[:num_classes]
+        return counts.astype(np.float64) / max(1, self.labels.size)
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+class _Model:
+    """One ONNX file checked against the contract."""
+
+    def __init__(self, path: Path, threads: int) -> None:
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        try:
+            self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises several private types
+            raise ModelError(f"{path}: onnxruntime cannot load it: {exc}") from exc
+        inputs = {i.name: i for i in self.session.get_inputs()}
+        outputs = [o.name for o in self.session.get_outputs()]
+        if "image" not in inputs or inputs["image"].type != "tensor(uint8)":
+            raise ModelError(f"{path}: needs a uint8 input named 'image', has {list(inputs)}")
+        if not {"labels", "probs"} <= set(outputs):
+            raise ModelError(f"{path}: needs outputs 'labels' and 'probs', has {outputs}")
+        self.path = path
+        self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
+        self.sha256 = _sha256(path)
+
+    def run(self, batch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        labels, probs = self.session.run(["labels", "probs"], {"image": batch})
+        return labels, probs
+
+
+class SegmenterEngine:
+    """Segmenter over onnxruntime: `.segment(rgb) -> SegmentResult`; `.classes`, `.palette`,
+    `.metadata`, `.crf_iterations`, `.arch`, `.training`, `.model_sha256`, `.has_fcn`."""
+
+    def __init__(self, model_dir_or_file: str | Path, *, threads: int | None = None) -> None:
+        path = Path(model_dir_or_file)
+        segmenter = path / "segmenter.onnx" if path.is_dir() else path
+        if not segmenter.is_file():
+            raise ModelError(f"no segmenter model at {segmenter}")
+        self.threads = threads or usable_cpus()
+        self._crf = _Model(segmenter, self.threads)
+        fcn_path = segmenter.parent / "fcn.onnx"
+        self._fcn = _Model(fcn_path, self.threads) if fcn_path.is_file() and fcn_path != segmenter else None
+        self.metadata = self._crf.metadata
+        self.classes, self.palette = self._parse_classes(self.metadata, segmenter)
+        self.crf_iterations = int(self.metadata.get("crf_iterations", "0") or 0)
+        self.arch = self.metadata.get("arch", "")
+        self.training = self.metadata.get("training", "")
+        self.model_sha256 = self._crf.sha256
+        self.model_path = segmenter
+        log.info("model loaded", extra={"fields": {"model": str(segmenter), "threads": self.threads,
+                                                    "classes": len(self.classes), "fcn": self.has_fcn}})
+
+    @staticmethod
+    def _parse_classes(metadata: dict[str, str], path: Path) -> tuple[list[str], list[tuple[int, int, int]]]:
+        try:
+            classes = json.loads(metadata["classes"])
+            palette = [tuple(int(c) for c in rgb) for rgb in json.loads(metadata["palette"])]
+        except (KeyError, ValueError, TypeError) as exc:
+            raise ModelError(f"{path}: metadata_props 'classes'/'palette' missing or not JSON: {exc}") from exc
+        if not classes or len(palette) != len(classes) or any(len(rgb) != 3 for rgb in palette):
+            raise ModelError(f"{path}: {len(classes)} classes but {len(palette)} palette entries")
+        return [str(c) for c in classes], palette
+
+    @property
+    def has_fcn(self) -> bool:
+        return self._fcn is not None
+
+    @property
+    def num_classes(self) -> int:
+        return len(self.classes)
+
+    def run_working(self, rgb_working: np.ndarray, *, with_crf: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """The bare onnxruntime call on an image already at working size (the bench baseline):
+        (labels uint8 [h, w], probs float32 [C, h, w])."""
+        model = self._crf if with_crf or self._fcn is None else self._fcn
+        labels, probs = model.run(np.ascontiguousarray(rgb_working[None], np.uint8))
+        return labels[0], probs[0]
+
+    def segment(self, rgb: np.ndarray, *, working_size: tuple[int, int] = (500, 500),
+                with_crf: bool = True) -> SegmentResult:
+        """Labels for an RGB uint8 [H, W, 3] image. `working_size` is (width, height)."""
+        if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+            raise ValueError(f"rgb must be uint8 [H, W, 3], got {rgb.dtype} {rgb.shape}")
+        if not with_crf and self._fcn is None:
+            raise ModelError("disable_crf needs fcn.onnx next to segmenter.onnx")
+        height, width = rgb.shape[:2]
+        work_w, work_h = int(working_size[0]), int(working_size[1])
+        t0 = time.perf_counter()
+        if (width, height) != (work_w, work_h):
+            shrink = work_w * work_h < width * height
+            small = cv2.resize(rgb, (work_w, work_h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        else:
+            small = rgb
+        t1 = time.perf_counter()
+        labels_small, probs = self.run_working(small, with_crf=with_crf)
+        t2 = time.perf_counter()
+        if labels_small.shape != (height, width):
+            labels = cv2.resize(labels_small, (width, height), interpolation=cv2.INTER_NEAREST)
+        else:
+            labels = labels_small
+        t3 = time.perf_counter()
+        timings = {"resize_ms": (t1 - t0) * 1e3, "inference_ms": (t2 - t1) * 1e3, "upsample_ms": (t3 - t2) * 1e3}
+        return SegmentResult(labels=np.ascontiguousarray(labels, np.uint8), probs=probs, timings=timings)
+
+    def warmup(self, working_size: tuple[int, int] = (500, 500)) -> float:
+        """One run of each model at the working size (first runs allocate arenas); seconds."""
+        t0 = time.perf_counter()
+        image = np.zeros((working_size[1], working_size[0], 3), np.uint8)
+        self.run_working(image, with_crf=True)
+        if self._fcn is not None:
+            self.run_working(image, with_crf=False)
+        return time.perf_counter() - t0

@@ -1,0 +1,82 @@
+"""`matmap segment IMAGE [--depth D] [--server ADDR] [--out PNG]`.
+
+Runs the local onnxruntime engine, or calls Segment on a server. Prints the fraction of pixels
+per material (and, with --depth, the median distance of each material), and writes a label
+overlay PNG with a legend (service.overlay) when --out is given.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Optional
+
+import cv2
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise SystemExit(f"error: cannot decode image {path}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def run(image: Path, *, depth: Optional[Path], depth_scale: float, server: Optional[str], token: Optional[str],
+        model_dir: Optional[Path], out: Optional[Path], with_crf: bool) -> dict:
+    console = Console()
+    rgb = _read_rgb(image)
+    t0 = time.perf_counter()
+    if server:
+        from matmap.v1 import types_pb2
+        from service.client import MatmapClient
+        encoding = types_pb2.JPEG if image.suffix.lower() in (".jpg", ".jpeg") else types_pb2.PNG
+        with MatmapClient(server, token=token) as client:
+            info = client.model_info()
+            result = client.segment(rgb, encoding=encoding, with_crf=with_crf)
+            classes, palette = list(info.classes), [(c.r, c.g, c.b) for c in info.palette]
+            labels = result.labels
+        where = f"server {server}"
+    else:
+        from service.config import DEFAULT_MODEL_DIR
+        from service.inference import SegmenterEngine
+        engine = SegmenterEngine(model_dir or DEFAULT_MODEL_DIR)
+        labels = engine.segment(rgb, with_crf=with_crf).labels
+        classes, palette = engine.classes, engine.palette
+        where = f"local onnxruntime ({engine.model_path})"
+    elapsed_ms = (time.perf_counter() - t0) * 1e3
+
+    depth_m = None
+    if depth is not None:
+        raw = cv2.imread(str(depth), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.ndim != 2:
+            raise SystemExit(f"error: {depth} is not a single-channel depth image")
+        if raw.shape != labels.shape:
+            raw = cv2.resize(raw, (labels.shape[1], labels.shape[0]), interpolation=cv2.INTER_NEAREST)
+        depth_m = raw.astype(np.float32) / (depth_scale if raw.dtype == np.uint16 else 1.0)
+
+    counts = np.bincount(labels.reshape(-1), minlength=len(classes))[:len(classes)]
+    table = Table(title=f"{image.name}: {labels.shape[1]}x{labels.shape[0]} via {where} in {elapsed_ms:.0f} ms")
+    table.add_column("material")
+    table.add_column("pixels %", justify="right")
+    if depth_m is not None:
+        table.add_column("median depth m", justify="right")
+    rows = []
+    for index in np.argsort(-counts):
+        if counts[index] == 0:
+            break
+        row = [classes[index], f"{100.0 * counts[index] / labels.size:.1f}"]
+        if depth_m is not None:
+            values = depth_m[(labels == index) & (depth_m > 0)]
+            row.append(f"{np.median(values):.2f}" if values.size else "-")
+        table.add_row(*row)
+        rows.append(row)
+    console.print(table)
+    if out is not None:
+        from service.overlay import blend, colorize, save_panels
+        save_panels(out, [("image", rgb), ("labels", colorize(labels, palette)),
+                          ("overlay", blend(rgb, labels, palette))],
+                    class_names=classes, palette=palette, legend_labels=[labels], title=image.name)
+        console.print(f"wrote {out}")
+    return {"labels": labels, "rows": rows}

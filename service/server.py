@@ -1,0 +1,205 @@
+"""The matmap gRPC server: servicers + health + reflection + metrics + auth + TLS + drain.
+
+`create_server(settings) -> (MatmapServer, port)` builds and binds (port 0 picks a free port,
+used by the tests); `MatmapServer.start()` starts serving and loads + warms the model in the
+background: grpc.health.v1 says NOT_SERVING until then, SERVING after, NOT_SERVING again while
+draining. `serve(settings)` is `matmap serve`: it installs SIGTERM/SIGINT handlers that drain
+(NOT_SERVING for drain_notice_s while still serving, so balancers notice; then refuse new
+calls, let in-flight calls finish within drain_grace_s, snapshot every session, exit 0).
+
+Threading: grpc's synchronous server runs each call on a worker thread; onnxruntime and the
+numpy-heavy mapper release the GIL, so there is no event loop to block. The pool holds
+max_concurrent_requests + max_queue + 32 workers (streams, health, cheap calls) and grpc
+refuses calls beyond that with RESOURCE_EXHAUSTED as a last line of defence behind the
+admission limiter (service.limiter).
+"""
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+from concurrent import futures
+from pathlib import Path
+from typing import Callable, Optional
+
+import grpc
+from grpc_health.v1 import health, health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection
+
+from matmap.v1 import mapping_pb2, mapping_pb2_grpc, segmentation_pb2, segmentation_pb2_grpc
+from service import logs
+from service.auth import AuthInterceptor
+from service.config import Settings
+from service.inference import SegmenterEngine
+from service.limiter import Limiter
+from service.metrics import Metrics
+from service.servicers import MappingServicer, SegmentationServicer, ServiceState
+from service.sessions import SessionManager
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAMES = (
+    segmentation_pb2.DESCRIPTOR.services_by_name["Segmentation"].full_name,
+    mapping_pb2.DESCRIPTOR.services_by_name["Mapping"].full_name,
+)
+EngineFactory = Callable[[Settings], SegmenterEngine]
+
+
+def default_engine_factory(settings: Settings) -> SegmenterEngine:
+    return SegmenterEngine(settings.model_dir, threads=settings.intra_op_threads or None)
+
+
+def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:
+    """gRPC options shared by server and client (the 4 MiB default is too small for RGB-D)."""
+    return [("grpc.max_receive_message_length", max_message_bytes),
+            ("grpc.max_send_message_length", max_message_bytes)]
+
+
+class MatmapServer:
+    def __init__(self, settings: Settings, *, engine_factory: Optional[EngineFactory] = None) -> None:
+        self.settings = settings
+        self.metrics = Metrics()
+        self.limiter = Limiter(settings.max_concurrent_requests, settings.max_queue, self.metrics)
+        self.state = ServiceState(settings=settings, metrics=self.metrics, limiter=self.limiter)
+        self._engine_factory = engine_factory or default_engine_factory
+        self.health = health.HealthServicer(experimental_non_blocking=True,
+                                            experimental_thread_pool=futures.ThreadPoolExecutor(max_workers=2))
+        for name in ("",) + SERVICE_NAMES:
+            self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
+        workers = settings.max_concurrent_requests + settings.max_queue + 32
+        tokens = settings.tokens
+        self.grpc_server = grpc.server(
+            futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="matmap-rpc"),
+            interceptors=[AuthInterceptor(tokens)] if tokens else [],
+            options=channel_options(settings.max_message_bytes) + [("grpc.so_reuseport", 0)],
+            maximum_concurrent_rpcs=workers)
+        segmentation = SegmentationServicer(self.state)
+        segmentation_pb2_grpc.add_SegmentationServicer_to_server(segmentation, self.grpc_server)
+        mapping_pb2_grpc.add_MappingServicer_to_server(MappingServicer(self.state, segmentation), self.grpc_server)
+        health_pb2_grpc.add_HealthServicer_to_server(self.health, self.grpc_server)
+        reflection.enable_server_reflection(
+            SERVICE_NAMES + (health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME),
+            self.grpc_server)
+        address = f"{settings.host}:{settings.port}"
+        if settings.tls_enabled:
+            credentials = grpc.ssl_server_credentials(
+                [(Path(settings.tls_key_file).read_bytes(), Path(settings.tls_cert_file).read_bytes())],
+                root_certificates=Path(settings.tls_client_ca_file).read_bytes() if settings.tls_client_ca_file else None,
+                require_client_auth=settings.tls_client_ca_file is not None)
+            self.port = self.grpc_server.add_secure_port(address, credentials)
+        else:
+            self.port = self.grpc_server.add_insecure_port(address)
+        if self.port == 0:
+            raise RuntimeError(f"cannot bind gRPC port {address}")
+        self.metrics_port: Optional[int] = None
+        self.stopped = threading.Event()
+        self.snapshots: dict[str, str] = {}
+        self._drain_lock = threading.Lock()
+        self._sweeper_stop = threading.Event()
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self, *, load_in_background: bool = True) -> "MatmapServer":
+        self.grpc_server.start()
+        if self.settings.metrics_port:
+            self.metrics_port = self.metrics.serve_http(self.settings.metrics_host, self.settings.metrics_port)
+        log.info("listening", extra={"fields": {"port": self.port, "metrics_port": self.metrics_port,
+                                                "tls": self.settings.tls_enabled,
+                                                "mtls": self.settings.tls_client_ca_file is not None,
+                                                "auth": bool(self.settings.tokens)}})
+        if load_in_background:
+            threading.Thread(target=self._load_model, name="matmap-model-loader", daemon=True).start()
+        else:
+            self._load_model()
+        threading.Thread(target=self._sweep, name="matmap-session-sweeper", daemon=True).start()
+        return self
+
+    def _load_model(self) -> None:
+        t0 = time.perf_counter()
+        try:
+            engine = self._engine_factory(self.settings)
+            warm_s = engine.warmup((self.settings.working_width, self.settings.working_height)) \
+                if self.settings.warmup else 0.0
+        except Exception as exc:  # stays NOT_SERVING; GetModelInfo says why
+            self.state.load_error = f"{type(exc).__name__}: {exc}"
+            log.exception("model load failed", extra={"fields": {"model_dir": str(self.settings.model_dir)}})
+            return
+        self.state.sessions = SessionManager(
+            engine.classes, max_sessions=self.settings.max_sessions, session_ttl_s=self.settings.session_ttl_s,
+            snapshot_dir=self.settings.snapshot_dir, snapshot_on_evict=self.settings.snapshot_on_evict)
+        self.state.engine = engine
+        self.state.ready.set()
+        self.metrics.model_ready.set(1)
+        if not self.state.draining:
+            for name in ("",) + SERVICE_NAMES:
+                self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        log.info("model ready", extra={"fields": {"load_s": round(time.perf_counter() - t0, 3),
+                                                  "warmup_s": round(warm_s, 3), "arch": engine.arch}})
+
+    def wait_ready(self, timeout_s: float | None = None) -> bool:
+        return self.state.ready.wait(timeout_s)
+
+    def _sweep(self) -> None:
+        interval = max(0.05, min(30.0, self.settings.session_ttl_s / 4))
+        while not self._sweeper_stop.wait(interval):
+            sessions = self.state.sessions
+            if sessions is None:
+                continue
+            try:
+                sessions.evict_idle()
+                self.metrics.sessions.set(sessions.count())
+                self.metrics.voxels.set(sessions.total_voxels())
+            except Exception:
+                log.exception("session sweep failed")
+
+    def drain(self, grace_s: float | None = None) -> dict[str, str]:
+        """Graceful shutdown: NOT_SERVING, refuse new calls, let in-flight calls finish (up to
+        grace_s), snapshot every session, stop. Returns session_id -> snapshot_id."""
+        with self._drain_lock:
+            if self.stopped.is_set():
+                return self.snapshots
+            grace_s = self.settings.drain_grace_s if grace_s is None else grace_s
+            log.info("draining", extra={"fields": {"grace_s": grace_s, "notice_s": self.settings.drain_notice_s}})
+            self.state.draining = True
+            self.health.enter_graceful_shutdown()  # NOT_SERVING: balancers stop sending new calls
+            time.sleep(self.settings.drain_notice_s)  # ... give them time to notice, still serving
+            self.grpc_server.stop(grace_s).wait()  # refuse new calls, in-flight ones get grace_s
+            self._sweeper_stop.set()
+            if self.state.sessions is not None and self.settings.snapshot_on_shutdown:
+                self.snapshots = self.state.sessions.snapshot_all()
+            self.metrics.stop_http()
+            self.stopped.set()
+            log.info("stopped", extra={"fields": {"snapshots": len(self.snapshots)}})
+            return self.snapshots
+
+    def stop(self, grace_s: float = 0.0) -> None:
+        """Stop without snapshots (tests, bench)."""
+        self.state.draining = True
+        self.health.enter_graceful_shutdown()
+        self.grpc_server.stop(grace_s).wait()
+        self._sweeper_stop.set()
+        self.metrics.stop_http()
+        self.stopped.set()
+
+
+def create_server(settings: Settings, *, engine_factory: Optional[EngineFactory] = None) -> tuple[MatmapServer, int]:
+    """Build and bind the server (not started); returns it and the bound gRPC port."""
+    server = MatmapServer(settings, engine_factory=engine_factory)
+    return server, server.port
+
+
+def serve(settings: Settings) -> int:
+    """`matmap serve`: run until SIGTERM/SIGINT, then drain; returns the exit code."""
+    logs.configure(settings.log_level, settings.log_json)
+    server, port = create_server(settings)
+    server.start()
+
+    def on_signal(signum, _frame):
+        log.info("signal", extra={"fields": {"signal": signal.Signals(signum).name}})
+        threading.Thread(target=server.drain, name="matmap-drain", daemon=True).start()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    while not server.stopped.wait(0.5):
+        pass
+    return 0

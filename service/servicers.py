@@ -1,0 +1,499 @@
+"""gRPC servicers of the matmap.v1 contract (Segmentation and Mapping).
+
+Every handler is wrapped by `_rpc`, the ONE place where domain errors (service.errors) become
+gRPC statuses, where requests/failures/latency are counted and where one structured log line
+per call is written. Handlers validate the whole request before any work, take an admission
+slot (service.limiter) for inference and integration, check the deadline before changing a
+map, and integrate under the session's lock.
+"""
+from __future__ import annotations
+
+import functools
+import inspect
+import io
+import logging
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Optional
+
+import cv2
+import grpc
+import numpy as np
+import onnxruntime
+
+from matmap.v1 import mapping_pb2, mapping_pb2_grpc, segmentation_pb2, segmentation_pb2_grpc, types_pb2
+from service import auth, frames, validation
+from service.config import Settings
+from service.errors import (DeadlineExceeded, FailedPrecondition, InvalidArgument, MatmapError, NotFound,
+                            ResourceExhausted, Unavailable, status_of)
+from service.inference import SegmenterEngine, SegmentResult
+from service.limiter import Limiter
+from service.metrics import Metrics
+from service.sessions import Session, SessionManager, valid_requested_id
+
+log = logging.getLogger(__name__)
+SERVER_VERSION = "0.1.0"
+MAX_QUERY_VOXELS = 500_000          # QueryRegion return_voxels cap (ExportMap has no cap)
+MIN_CHUNK_BYTES = 1024
+
+
+@dataclass
+class ServiceState:
+    """What the servicers share; `engine`/`sessions` are set once the model is loaded."""
+
+    settings: Settings
+    metrics: Metrics
+    limiter: Limiter
+    engine: Optional[SegmenterEngine] = None
+    sessions: Optional[SessionManager] = None
+    load_error: str = ""
+    ready: threading.Event = field(default_factory=threading.Event)
+    draining: bool = False
+
+    def require_engine(self) -> SegmenterEngine:
+        if self.engine is None or not self.ready.is_set():
+            raise Unavailable("model not loaded yet" + (f": {self.load_error}" if self.load_error else ""))
+        return self.engine
+
+    def require_sessions(self) -> SessionManager:
+        self.require_engine()
+        assert self.sessions is not None
+        return self.sessions
+
+
+def _time_remaining(context: grpc.ServicerContext) -> float | None:
+    remaining = context.time_remaining()
+    return None if remaining is None or remaining > 1e7 else remaining
+
+
+def _check_deadline(context: grpc.ServicerContext, stage: str) -> None:
+    remaining = _time_remaining(context)
+    if remaining is not None and remaining <= 0:
+        raise DeadlineExceeded(f"deadline passed before {stage}")
+
+
+def _rpc(name: str) -> Callable:
+    """Wrap a handler (plain or generator): status mapping, metrics, one log line."""
+
+    def decorate(method: Callable) -> Callable:
+        def finish(self, context, t0: float, exc: BaseException | None) -> None:
+            code = grpc.StatusCode.OK
+            if exc is not None:
+                code, message = status_of(exc)
+                if not isinstance(exc, MatmapError):
+                    log.error("unhandled error", exc_info=exc, extra={"fields": {"rpc": name}})
+                self.state.metrics.failures.labels(name, code.name).inc()
+            elapsed = time.perf_counter() - t0
+            self.state.metrics.latency.labels(name).observe(elapsed)
+            level = logging.INFO if code in (grpc.StatusCode.OK,) else logging.WARNING
+            log.log(level, "rpc", extra={"fields": {"rpc": name, "code": code.name, "ms": round(elapsed * 1e3, 2),
+                                                    "peer": context.peer(),
+                                                    **({"error": status_of(exc)[1]} if exc else {})}})
+            if exc is not None:
+                context.abort(code, status_of(exc)[1])
+
+        if inspect.isgeneratorfunction(method):
+            @functools.wraps(method)
+            def stream_wrapper(self, request, context):
+                t0 = time.perf_counter()
+                self.state.metrics.requests.labels(name).inc()
+                try:
+                    yield from method(self, request, context)
+                except Exception as exc:  # noqa: BLE001 - mapped to a status in finish()
+                    finish(self, context, t0, exc)
+                    return
+                finish(self, context, t0, None)
+            return stream_wrapper
+
+        @functools.wraps(method)
+        def wrapper(self, request, context):
+            t0 = time.perf_counter()
+            self.state.metrics.requests.labels(name).inc()
+            try:
+                response = method(self, request, context)
+            except Exception as exc:  # noqa: BLE001 - mapped to a status in finish()
+                finish(self, context, t0, exc)
+                return None
+            finish(self, context, t0, None)
+            return response
+        return wrapper
+    return decorate
+
+
+def _timings(values: dict[str, float], t0: float) -> segmentation_pb2.StageTimings:
+    return segmentation_pb2.StageTimings(decode_ms=values.get("decode_ms", 0.0),
+                                         inference_ms=values.get("inference_ms", 0.0),
+                                         integration_ms=values.get("integration_ms", 0.0),
+                                         total_ms=(time.perf_counter() - t0) * 1e3)
+
+
+class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
+    def __init__(self, state: ServiceState) -> None:
+        self.state = state
+
+    # --------------------------------------------------------------------------- helpers
+    def _working_size(self, options: segmentation_pb2.SegmentOptions) -> tuple[int, int]:
+        s = self.state.settings
+        return (options.working_width or s.working_width, options.working_height or s.working_height)
+
+    def _segment(self, request: segmentation_pb2.SegmentRequest, context, *, field_prefix: str = "",
+                 wait_beyond_queue: bool = False) -> segmentation_pb2.SegmentResponse:
+        engine = self.state.require_engine()
+        t0 = time.perf_counter()
+        timings: dict[str, float] = {}
+        validation.segment_options(request.options, f"{field_prefix}options")
+        if request.options.disable_crf and not engine.has_fcn:
+            raise FailedPrecondition("options.disable_crf: this model directory has no fcn.onnx")
+        if not request.HasField("image"):
+            raise InvalidArgument(f"{field_prefix}image", "required")
+        with self.state.metrics.time_stage("decode", timings):
+            rgb = frames.decode_color(request.image, f"{field_prefix}image", self.state.settings.max_pixels)
+        _check_deadline(context, "inference")
+        with self.state.limiter.slot(_time_remaining(context), wait_beyond_queue=wait_beyond_queue):
+            with self.state.metrics.time_stage("inference", timings):
+                result = engine.segment(rgb, working_size=self._working_size(request.options),
+                                        with_crf=not request.options.disable_crf)
+        with self.state.metrics.time_stage("encode", timings):
+            response = segment_response(result, request.options, engine.num_classes)
+        response.timestamp_ns = request.timestamp_ns
+        response.sequence = request.sequence
+        response.timings.CopyFrom(_timings(timings, t0))
+        return response
+
+    # --------------------------------------------------------------------------- RPCs
+    @_rpc("Segment")
+    def Segment(self, request, context):
+        return self._segment(request, context)
+
+    @_rpc("StreamSegment")
+    def StreamSegment(self, request_iterator, context):
+        # One request at a time, in order: the next request is read only after the previous
+        # response is handed to gRPC, so HTTP/2 flow control pushes back on a fast sender.
+        for index, request in enumerate(request_iterator):
+            try:
+                yield self._segment(request, context, field_prefix=f"requests[{index}].", wait_beyond_queue=True)
+            except MatmapError as exc:
+                exc.message = f"message {index} (sequence {request.sequence}): {exc.message}"
+                raise
+
+    @_rpc("GetModelInfo")
+    def GetModelInfo(self, request, context):
+        engine = self.state.require_engine()
+        s = self.state.settings
+        return segmentation_pb2.ModelInfo(
+            classes=engine.classes,
+            palette=[segmentation_pb2.Color(r=r, g=g, b=b) for r, g, b in engine.palette],
+            arch=engine.arch, crf_iterations=engine.crf_iterations,
+            working_width=s.working_width, working_height=s.working_height, max_pixels=s.max_pixels,
+            training=engine.training, server_version=SERVER_VERSION,
+            onnxruntime_version=onnxruntime.__version__, model_sha256=engine.model_sha256,
+            execution_providers=["CPUExecutionProvider"])
+
+
+def segment_response(result: SegmentResult, options: segmentation_pb2.SegmentOptions,
+                     num_classes: int) -> segmentation_pb2.SegmentResponse:
+    response = segmentation_pb2.SegmentResponse(
+        labels=frames.encode_labels(result.labels, options.label_encoding), num_classes=num_classes,
+        class_fractions=result.class_fractions(num_classes).tolist())
+    if options.return_probabilities:
+        probs = np.ascontiguousarray(result.probs, "<f4")
+        response.probabilities = probs.tobytes()
+        response.probabilities_height, response.probabilities_width = probs.shape[1:]
+    if options.return_confidence:
+        response.confidence.CopyFrom(frames.encode_mono8(result.confidence()))
+    return response
+
+
+@dataclass
+class _PreparedFrame:
+    """An IntegrateFrameRequest that passed validation (nothing has changed yet)."""
+
+    session: Session
+    rgb: np.ndarray             # uint8 [H, W, 3] colour as sent
+    depth_m: np.ndarray         # float32 [h, w] at the session's intrinsics size
+    camera_to_world: Optional[np.ndarray]
+    request: mapping_pb2.IntegrateFrameRequest
+
+
+class MappingServicer(mapping_pb2_grpc.MappingServicer):
+    def __init__(self, state: ServiceState, segmentation: SegmentationServicer) -> None:
+        self.state = state
+        self.segmentation = segmentation
+
+    def _owner(self, context) -> str:
+        return auth.identity(context, self.state.settings.tokens)
+
+    def _session(self, session_id: str, context, field: str = "session_id") -> Session:
+        validation.session_id(session_id, field)
+        header = auth.session_header(context)
+        if header is not None and header != session_id:
+            raise InvalidArgument(field, f"disagrees with the {auth.SESSION_HEADER} header ({header!r}); "
+                                         "the balancer routes on that header")
+        return self.state.require_sessions().get(session_id, self._owner(context))
+
+    def _refresh_gauges(self) -> None:
+        sessions = self.state.sessions
+        if sessions is not None:
+            self.state.metrics.sessions.set(sessions.count())
+            self.state.metrics.voxels.set(sessions.total_voxels())
+
+    # --------------------------------------------------------------------------- frames
+    def _prepare(self, request: mapping_pb2.IntegrateFrameRequest, context, prefix: str,
+                 timings: dict[str, float]) -> _PreparedFrame:
+        session = self._session(request.session_id, context, f"{prefix}session_id")
+        max_pixels = self.state.settings.max_pixels
+        if not request.HasField("frame"):
+            raise InvalidArgument(f"{prefix}frame", "required")
+        frame = request.frame
+        if not frame.HasField("color"):
+            raise InvalidArgument(f"{prefix}frame.color", "required (the image to segment)")
+        if not frame.HasField("depth"):
+            raise InvalidArgument(f"{prefix}frame.depth", "required for mapping")
+        validation.segment_options(request.segment_options, f"{prefix}segment_options")
+        if request.segment_options.disable_crf and not self.state.engine.has_fcn:
+            raise FailedPrecondition(f"{prefix}segment_options.disable_crf: this model has no fcn.onnx")
+        with self.state.metrics.time_stage("decode", timings):
+            rgb = frames.decode_color(frame.color, f"{prefix}frame.color", max_pixels)
+            depth_m = frames.decode_depth(frame.depth, f"{prefix}frame.depth", max_pixels)
+        k = session.config.intrinsics
+        if depth_m.shape != (k.height, k.width):
+            raise InvalidArgument(f"{prefix}frame.depth", f"{depth_m.shape[1]}x{depth_m.shape[0]} does not match the "
+                                                         f"session intrinsics {k.width}x{k.height}")
+        camera_to_world = None
+        if session.config.pose_source == mapping_pb2.CLIENT:
+            if not request.HasField("camera_to_world"):
+                raise InvalidArgument(f"{prefix}camera_to_world", "required: this session's pose_source is CLIENT")
+            camera_to_world = validation.pose(request.camera_to_world, f"{prefix}camera_to_world")
+        return _PreparedFrame(session, rgb, depth_m, camera_to_world, request)
+
+    def _integrate(self, prepared: _PreparedFrame, context, timings: dict[str, float], t0: float,
+                   *, wait_beyond_queue: bool = False) -> mapping_pb2.IntegrateFrameResponse:
+        request, session = prepared.request, prepared.session
+        options = request.segment_options
+        engine = self.state.engine
+        _check_deadline(context, "inference")
+        with self.state.limiter.slot(_time_remaining(context), wait_beyond_queue=wait_beyond_queue):
+            with self.state.metrics.time_stage("inference", timings):
+                result = engine.segment(prepared.rgb, working_size=self.segmentation._working_size(options),
+                                        with_crf=not options.disable_crf)
+            depth_h, depth_w = prepared.depth_m.shape
+            rgb_at_depth = prepared.rgb if prepared.rgb.shape[:2] == (depth_h, depth_w) else \
+                cv2.resize(prepared.rgb, (depth_w, depth_h), interpolation=cv2.INTER_AREA)
+            response = mapping_pb2.IntegrateFrameResponse(session_id=session.session_id,
+                                                          timestamp_ns=request.frame.timestamp_ns,
+                                                          sequence=request.frame.sequence)
+            with session.lock:
+                if session.closed:
+                    raise NotFound(f"session_id {session.session_id}: closed while this frame was processed")
+                with self.state.metrics.time_stage("integration", timings):
+                    self._integrate_locked(session, prepared, result, rgb_at_depth, context, response)
+        if request.return_labels:
+            response.labels.CopyFrom(frames.encode_labels(result.labels, options.label_encoding))
+        response.stats.CopyFrom(session.stats())
+        response.timings.CopyFrom(_timings(timings, t0))
+        return response
+
+    def _integrate_locked(self, session: Session, prepared: _PreparedFrame, result: SegmentResult,
+                          rgb_at_depth: np.ndarray, context, response: mapping_pb2.IntegrateFrameResponse) -> None:
+        config = session.config
+        camera_to_world = prepared.camera_to_world
+        keyframe = True
+        if session.tracker is not None:
+            track = session.tracker.track(rgb_at_depth, prepared.depth_m)
+            camera_to_world = np.asarray(track.camera_to_world, np.float64)
+            response.tracking = mapping_pb2.TRACKING_OK if track.success else mapping_pb2.TRACKING_LOST
+            keyframe = bool(track.is_keyframe)
+            tracked = bool(track.success)
+        else:
+            response.tracking = mapping_pb2.TRACKING_CLIENT_POSE
+            keyframe = session.is_keyframe(camera_to_world)
+            tracked = True
+        response.camera_to_world.CopyFrom(validation.pose_message(camera_to_world))
+        session.frames_received += 1
+        if not tracked or (config.keyframes_only and not keyframe):
+            response.integrated = False
+            return
+        # Last point of no return: a call whose deadline passed leaves the map as it was.
+        _check_deadline(context, "integration")
+        stats = session.voxel_map.integrate_frame(
+            prepared.depth_m, result.probs, session.intrinsics, camera_to_world, color=rgb_at_depth,
+            min_depth=config.min_depth_m, max_depth=config.max_depth_m, stride=int(config.pixel_stride))
+        session.frames_integrated += 1
+        session.last_keyframe_pose = camera_to_world
+        session.touch()
+        response.integrated = True
+        response.points_integrated = int(stats.points)
+        response.voxels_updated = int(stats.voxels_updated)
+
+    # --------------------------------------------------------------------------- RPCs
+    @_rpc("CreateSession")
+    def CreateSession(self, request, context):
+        sessions = self.state.require_sessions()
+        requested = valid_requested_id(request.session_id)
+        header = auth.session_header(context)
+        if header is not None and requested and header != requested:
+            raise InvalidArgument("session_id", f"disagrees with the {auth.SESSION_HEADER} header")
+        if not request.HasField("config"):
+            raise InvalidArgument("config", "required")
+        s = self.state.settings
+        config = validation.session_config(request.config, max_pixels=s.max_pixels,
+                                           max_voxels_cap=s.default_max_voxels,
+                                           num_classes=self.state.engine.num_classes)
+        if config.enable_tsdf:
+            raise InvalidArgument("config.enable_tsdf", "TSDF meshes are not available in this server version")
+        session = sessions.create(config, self._owner(context), requested)
+        self._refresh_gauges()
+        return session.info()
+
+    @_rpc("IntegrateFrame")
+    def IntegrateFrame(self, request, context):
+        t0 = time.perf_counter()
+        timings: dict[str, float] = {}
+        prepared = self._prepare(request, context, "", timings)
+        response = self._integrate(prepared, context, timings, t0)
+        self._refresh_gauges()
+        return response
+
+    @_rpc("IntegrateFrames")
+    def IntegrateFrames(self, request_iterator, context):
+        summary = mapping_pb2.IntegrateFramesSummary()
+        limit = self.state.settings.max_stream_frames
+        for index, request in enumerate(request_iterator):
+            if index >= limit:
+                raise ResourceExhausted(f"more than {limit} frames in one IntegrateFrames call")
+            t0 = time.perf_counter()
+            timings: dict[str, float] = {}
+            prefix = f"requests[{index}]."
+            try:
+                prepared = self._prepare(request, context, prefix, timings)
+                response = self._integrate(prepared, context, timings, t0, wait_beyond_queue=True)
+            except MatmapError as exc:
+                exc.message = (f"frame {index} (sequence {request.frame.sequence}) refused, "
+                               f"{summary.frames_integrated} earlier frames stay integrated: {exc.message}")
+                raise
+            summary.frames_received += 1
+            summary.frames_integrated += int(response.integrated)
+            response.ClearField("labels")  # label maps would overflow one message; use IntegrateFrame
+            summary.responses.append(response)
+        self._refresh_gauges()
+        return summary
+
+    @_rpc("QueryRegion")
+    def QueryRegion(self, request, context):
+        session = self._session(request.session_id, context)
+        kind, kwargs = validation.region(request)
+        method = {"box": "query_aabb", "oriented_box": "query_obb", "sphere": "query_sphere",
+                  "point": "query_point"}[kind]
+        with session.lock:
+            answer = getattr(session.voxel_map, method)(
+                **kwargs, min_observations=int(request.min_observations),
+                min_confidence=float(request.min_confidence), return_voxels=request.return_voxels)
+        return region_response(answer, request.return_voxels)
+
+    @_rpc("ExportMap")
+    def ExportMap(self, request, context):
+        session = self._session(request.session_id, context)
+        limit = self.state.settings.max_message_bytes - 4096
+        chunk = request.chunk_bytes or (1 << 20)
+        if not MIN_CHUNK_BYTES <= chunk <= limit:
+            raise InvalidArgument("chunk_bytes", f"must be 0 (1 MiB) or {MIN_CHUNK_BYTES}..{limit}, got {chunk}")
+        fmt = request.format or mapping_pb2.POINTS_PLY
+        if fmt not in mapping_pb2.ExportFormat.values():
+            raise InvalidArgument("format", f"unknown value {request.format}")
+        with session.lock:
+            data = export_bytes(session, fmt)
+        total = len(data)
+        for offset in range(0, max(total, 1), chunk):
+            piece = data[offset:offset + chunk]
+            yield mapping_pb2.ExportChunk(data=piece, offset=offset, total_bytes=total,
+                                          last=offset + chunk >= total)
+
+    @_rpc("SaveSession")
+    def SaveSession(self, request, context):
+        session = self._session(request.session_id, context)
+        snapshot_id, size, sha = self.state.sessions.save(session)
+        return mapping_pb2.SaveSessionResponse(snapshot_id=snapshot_id, bytes=size, sha256=sha)
+
+    @_rpc("LoadSession")
+    def LoadSession(self, request, context):
+        sessions = self.state.require_sessions()
+        validation.snapshot_id(request.snapshot_id)
+        requested = valid_requested_id(request.session_id)
+        session = sessions.load(request.snapshot_id, self._owner(context), requested)
+        self._refresh_gauges()
+        return session.info()
+
+    @_rpc("CloseSession")
+    def CloseSession(self, request, context):
+        session = self._session(request.session_id, context)
+        snapshot = self.state.sessions.close(session.session_id, session.owner, save=request.save)
+        self._refresh_gauges()
+        return mapping_pb2.CloseSessionResponse(snapshot_id=snapshot)
+
+    @_rpc("ListSessions")
+    def ListSessions(self, request, context):
+        sessions = self.state.require_sessions()
+        return mapping_pb2.ListSessionsResponse(sessions=[s.info() for s in sessions.list(self._owner(context))])
+
+
+def region_response(answer: Any, with_voxels: bool) -> mapping_pb2.QueryRegionResponse:
+    """mapper RegionAnswer -> QueryRegionResponse (classes sorted by voxel count)."""
+    response = mapping_pb2.QueryRegionResponse(
+        voxel_count=int(answer.voxel_count),
+        dominant_class=int(answer.dominant_class) if answer.dominant_class is not None else 0,
+        dominant_class_name=answer.dominant_class_name or "",
+        dominant_confidence=float(answer.dominant_confidence or 0.0),
+        mean_entropy=float(answer.mean_entropy or 0.0))
+    for stat in sorted(answer.per_class, key=lambda c: -c.voxel_count):
+        response.classes.add(class_index=int(stat.class_index), class_name=stat.class_name,
+                             voxel_count=int(stat.voxel_count), volume_m3=float(stat.volume_m3),
+                             mean_posterior=float(stat.mean_posterior))
+    if with_voxels and answer.voxels is not None:
+        voxels = answer.voxels
+        count = len(voxels.labels)
+        if count > MAX_QUERY_VOXELS:
+            raise ResourceExhausted(f"return_voxels: {count} voxels exceed {MAX_QUERY_VOXELS}; use ExportMap")
+        centers = np.asarray(voxels.centers, np.float64)
+        labels = np.asarray(voxels.labels)
+        confidence = np.asarray(voxels.confidence, np.float32)
+        observations = np.asarray(voxels.observations)
+        for i in range(count):
+            response.voxels.add(center=types_pb2.Vector3(x=centers[i, 0], y=centers[i, 1], z=centers[i, 2]),
+                                label=int(labels[i]), confidence=float(confidence[i]),
+                                observations=int(observations[i]))
+    return response
+
+
+def export_bytes(session: Session, fmt: int) -> bytes:
+    """The whole file of one export format (caller holds the session lock)."""
+    voxel_map = session.voxel_map
+    if fmt == mapping_pb2.POINTS_PLY:
+        with tempfile.TemporaryDirectory(prefix="matmap-export-") as tmp:
+            path = Path(tmp) / "map.ply"
+            voxel_map.export_ply(path)
+            return path.read_bytes()
+    if fmt == mapping_pb2.VOXELS_NPZ:
+        return voxels_npz(voxel_map)
+    raise FailedPrecondition("format MESH_PLY: this session has no TSDF (enable_tsdf is not available)")
+
+
+def voxels_npz(voxel_map: Any) -> bytes:
+    """Raw voxels as an .npz: coords int32 [N,3] (voxel indices; centre = (coords + 0.5) *
+    voxel_size_m), centers float32 [N,3] m, labels uint8 [N], confidence float32 [N],
+    observations uint16 [N], colors uint8 [N,3], log_probs float32 [N,C] (log posteriors),
+    classes, voxel_size_m."""
+    arrays = voxel_map.voxel_arrays()
+    payload = {
+        "coords": np.asarray(voxel_map.store.coords(), np.int32),
+        "centers": arrays.centers, "labels": arrays.labels, "confidence": arrays.confidence,
+        "observations": arrays.observations, "colors": arrays.colors,
+        "log_probs": np.log(np.maximum(arrays.probabilities, np.finfo(np.float32).tiny)).astype(np.float32),
+        "classes": np.asarray(list(voxel_map.class_names)),
+        "voxel_size_m": np.asarray(voxel_map.voxel_size_m),
+    }
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **payload)
+    return buffer.getvalue()

@@ -1,0 +1,309 @@
+"""Mapping sessions: one `mapper.voxel_map.SemanticVoxelMap` per robot session.
+
+* ids are 128-bit random (secrets.token_hex(16)) or client-chosen in the same format;
+* every session has an owner (the client identity of its auth token); another owner gets
+  NOT_FOUND, exactly as for an id that does not exist, so ids cannot be probed;
+* a per-session lock makes frames of one session integrate one at a time, in order;
+* idle sessions older than `session_ttl_s` are snapshotted (if configured) and evicted;
+* snapshots are `<snapshot_dir>/<snapshot_id>.map` (the mapper's `to_bytes()`) plus a
+  `.json` side file (owner, config, counters, sha256), written atomically (tmp + rename).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import secrets
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import numpy as np
+from google.protobuf import json_format
+
+from matmap.v1 import mapping_pb2
+from service.errors import AlreadyExists, FailedPrecondition, Internal, NotFound, ResourceExhausted
+from service.validation import SESSION_ID_RE
+
+log = logging.getLogger(__name__)
+
+KEYFRAME_TRANSLATION_M = 0.10   # keyframes_only with client poses: integrate after this motion
+KEYFRAME_ROTATION_DEG = 10.0    # ... or this rotation since the last integrated frame
+
+
+def new_id() -> str:
+    """128 random bits from the OS CSPRNG, as 32 lowercase hex digits."""
+    return secrets.token_hex(16)
+
+
+def _now_ns() -> int:
+    return time.time_ns()
+
+
+def _mapper():
+    """The mapper seam (imported lazily: mapper/ is a sibling package)."""
+    from mapper import geometry, voxel_map
+    return geometry, voxel_map
+
+
+@dataclass
+class Session:
+    session_id: str
+    owner: str
+    config: mapping_pb2.SessionConfig
+    voxel_map: Any                      # mapper.voxel_map.SemanticVoxelMap
+    intrinsics: Any                     # mapper.geometry.Intrinsics of the depth image
+    tracker: Any = None                 # mapper.odometry.OdometryTracker when pose_source ODOMETRY
+    created_ns: int = field(default_factory=_now_ns)
+    last_used_ns: int = field(default_factory=_now_ns)
+    frames_received: int = 0
+    frames_integrated: int = 0
+    last_keyframe_pose: Optional[np.ndarray] = None
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    closed: bool = False
+
+    def touch(self) -> None:
+        self.last_used_ns = _now_ns()
+
+    def stats(self) -> mapping_pb2.MapStatistics:
+        stats = self.voxel_map.stats()
+        return mapping_pb2.MapStatistics(voxels=int(stats.voxels), blocks=int(stats.blocks), bytes=int(stats.bytes),
+                                         frames_integrated=self.frames_integrated,
+                                         frames_received=self.frames_received)
+
+    def info(self) -> mapping_pb2.SessionInfo:
+        return mapping_pb2.SessionInfo(session_id=self.session_id, config=self.config, stats=self.stats(),
+                                       created_unix_ns=self.created_ns, last_used_unix_ns=self.last_used_ns)
+
+    def is_keyframe(self, camera_to_world: np.ndarray) -> bool:
+        """Client-pose keyframe test against the last integrated pose (motion thresholds)."""
+        if self.last_keyframe_pose is None:
+            return True
+        delta = np.linalg.inv(self.last_keyframe_pose) @ camera_to_world
+        translation = float(np.linalg.norm(delta[:3, 3]))
+        angle = float(np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1))))
+        return translation >= KEYFRAME_TRANSLATION_M or angle >= KEYFRAME_ROTATION_DEG
+
+
+class SessionManager:
+    """All sessions of one server; thread-safe."""
+
+    def __init__(self, class_names: list[str], *, max_sessions: int, session_ttl_s: float,
+                 snapshot_dir: Path, snapshot_on_evict: bool = True,
+                 on_change: Callable[[], None] | None = None) -> None:
+        self.class_names = list(class_names)
+        self.max_sessions = max_sessions
+        self.session_ttl_s = session_ttl_s
+        self.snapshot_dir = Path(snapshot_dir)
+        self.snapshot_on_evict = snapshot_on_evict
+        self._sessions: dict[str, Session] = {}
+        self._lock = threading.Lock()
+        self._on_change = on_change or (lambda: None)
+
+    # ------------------------------------------------------------------ lifecycle
+    def _build(self, config: mapping_pb2.SessionConfig, voxel_map: Any = None) -> tuple[Any, Any, Any]:
+        geometry, voxel_map_mod = _mapper()
+        k = config.intrinsics
+        intrinsics = geometry.Intrinsics(k.width, k.height, k.fx, k.fy, k.cx, k.cy, k.skew)
+        if voxel_map is None:
+            voxel_map = voxel_map_mod.SemanticVoxelMap(
+                self.class_names, config.voxel_size_m, probability_floor=config.probability_floor,
+                measurement_confidence=config.measurement_confidence, max_voxels=int(config.max_voxels),
+                clearing_radius_m=config.clearing_radius_m or None)
+        tracker = None
+        if config.pose_source == mapping_pb2.ODOMETRY:
+            from mapper.odometry import OdometryTracker
+            tracker = OdometryTracker(intrinsics)
+        return voxel_map, intrinsics, tracker
+
+    def _insert(self, session: Session) -> Session:
+        with self._lock:
+            if session.session_id in self._sessions:
+                raise AlreadyExists(f"session_id {session.session_id} is already in use")
+            if len(self._sessions) >= self.max_sessions:
+                raise ResourceExhausted(f"session limit reached ({self.max_sessions}); close a session first")
+            self._sessions[session.session_id] = session
+        self._on_change()
+        log.info("session created", extra={"fields": {"session": session.session_id, "owner": session.owner}})
+        return session
+
+    def _check_capacity(self, requested_id: str) -> None:
+        """Cheap early refusal before building a map (the insert re-checks under the lock)."""
+        with self._lock:
+            if requested_id and requested_id in self._sessions:
+                raise AlreadyExists(f"session_id {requested_id} is already in use")
+            if len(self._sessions) >= self.max_sessions:
+                raise ResourceExhausted(f"session limit reached ({self.max_sessions}); close a session first")
+
+    def create(self, config: mapping_pb2.SessionConfig, owner: str, requested_id: str = "") -> Session:
+        """`config` must already be validated (service.validation.session_config)."""
+        self._check_capacity(requested_id)
+        voxel_map, intrinsics, tracker = self._build(config)
+        return self._insert(Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker))
+
+    def get(self, session_id: str, owner: str) -> Session:
+        with self._lock:
+            session = self._sessions.get(session_id)
+        if session is None or session.owner != owner:
+            raise NotFound(f"session_id {session_id}: no such session")
+        session.touch()
+        return session
+
+    def list(self, owner: str) -> list[Session]:
+        with self._lock:
+            return sorted((s for s in self._sessions.values() if s.owner == owner), key=lambda s: s.created_ns)
+
+    def close(self, session_id: str, owner: str, *, save: bool = False) -> str:
+        """Removes the session (after its in-flight work); returns the snapshot id if saved."""
+        session = self.get(session_id, owner)
+        with session.lock:
+            snapshot = self._save_locked(session) if save else ""
+            session.closed = True
+        with self._lock:
+            self._sessions.pop(session_id, None)
+        self._on_change()
+        log.info("session closed", extra={"fields": {"session": session_id, "snapshot": snapshot}})
+        return snapshot
+
+    def count(self) -> int:
+        with self._lock:
+            return len(self._sessions)
+
+    def total_voxels(self) -> int:
+        with self._lock:
+            sessions = list(self._sessions.values())
+        return sum(int(s.voxel_map.stats().voxels) for s in sessions)
+
+    # ------------------------------------------------------------------ snapshots
+    def save(self, session: Session) -> tuple[str, int, str]:
+        with session.lock:
+            snapshot_id = self._save_locked(session)
+        meta = json.loads((self.snapshot_dir / f"{snapshot_id}.json").read_text())
+        return snapshot_id, int(meta["bytes"]), meta["sha256"]
+
+    def _save_locked(self, session: Session) -> str:
+        """Caller holds session.lock."""
+        snapshot_id = new_id()
+        self.snapshot_dir.mkdir(parents=True, exist_ok=True)
+        data = session.voxel_map.to_bytes()
+        sha = hashlib.sha256(data).hexdigest()
+        meta = {
+            "snapshot_id": snapshot_id, "session_id": session.session_id, "owner": session.owner,
+            "config": json_format.MessageToDict(session.config), "frames_integrated": session.frames_integrated,
+            "frames_received": session.frames_received, "saved_unix_ns": _now_ns(), "bytes": len(data),
+            "sha256": sha, "classes": self.class_names,
+        }
+        _atomic_write(self.snapshot_dir / f"{snapshot_id}.map", data)
+        _atomic_write(self.snapshot_dir / f"{snapshot_id}.json", json.dumps(meta, indent=1).encode())
+        log.info("session saved", extra={"fields": {"session": session.session_id, "snapshot": snapshot_id,
+                                                    "bytes": len(data)}})
+        return snapshot_id
+
+    def load(self, snapshot_id: str, owner: str, requested_id: str = "") -> Session:
+        """A new session from a snapshot of the same owner (others get NOT_FOUND)."""
+        meta_path = self.snapshot_dir / f"{snapshot_id}.json"
+        map_path = self.snapshot_dir / f"{snapshot_id}.map"
+        try:
+            meta = json.loads(meta_path.read_text())
+        except FileNotFoundError:
+            raise NotFound(f"snapshot_id {snapshot_id}: no such snapshot") from None
+        except (OSError, ValueError) as exc:
+            raise FailedPrecondition(f"snapshot_id {snapshot_id}: unreadable metadata ({exc})") from exc
+        if meta.get("owner") != owner:
+            raise NotFound(f"snapshot_id {snapshot_id}: no such snapshot")
+        if meta.get("classes") != self.class_names:
+            raise FailedPrecondition(f"snapshot_id {snapshot_id}: saved with other classes than this model's")
+        self._check_capacity(requested_id)
+        try:
+            data = map_path.read_bytes()
+        except OSError as exc:
+            raise FailedPrecondition(f"snapshot_id {snapshot_id}: map file unreadable ({exc})") from exc
+        if hashlib.sha256(data).hexdigest() != meta.get("sha256"):
+            raise FailedPrecondition(f"snapshot_id {snapshot_id}: checksum mismatch (corrupt snapshot)")
+        _, voxel_map_mod = _mapper()
+        from mapper.persistence import SnapshotError
+        try:
+            voxel_map = voxel_map_mod.SemanticVoxelMap.from_bytes(data)
+        except SnapshotError as exc:
+            raise FailedPrecondition(f"snapshot_id {snapshot_id}: {exc}") from exc
+        config = json_format.ParseDict(meta["config"], mapping_pb2.SessionConfig())
+        _, intrinsics, tracker = self._build(config, voxel_map)
+        session = Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker,
+                          frames_integrated=int(meta.get("frames_integrated", 0)),
+                          frames_received=int(meta.get("frames_received", 0)))
+        return self._insert(session)
+
+    # ------------------------------------------------------------------ housekeeping
+    def evict_idle(self, now_ns: int | None = None) -> list[str]:
+        """Snapshot (if configured) and drop sessions idle longer than the TTL; busy ones stay."""
+        now_ns = now_ns if now_ns is not None else _now_ns()
+        limit_ns = int(self.session_ttl_s * 1e9)
+        with self._lock:
+            idle = [s for s in self._sessions.values() if now_ns - s.last_used_ns > limit_ns]
+        evicted = []
+        for session in idle:
+            if not session.lock.acquire(blocking=False):
+                continue  # in use right now: not idle
+            try:
+                if now_ns - session.last_used_ns <= limit_ns:
+                    continue
+                snapshot = ""
+                if self.snapshot_on_evict:
+                    try:
+                        snapshot = self._save_locked(session)
+                    except Exception:  # keep evicting the others; the log says why
+                        log.exception("snapshot on eviction failed", extra={"fields": {"session": session.session_id}})
+                session.closed = True
+                with self._lock:
+                    self._sessions.pop(session.session_id, None)
+                evicted.append(session.session_id)
+                log.info("session evicted (idle)", extra={"fields": {"session": session.session_id,
+                                                                     "snapshot": snapshot}})
+            finally:
+                session.lock.release()
+        if evicted:
+            self._on_change()
+        return evicted
+
+    def snapshot_all(self) -> dict[str, str]:
+        """Shutdown: snapshot every session; returns session_id -> snapshot_id (also written to
+        `<snapshot_dir>/shutdown-<unix_ns>.json` so an operator can find them)."""
+        with self._lock:
+            sessions = list(self._sessions.values())
+        saved: dict[str, str] = {}
+        for session in sessions:
+            try:
+                with session.lock:
+                    saved[session.session_id] = self._save_locked(session)
+            except Exception:
+                log.exception("snapshot at shutdown failed", extra={"fields": {"session": session.session_id}})
+        if saved:
+            manifest = {"saved_unix_ns": _now_ns(),
+                        "sessions": [{"session_id": sid, "owner": s.owner, "snapshot_id": saved[sid]}
+                                     for s in sessions if (sid := s.session_id) in saved]}
+            _atomic_write(self.snapshot_dir / f"shutdown-{_now_ns()}.json", json.dumps(manifest, indent=1).encode())
+        return saved
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    try:
+        with tmp.open("wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise Internal(f"cannot write snapshot {path.name}: {exc}") from exc
+
+
+def valid_requested_id(value: str, field: str = "session_id") -> str:
+    """'' (server draws one) or a 128-bit hex id."""
+    if value and not SESSION_ID_RE.match(value):
+        from service.errors import InvalidArgument
+        raise InvalidArgument(field, "must be empty or 32 lowercase hex digits (a 128-bit id)")
+    return value

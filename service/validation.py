@@ -1,0 +1,179 @@
+"""Validation of request fields that are not images: intrinsics, poses, session configs,
+regions, ids. Each check raises `InvalidArgument(field, problem)`; nothing here has effects,
+so handlers validate a whole request before touching any map.
+"""
+from __future__ import annotations
+
+import math
+import re
+
+import numpy as np
+
+from matmap.v1 import mapping_pb2, segmentation_pb2, types_pb2
+from service.errors import InvalidArgument
+
+SESSION_ID_RE = re.compile(r"^[0-9a-f]{32}$")
+ROTATION_TOLERANCE = 1e-3  # max |R^T R - I| entry; float32 poses from robots carry ~1e-6 noise
+
+# Defaults applied to zero-valued SessionConfig fields (proto3 cannot tell unset from 0).
+DEFAULT_VOXEL_SIZE_M = 0.02
+DEFAULT_MIN_DEPTH_M = 0.1
+DEFAULT_MAX_DEPTH_M = 4.0
+DEFAULT_MEASUREMENT_CONFIDENCE = 1.0
+DEFAULT_PROBABILITY_FLOOR = 1e-3
+
+
+def _finite(value: float, field: str) -> float:
+    if not math.isfinite(value):
+        raise InvalidArgument(field, f"must be finite, got {value}")
+    return value
+
+
+def intrinsics(msg: types_pb2.CameraIntrinsics, field: str, max_pixels: int) -> types_pb2.CameraIntrinsics:
+    """Pinhole intrinsics: positive size within max_pixels, finite positive focal lengths,
+    principal point inside the image."""
+    if msg.width == 0 or msg.height == 0:
+        raise InvalidArgument(f"{field}.width", f"width and height must be > 0, got {msg.width}x{msg.height}")
+    if msg.width * msg.height > max_pixels:
+        raise InvalidArgument(f"{field}.width", f"{msg.width}x{msg.height} exceeds the pixel limit {max_pixels}")
+    for name in ("fx", "fy"):
+        value = getattr(msg, name)
+        if not math.isfinite(value) or value <= 0:
+            raise InvalidArgument(f"{field}.{name}", f"focal length must be finite and > 0, got {value}")
+    for name, limit in (("cx", msg.width), ("cy", msg.height)):
+        value = _finite(getattr(msg, name), f"{field}.{name}")
+        if not 0 <= value <= limit:
+            raise InvalidArgument(f"{field}.{name}", f"principal point {value} outside [0, {limit}]")
+    _finite(msg.skew, f"{field}.skew")
+    return msg
+
+
+def pose(msg: types_pb2.Pose, field: str) -> np.ndarray:
+    """A rigid camera-to-world transform as float64 [4, 4]: 16 finite values, last row
+    0 0 0 1, R^T R = I and det R = +1 (within ROTATION_TOLERANCE)."""
+    values = list(msg.matrix)
+    if len(values) != 16:
+        raise InvalidArgument(f"{field}.matrix", f"needs 16 values (row-major 4x4), got {len(values)}")
+    matrix = np.asarray(values, np.float64).reshape(4, 4)
+    if not np.all(np.isfinite(matrix)):
+        raise InvalidArgument(f"{field}.matrix", "contains NaN or infinity")
+    if not np.allclose(matrix[3], [0, 0, 0, 1], atol=1e-6):
+        raise InvalidArgument(f"{field}.matrix", f"last row must be 0 0 0 1, got {matrix[3].tolist()}")
+    rotation = matrix[:3, :3]
+    error = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
+    if error > ROTATION_TOLERANCE:
+        raise InvalidArgument(f"{field}.matrix", f"not rigid: |R^T R - I| = {error:.3g} > {ROTATION_TOLERANCE}")
+    if np.linalg.det(rotation) < 0:
+        raise InvalidArgument(f"{field}.matrix", "rotation has det -1 (a reflection, not a rotation)")
+    return matrix
+
+
+def pose_message(matrix: np.ndarray) -> types_pb2.Pose:
+    return types_pb2.Pose(matrix=[float(v) for v in np.asarray(matrix, np.float64).reshape(16)])
+
+
+def session_config(config: mapping_pb2.SessionConfig, *, max_pixels: int, max_voxels_cap: int,
+                   num_classes: int) -> mapping_pb2.SessionConfig:
+    """A copy of `config` with defaults filled in, or InvalidArgument naming the bad field."""
+    out = mapping_pb2.SessionConfig()
+    out.CopyFrom(config)
+    if not config.HasField("intrinsics"):
+        raise InvalidArgument("config.intrinsics", "required (the depth camera's pinhole model)")
+    intrinsics(config.intrinsics, "config.intrinsics", max_pixels)
+    out.voxel_size_m = _range(config.voxel_size_m or DEFAULT_VOXEL_SIZE_M, "config.voxel_size_m", 0.001, 1.0)
+    out.min_depth_m = _range(config.min_depth_m or DEFAULT_MIN_DEPTH_M, "config.min_depth_m", 0.0, 100.0)
+    out.max_depth_m = _range(config.max_depth_m or DEFAULT_MAX_DEPTH_M, "config.max_depth_m", 0.0, 100.0)
+    if out.min_depth_m >= out.max_depth_m:
+        raise InvalidArgument("config.max_depth_m", f"must exceed min_depth_m ({out.min_depth_m}), got {out.max_depth_m}")
+    if config.pose_source not in mapping_pb2.PoseSource.values():
+        raise InvalidArgument("config.pose_source", f"unknown value {config.pose_source}")
+    if config.pose_source == mapping_pb2.POSE_SOURCE_UNSPECIFIED:
+        out.pose_source = mapping_pb2.CLIENT
+    if config.max_voxels > max_voxels_cap:
+        raise InvalidArgument("config.max_voxels", f"{config.max_voxels} exceeds this server's cap {max_voxels_cap}")
+    out.max_voxels = config.max_voxels or max_voxels_cap
+    conf = config.measurement_confidence or DEFAULT_MEASUREMENT_CONFIDENCE
+    if not (math.isfinite(conf) and 0 < conf <= 1):
+        raise InvalidArgument("config.measurement_confidence", f"must be in (0, 1], got {conf}")
+    out.measurement_confidence = conf
+    floor = config.probability_floor or DEFAULT_PROBABILITY_FLOOR
+    if not (math.isfinite(floor) and 0 < floor < 1.0 / num_classes):
+        raise InvalidArgument("config.probability_floor", f"must be in (0, 1/{num_classes}), got {floor}")
+    out.probability_floor = floor
+    out.pixel_stride = config.pixel_stride or 1
+    if out.pixel_stride > 64:
+        raise InvalidArgument("config.pixel_stride", f"must be 1..64, got {config.pixel_stride}")
+    if not math.isfinite(config.clearing_radius_m) or config.clearing_radius_m < 0:
+        raise InvalidArgument("config.clearing_radius_m", f"must be >= 0 (0 = keep all), got {config.clearing_radius_m}")
+    if len(config.name) > 256:
+        raise InvalidArgument("config.name", f"at most 256 characters, got {len(config.name)}")
+    return out
+
+
+def _range(value: float, field: str, low: float, high: float) -> float:
+    if not (math.isfinite(value) and low < value <= high):
+        raise InvalidArgument(field, f"must be in ({low}, {high}], got {value}")
+    return value
+
+
+def session_id(value: str, field: str = "session_id") -> str:
+    if not value:
+        raise InvalidArgument(field, "required")
+    if not SESSION_ID_RE.match(value):
+        raise InvalidArgument(field, "must be 32 lowercase hex digits (a 128-bit id)")
+    return value
+
+
+def snapshot_id(value: str, field: str = "snapshot_id") -> str:
+    """Snapshot ids name files, so only the exact id format passes (no path tricks)."""
+    return session_id(value, field)
+
+
+def vector3(msg: types_pb2.Vector3, field: str) -> np.ndarray:
+    xyz = np.array([msg.x, msg.y, msg.z], np.float64)
+    if not np.all(np.isfinite(xyz)):
+        raise InvalidArgument(field, f"must be finite, got {xyz.tolist()}")
+    return xyz
+
+
+def region(request: mapping_pb2.QueryRegionRequest) -> tuple[str, dict]:
+    """(kind, keyword arguments for the mapper's query_* method) of a QueryRegionRequest."""
+    kind = request.WhichOneof("region")
+    if kind is None:
+        raise InvalidArgument("region", "one of box, oriented_box, sphere, point is required")
+    if not math.isfinite(request.min_confidence) or not 0 <= request.min_confidence <= 1:
+        raise InvalidArgument("min_confidence", f"must be in [0, 1], got {request.min_confidence}")
+    if kind == "box":
+        low, high = vector3(request.box.min, "box.min"), vector3(request.box.max, "box.max")
+        if np.any(low > high):
+            raise InvalidArgument("box.max", f"must be >= box.min on every axis, got min {low.tolist()} max {high.tolist()}")
+        return "box", {"min_xyz": low, "max_xyz": high}
+    if kind == "oriented_box":
+        box = request.oriented_box
+        center = vector3(box.center, "oriented_box.center")
+        extent = vector3(box.extent, "oriented_box.extent")
+        if np.any(extent < 0):
+            raise InvalidArgument("oriented_box.extent", f"must be >= 0, got {extent.tolist()}")
+        if len(box.rotation) != 9:
+            raise InvalidArgument("oriented_box.rotation", f"needs 9 values (row-major 3x3), got {len(box.rotation)}")
+        rotation = np.asarray(box.rotation, np.float64).reshape(3, 3)
+        if not np.all(np.isfinite(rotation)) or np.abs(rotation.T @ rotation - np.eye(3)).max() > ROTATION_TOLERANCE \
+                or np.linalg.det(rotation) < 0:
+            raise InvalidArgument("oriented_box.rotation", "must be a finite proper rotation (R^T R = I, det +1)")
+        return "oriented_box", {"center": center, "extent": extent, "rotation": rotation}
+    if kind == "sphere":
+        center = vector3(request.sphere.center, "sphere.center")
+        radius = request.sphere.radius
+        if not math.isfinite(radius) or radius < 0:
+            raise InvalidArgument("sphere.radius", f"must be finite and >= 0, got {radius}")
+        return "sphere", {"center": center, "radius": radius}
+    return "point", {"xyz": vector3(request.point, "point")}
+
+
+def segment_options(options: segmentation_pb2.SegmentOptions, field: str = "options") -> None:
+    if options.label_encoding not in (types_pb2.ENCODING_UNSPECIFIED, types_pb2.LABELS_8UC1, types_pb2.PNG):
+        raise InvalidArgument(f"{field}.label_encoding", "must be LABELS_8UC1 or PNG")
+    for name in ("working_width", "working_height"):
+        value = getattr(options, name)
+        if value and not 16 <= value <= 4096:
+            raise InvalidArgument(f"{field}.{name}", f"must be 0 (server default) or 16..4096, got {value}")
