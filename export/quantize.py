@@ -3,7 +3,10 @@
 onnxruntime.quantization does the work: `quant_pre_process` (shape inference + ORT graph
 optimisation, so BatchNorm/Clip are fused before scales are chosen), then `quantize_static`
 with a calibration reader over real images. Only Conv (and MatMul/Gemm) are quantized: the
-CRF's elementwise mean-field ops stay fp32, where int8 would cost accuracy and buy nothing.
+CRF (every node under the `/crf/` scope, including its Gaussian and compatibility Convs), the
+FCN score layers (`/head/`: uint8 logits would flip near-ties) and the stem conv stay fp32, as do
+depthwise convs (memory-bound, little int8 gain, and the main PTQ error source in MobileNet-like
+nets). Calibration: percentile (99.999%) ranges.
 Activations: uint8 asymmetric, weights: int8 symmetric per output channel (what ORT's
 VNNI/AMX kernels run fastest on this CPU).
 """
@@ -44,6 +47,10 @@ def calibration_images(calib_dir: str | Path, *, count: int = 16, size: tuple[in
     return images
 
 
+def _group(node) -> int:
+    return next((a.i for a in node.attribute if a.name == "group"), 1)
+
+
 class _ImageReader:
     """onnxruntime.quantization.CalibrationDataReader over uint8 NHWC images."""
 
@@ -55,22 +62,38 @@ class _ImageReader:
 
 
 def quantize_model(fp32_path: str | Path, int8_path: str | Path, images: list[np.ndarray], *,
-                   per_channel: bool = True, op_types: tuple[str, ...] = ("Conv", "MatMul", "Gemm")) -> Path:
+                   per_channel: bool = True, op_types: tuple[str, ...] = ("Conv", "MatMul", "Gemm"),
+                   exclude_scopes: tuple[str, ...] = ("/crf/", "/head/", "/_conv_stem/"), reduce_range: bool | None = None, quantize_depthwise: bool = False,
+                   calibration: str = "percentile") -> Path:
     """Write the int8 QDQ model of `fp32_path` to `int8_path`, keeping metadata_props."""
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
 
+    _METHODS = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile,
+                "entropy": CalibrationMethod.Entropy}
+    if calibration not in _METHODS:
+        raise ValueError(f"calibration must be one of {sorted(_METHODS)}, got {calibration!r}")
+
     fp32_path, int8_path = Path(fp32_path), Path(int8_path)
+    if reduce_range is None:
+        reduce_range = not cpu_has_vnni()
     if not images:
         raise ValueError("quantize_model needs at least one calibration image")
     int8_path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
         quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=False)
+        graph = onnx.load(str(pre)).graph
+        # the CRF's convolutions filter probabilities in [0, 1]: keep them (and the rest of the CRF) fp32
+        exclude = [n.name for n in graph.node if any(key in n.name for key in exclude_scopes)]
+        if not quantize_depthwise:
+            exclude += [n.name for n in graph.node if n.op_type == "Conv" and _group(n) > 1]
         quantize_static(str(pre), str(int8_path), _ImageReader(images), quant_format=QuantFormat.QDQ,
+                        nodes_to_exclude=exclude,
                         per_channel=per_channel, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        op_types_to_quantize=list(op_types), calibrate_method=CalibrationMethod.MinMax,
+                        op_types_to_quantize=list(op_types), calibrate_method=_METHODS[calibration],
+                        reduce_range=reduce_range,
                         extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
     source = onnx.load(str(fp32_path), load_external_data=False)
     model = onnx.load(str(int8_path))
@@ -82,6 +105,16 @@ def quantize_model(fp32_path: str | Path, int8_path: str | Path, images: list[np
     entry.key, entry.value = "quantization", "int8 static QDQ, per-channel weights, Conv/MatMul only, MinMax calibration"
     onnx.save(model, str(int8_path))
     return int8_path
+
+
+def cpu_has_vnni() -> bool:
+    """True when this x86 CPU has VNNI (avx512_vnni / avx_vnni). Without it ORT's u8s8 kernels use
+    VPMADDUBSW, whose int16 accumulation can saturate; 7-bit weights (reduce_range) avoid that."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "avx512_vnni" in flags or "avx_vnni" in flags or "amx_int8" in flags
 
 
 def ort_session(path: str | Path, *, threads: int | None = None):

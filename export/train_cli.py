@@ -40,7 +40,7 @@ def _quick_overrides(quick: bool):
 
 @train_app.command("classify")
 def classify_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = typer.Option(..., help=OUT_HELP),
-                     epochs: int = typer.Option(5, min=1), iters_per_epoch: int = typer.Option(100, min=1),
+                     epochs: int = typer.Option(4, min=1), iters_per_epoch: int = typer.Option(80, min=1),
                      size: int = typer.Option(192, min=32, help="Input side in px."),
                      batch_size: int = typer.Option(16, min=1), seed: int = typer.Option(0),
                      threads: int = typer.Option(2, min=1), quick: bool = typer.Option(False, "--quick")):
@@ -93,11 +93,13 @@ def crf_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
 def all_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = typer.Option(..., help=OUT_HELP),
                 export_dir: Optional[Path] = typer.Option(None, "--export",
                                                           help="Also export the ONNX models into this folder."),
+                int8: bool = typer.Option(False, "--int8", help="With --export: also *.int8.onnx, calibrated "
+                                          "on training photos only."),
                 seed: int = typer.Option(0), threads: int = typer.Option(2, min=1),
                 quick: bool = typer.Option(False, "--quick", help="Tiny smoke run (seconds).")):
     """The whole recipe: classify -> fcn32s -> fcn16s -> fcn8s -> crf -> final.ckpt [-> ONNX]."""
     _check_data(data)
-    from export.train.pipeline import RecipeConfig, export_recipe, run_all
+    from export.train.pipeline import RecipeConfig, calibration_folder, export_recipe, run_all
     from export.train.segment import default_schedules
 
     clf_over, seg_over, sched = _quick_overrides(quick)
@@ -105,7 +107,8 @@ def all_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
                                  segmenter=seg_over, schedules=sched or default_schedules()))
     typer.echo(str(final))
     if export_dir is not None:
-        for path in export_recipe(out, export_dir):
+        calib = calibration_folder(data, out) if int8 else None
+        for path in export_recipe(out, export_dir, int8_calib_dir=calib):
             typer.echo(str(path))
 
 

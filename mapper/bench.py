@@ -160,7 +160,31 @@ def _rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 
 
-def bench_fusion(frames: int = 24, width: int = 320, height: int = 240, seed: int = 0, progress: bool = True) -> dict:
+def fusion_view_png(path, vmap, gt_labels: np.ndarray, title: str) -> Path:
+    """Side by side: fused voxel labels | ground-truth voxel labels | legend."""
+    import cv2
+    from mapper.ply import palette_array
+    from mapper.render import default_view, legend, splat
+    v = vmap.voxel_arrays()
+    pal = palette_array(None, vmap.num_classes)
+    pose, k = default_view(v.centers, 640, 480)
+    wrong = v.labels != gt_labels
+    panels = [splat(v.centers, pal[v.labels], vmap.voxel_size_m, pose, k),
+              splat(v.centers, pal[gt_labels], vmap.voxel_size_m, pose, k),
+              splat(v.centers, np.where(wrong[:, None], [220, 30, 30], [200, 200, 200]).astype(np.uint8),
+                    vmap.voxel_size_m, pose, k)]
+    for img, text in zip(panels, ("fused map", "ground truth", "wrong voxels (red)")):
+        cv2.putText(img, text, (10, 470), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+    img = np.hstack(panels + [legend(vmap.class_names, pal, np.bincount(gt_labels, minlength=vmap.num_classes), 480)])
+    cv2.putText(img, title, (10, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (0, 0, 0), 1, cv2.LINE_AA)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), img[:, :, ::-1])
+    return path
+
+
+def bench_fusion(frames: int = 24, width: int = 320, height: int = 240, seed: int = 0, progress: bool = True,
+                 view_png: Path | None = None) -> dict:
     """Synthetic multi-view run: single-frame accuracy vs fused, and uint8 vs float32 storage."""
     from mapper.geometry import Intrinsics
     from mapper.synthetic import corrupt_probabilities, make_scene, orbit_poses
@@ -195,6 +219,9 @@ def bench_fusion(frames: int = 24, width: int = 320, height: int = 240, seed: in
     fused_f32 = float(np.mean(fv.labels == gt))
     multi = qv.observations >= 3
     st = q_map.stats()
+    if view_png is not None:
+        fusion_view_png(view_png, q_map, gt, f"{frames} frames: single-frame pixel accuracy "
+                        f"{np.mean(pixel_acc):.1%}, fused voxel accuracy {fused:.1%}")
     return {
         "frames": frames, "resolution": [width, height], "voxels": st.voxels,
         "single_frame_pixel_accuracy": float(np.mean(pixel_acc)),
@@ -231,12 +258,16 @@ def bench_odometry() -> dict:
     return out
 
 
-def run(progress: bool = True, quick: bool = False) -> dict:
+def run(progress: bool = True, quick: bool = False, artifacts_dir: Path | None = None) -> dict:
+    """All mapper benchmarks; artifacts_dir (optional) receives fusion_map_view.png."""
     t0 = time.perf_counter()
     out = {"bench": "map"}
     out["integrate"] = bench_integrate(repeats=5 if quick else 15)
     out["query"] = bench_query(repeats=30 if quick else 200)
-    fusion = bench_fusion(frames=8 if quick else 24, progress=progress)
+    view = None if artifacts_dir is None else Path(artifacts_dir) / "fusion_map_view.png"
+    fusion = bench_fusion(frames=8 if quick else 24, progress=progress, view_png=view)
+    if view is not None:
+        fusion["view_png"] = str(view)
     out["memory"] = fusion.pop("memory")
     out["fusion"] = fusion
     out["odometry"] = bench_odometry()

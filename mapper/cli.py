@@ -11,16 +11,19 @@ def register(app, bench_app) -> None:
     @bench_app.command("map")
     def bench_map(
         json_out: bool = typer.Option(False, "--json", help="Print the results as JSON."),
-        out: Path = typer.Option(None, "--out", help="Write the JSON here (a file, or a folder -> bench_map.json)."),
+        out: Path = typer.Option(None, "--out", help="Write the JSON here (a file, or a folder -> bench_map.json); "
+                                                     "fusion_map_view.png goes beside it."),
         quick: bool = typer.Option(False, "--quick", help="Fewer repeats and frames (a smoke run)."),
     ) -> None:
         """Mapper targets: integrate vs Open3D TSDF, 1M-voxel queries, bytes/voxel, fusion gain, odometry drift."""
         from mapper.bench import run
-        result = run(progress=not json_out, quick=quick)
-        text = json.dumps(result, indent=2)
+        path = None
         if out is not None:
             path = out / "bench_map.json" if (out.is_dir() or str(out).endswith("/")) else out
             path.parent.mkdir(parents=True, exist_ok=True)
+        result = run(progress=not json_out, quick=quick, artifacts_dir=None if path is None else path.parent)
+        text = json.dumps(result, indent=2)
+        if path is not None:
             path.write_text(text + "\n")
         if json_out:
             print(text)

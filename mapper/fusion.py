@@ -14,27 +14,35 @@ win it back.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
 
 def measurement_log_likelihood(mean_probs: np.ndarray, *, confidence: float, floor: float) -> np.ndarray:
-    """float32 [V,C] log of the mixed, floored, renormalised measurement."""
+    """float32 [V,C] log of the mixed, floored measurement, up to a per-voxel constant.
+
+    The per-voxel normaliser of the measurement cancels in eq. 5's /Z (the map renormalises
+    every update), so it is not computed. mean_probs rows are means of softmax rows (sum 1).
+    """
     c = mean_probs.shape[1]
     p = mean_probs.astype(np.float32, copy=True)
     if confidence != 1.0:
         p *= np.float32(confidence)
         p += np.float32((1.0 - confidence) / c)
     np.maximum(p, np.float32(floor), out=p)
-    p /= p.sum(axis=1, keepdims=True)
     return np.log(p, out=p)
 
 
 def log_normalise(logp: np.ndarray) -> np.ndarray:
-    """Normalised log-probabilities (rows log-sum-exp to 0), float32."""
-    m = logp.max(axis=1, keepdims=True)
-    z = np.log(np.exp(logp - m).sum(axis=1, keepdims=True))
-    return (logp - m - z).astype(np.float32)
+    """Normalised log-probabilities (rows log-sum-exp to 0), float32 [K,C].
+
+    Works on the class-major transpose: numpy reduces a short contiguous row axis ~10x slower
+    than it reduces across rows."""
+    lt = np.ascontiguousarray(logp.T, dtype=np.float32)
+    lt -= lt.max(axis=0)
+    lt -= np.log(np.exp(lt).sum(axis=0))
+    return lt.T
 
 
 def softmax_rows(logp: np.ndarray) -> np.ndarray:
@@ -43,14 +51,26 @@ def softmax_rows(logp: np.ndarray) -> np.ndarray:
     return e.astype(np.float32, copy=False)
 
 
+_ENC_STEPS = 16383
+# s = sqrt(d / log_range) in [0, 1] -> round(255 * s^(2/3)) = round(255 * (d / log_range)^(1/3))
+_ENC_LUT = np.rint(255.0 * (np.arange(_ENC_STEPS + 1) / _ENC_STEPS) ** (2.0 / 3.0)).astype(np.uint8)
+
+
+@lru_cache(maxsize=4)
+def _decode_lut(log_range: float) -> np.ndarray:
+    q = np.arange(256, dtype=np.float64) / 255.0
+    return (-log_range * q ** 3).astype(np.float32)
+
+
 @dataclass(frozen=True)
 class LogCodec:
     """How log-probabilities are stored per voxel.
 
     'uint8': the gap to the best class, d = max_l - l >= 0 nats, companded as
-    q = round(255 * sqrt(d / log_range)) (clipped to 255). The square root spends the 256
-    levels where decisions are made: near the top (step ~0.0006 nats at d = 0, ~0.25 nats at
-    d = log_range). Beyond log_range a class is treated as log_range below the best, which only
+    q = round(255 * (d / log_range) ** (1/3)) (clipped to 255). The cube root spends the 256
+    levels where argmax decisions are made, near the top (step ~0.004 nats at d = 0.1,
+    ~0.47 nats at d = log_range = 40); a square root or linear code agreed less often with
+    float32 fusion on the synthetic benchmark. Beyond log_range a class is treated as log_range below the best, which only
     forgets evidence against already hopeless classes. 'float32': normalised log-probs as is
     (the reference fusion the quantised store is measured against).
     """
@@ -71,17 +91,39 @@ class LogCodec:
     def encode(self, logp: np.ndarray) -> np.ndarray:
         if self.kind == "float32":
             return log_normalise(logp)
-        rel = logp.max(axis=1, keepdims=True) - logp
-        np.clip(rel, 0.0, self.log_range, out=rel)
-        q = np.rint(np.sqrt(rel * np.float32(1.0 / self.log_range)) * np.float32(255.0))
-        return q.astype(np.uint8)
+        rel = np.ascontiguousarray(logp.T, dtype=np.float32)  # [C,K]: fast reductions (see log_normalise)
+        np.subtract(rel.max(axis=0), rel, out=rel)
+        rel *= np.float32(1.0 / self.log_range)
+        np.clip(rel, 0.0, 1.0, out=rel)
+        # cube root via sqrt + table (np.cbrt is ~50x slower than np.sqrt here)
+        np.sqrt(rel, out=rel)
+        rel *= np.float32(_ENC_STEPS)
+        rel += np.float32(0.5)
+        return _ENC_LUT[rel.astype(np.int32)].T
 
     def decode(self, stored: np.ndarray) -> np.ndarray:
         """float32 unnormalised log-probabilities [K,C] (normalised for float32 storage)."""
         if self.kind == "float32":
             return stored.astype(np.float32, copy=False)
-        q = stored.astype(np.float32) * np.float32(1.0 / 255.0)
-        return q * q * np.float32(-self.log_range)
+        return _decode_lut(self.log_range)[stored]
+
+
+def _run_sorted_order(keys: np.ndarray) -> np.ndarray:
+    """A stable argsort of keys that sorts runs of equal neighbours once (row-major pixels of
+    one surface fall into the same voxel several pixels in a row, so this sorts ~3x fewer)."""
+    n = keys.size
+    brk = np.empty(n, bool)
+    brk[:1] = True
+    np.not_equal(keys[1:], keys[:-1], out=brk[1:])
+    run_start = np.flatnonzero(brk)
+    if run_start.size > n // 2:
+        return np.argsort(keys, kind="stable")
+    run_order = np.argsort(keys[run_start], kind="stable")
+    lens = np.diff(np.r_[run_start, n])[run_order]
+    starts = run_start[run_order]
+    # expand each run [start, start + len) in the sorted run order
+    offsets = np.repeat(starts - np.r_[0, np.cumsum(lens)[:-1]], lens)
+    return offsets + np.arange(n, dtype=np.int64)
 
 
 def aggregate_frame(keys: np.ndarray, features: np.ndarray, feature_index: np.ndarray,
@@ -102,7 +144,7 @@ def aggregate_frame(keys: np.ndarray, features: np.ndarray, feature_index: np.nd
     from scipy import sparse
 
     n = keys.size
-    order = np.argsort(keys, kind="stable")  # row-major pixels: long presorted runs
+    order = _run_sorted_order(keys)
     ks = keys[order]
     new = np.empty(n, bool)
     new[:1] = True

@@ -35,6 +35,7 @@ def map_to_bytes(vmap) -> bytes:
         "measurement_confidence": vmap.measurement_confidence,
         "max_voxels": vmap.max_voxels,
         "eviction": vmap.eviction,
+        "eviction_low_water": vmap.eviction_low_water,
         "clearing_radius_m": vmap.clearing_radius_m,
         "log_storage": vmap.codec.kind,
         "log_range": vmap.codec.log_range,
@@ -76,6 +77,7 @@ def map_from_bytes(data: bytes):
                                 probability_floor=header["probability_floor"],
                                 measurement_confidence=header["measurement_confidence"],
                                 max_voxels=header["max_voxels"], eviction=header["eviction"],
+                                eviction_low_water=header.get("eviction_low_water", 0.9),
                                 clearing_radius_m=header["clearing_radius_m"],
                                 log_storage=header["log_storage"], log_range=header["log_range"])
         arrays = {}
@@ -93,6 +95,7 @@ def map_from_bytes(data: bytes):
         raise SnapshotError(f"map snapshot header is invalid: {exc}") from None
     for name, a in arrays.items():
         setattr(vmap.store, name, a)
+    vmap.store.rebuild_blocks()
     vmap.frames = int(header["frames"])
     return vmap
 

@@ -20,7 +20,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapper.fusion import softmax_rows
 
 
 @dataclass(frozen=True)
@@ -71,29 +70,37 @@ def _answer(vmap, idx: np.ndarray, *, min_observations: int, min_confidence: flo
     store = vmap.store
     if min_observations > 1 and idx.size:
         idx = idx[store.count[idx] >= min_observations]
-    post = softmax_rows(vmap.codec.decode(store.logp[idx])) if idx.size else \
-        np.zeros((0, vmap.num_classes), np.float32)
-    labels = post.argmax(axis=1) if idx.size else np.zeros(0, np.int64)
-    conf = post[np.arange(labels.size), labels] if idx.size else np.zeros(0, np.float32)
-    if min_confidence > 0 and idx.size:
-        keep = conf >= min_confidence
-        idx, post, labels, conf = idx[keep], post[keep], labels[keep], conf[keep]
-    n = int(idx.size)
-    voxels = vmap.voxel_arrays(idx) if return_voxels else None
-    if n == 0:
-        return RegionAnswer(0, [], None, None, 0.0, 0.0, voxels)
     c = vmap.num_classes
+    if idx.size == 0:
+        return RegionAnswer(0, [], None, None, 0.0, 0.0, vmap.voxel_arrays(idx) if return_voxels else None)
+    # posteriors from log-probabilities l (shifted so max l = 0): p = exp(l) / Z,
+    # confidence of the MAP class = 1 / Z, entropy = log Z - sum p l
+    logp = vmap.codec.decode(store.logp[idx])
+    if vmap.codec.kind == "float32":
+        logp = logp - logp.max(axis=1, keepdims=True)
+    e = np.exp(logp)
+    z = e.sum(axis=1)
+    conf = 1.0 / z
+    if min_confidence > 0:
+        keep = conf >= min_confidence
+        idx, logp, e, z, conf = idx[keep], logp[keep], e[keep], z[keep], conf[keep]
+        if idx.size == 0:
+            return RegionAnswer(0, [], None, None, 0.0, 0.0, vmap.voxel_arrays(idx) if return_voxels else None)
+    labels = logp.argmax(axis=1)
+    post = e / z[:, None]
+    ent = np.log(z) - np.einsum("ij,ij->i", post, logp)
+    n = int(idx.size)
     counts = np.bincount(labels, minlength=c)
     conf_sum = np.bincount(labels, weights=conf, minlength=c)
     vol = vmap.voxel_size_m ** 3
+    present = np.flatnonzero(counts)
+    present = present[np.argsort(-counts[present], kind="stable")]
     per_class = [ClassStat(int(k), vmap.class_names[k], int(counts[k]), float(counts[k] * vol),
-                           float(conf_sum[k] / counts[k]))
-                 for k in np.argsort(-counts, kind="stable") if counts[k] > 0]
+                           float(conf_sum[k] / counts[k])) for k in present]
     dominant = per_class[0].class_index
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ent = -np.sum(np.where(post > 0, post * np.log(post), 0.0), axis=1)
     return RegionAnswer(n, per_class, dominant, vmap.class_names[dominant],
-                        float(post[:, dominant].mean()), float(ent.mean()), voxels)
+                        float(post[:, dominant].mean()), float(ent.mean()),
+                        vmap.voxel_arrays(idx) if return_voxels else None)
 
 
 def query_aabb(vmap, min_xyz, max_xyz, *, min_observations: int = 1, min_confidence: float = 0.0,

@@ -57,6 +57,7 @@ def _tile(img: np.ndarray, tint) -> np.ndarray:
 
 def _noise(rng, shape, sigma: float) -> np.ndarray:
     n = cv2.GaussianBlur(rng.standard_normal(shape).astype(np.float32), (0, 0), sigma)
+    n -= n.mean()
     return n / (n.std() + 1e-6)
 
 
@@ -102,6 +103,11 @@ _LAYOUT = (
 )
 
 
+# The layout is shifted off the voxel grid: surfaces exactly on voxel faces (z = 0 with 2 cm
+# voxels) would split into two voxel layers by rounding noise, which no real scene does.
+LAYOUT_OFFSET_M = np.array([0.0063, 0.0041, 0.0071])
+
+
 class SyntheticScene:
     """Ray-castable textured room. Build with make_scene()."""
 
@@ -119,11 +125,13 @@ class SyntheticScene:
             c, s = np.cos(np.radians(yaw)), np.sin(np.radians(yaw))
             rot = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
             mesh.rotate(rot, center=(0, 0, 0))
+            centre = np.asarray(centre, float) + LAYOUT_OFFSET_M
             mesh.translate(centre)
             gid = self.scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
             assert gid == len(self.materials)
             self.materials.append(class_index(name))
-            self.boxes.append((name, np.asarray(centre, float), np.asarray(size, float), rot))
+            self.boxes.append((name, centre, np.asarray(size, float), rot))
+        self.floor_z = float(LAYOUT_OFFSET_M[2])  # height of the floor's top surface
         self._material_lut = np.array(self.materials + [IGNORE_INDEX], np.uint8)
         self.light_dir = np.array([0.3, -0.5, 0.81]) / np.linalg.norm([0.3, -0.5, 0.81])
 

@@ -6,8 +6,9 @@ eq. 5 in log space (see mapper.fusion). Storage: mapper.voxel_store (31 B/voxel 
 with the default uint8 log storage).
 
 Bounded memory: `max_voxels` caps the map. When a frame would exceed it, eviction='farthest'
-drops the voxels farthest from the current camera (a robot's workspace is around it; this
-needs no per-voxel timestamp, which would break the 32 B budget), eviction='refuse' keeps
+drops the voxels farthest from the current camera down to eviction_low_water x max_voxels
+(so the O(M) pass runs rarely; a robot's workspace is around it, and this needs no per-voxel
+timestamp, which would break the 32 B budget), eviction='refuse' keeps
 the map as is and refuses the new voxels that do not fit (nearest to the camera are admitted
 first). `clearing_radius_m` (optional) clears voxels farther than that from the camera
 after each frame, keeping a local map.
@@ -22,7 +23,7 @@ import numpy as np
 
 from mapper.fusion import LogCodec, aggregate_frame, measurement_log_likelihood, softmax_rows
 from mapper.geometry import Intrinsics, _rays_times_depth, check_pose, valid_pixels
-from mapper.voxel_store import COUNT_MAX, VoxelStore, sort_keys
+from mapper.voxel_store import COORD_MAX, COORD_MIN, COUNT_MAX, X_OFFSET, VoxelStore, keys_to_coords, sort_keys
 
 
 @dataclass(frozen=True)
@@ -60,22 +61,65 @@ class VoxelArrays:
         return int(self.labels.size)
 
 
-def probs_to_rows(probs: np.ndarray) -> np.ndarray:
-    """float32 [C,h,w] -> C-contiguous [h*w, C]."""
+def world_voxel_keys(points_cam: np.ndarray, pose: np.ndarray | None, voxel_size_m: float) -> np.ndarray:
+    """Sort keys (see voxel_store.sort_keys) of the voxels floor(T p / voxel_size), int64 [N].
+
+    Written per component on contiguous columns: numpy's thin [N,3] @ [3,3] matmul goes
+    through BLAS threads and was 10x slower on a busy machine."""
+    n = points_cam.shape[0]
+    inv = np.float32(1.0 / voxel_size_m)
+    cols = [np.ascontiguousarray(points_cam[:, j]) for j in range(3)]
+    acc = np.empty(n, np.float32)
+    tmp = np.empty(n, np.float32)
+    keys = np.empty(n, np.int64)
+    part = np.empty(n, np.int64)
+    limits = {0: (-X_OFFSET, X_OFFSET - 1), 1: (COORD_MIN, COORD_MAX), 2: (COORD_MIN, COORD_MAX)}
+    for i in range(3):
+        if pose is None:
+            np.multiply(cols[i], inv, out=acc)
+        else:
+            r = pose[i, :3] * inv
+            np.multiply(cols[0], np.float32(r[0]), out=acc)
+            np.multiply(cols[1], np.float32(r[1]), out=tmp)
+            acc += tmp
+            np.multiply(cols[2], np.float32(r[2]), out=tmp)
+            acc += tmp
+            acc += np.float32(pose[i, 3] * inv)
+        np.floor(acc, out=acc)
+        if n and (acc.min() < limits[i][0] or acc.max() > limits[i][1]):
+            raise ValueError(f"voxel {'xyz'[i]} coordinates must lie in [{limits[i][0]}, {limits[i][1]}] "
+                             f"voxels from the origin; a point is too far away")
+        if i == 0:
+            keys[:] = acc
+            keys += X_OFFSET
+            keys <<= 32
+        else:
+            part[:] = acc
+            part -= COORD_MIN
+            if i == 1:
+                part <<= 16
+            keys |= part
+    return keys
+
+
+def probs_to_rows(probs: np.ndarray, extra: np.ndarray | None = None) -> np.ndarray:
+    """float32 [C,h,w] (+ extra [h,w,E] channels, e.g. colour) -> C-contiguous [h*w, C+E]."""
     c, h, w = probs.shape
-    if c <= 512:  # cv2.merge's channel limit
-        return cv2.merge([np.ascontiguousarray(probs[k]) for k in range(c)]).reshape(h * w, c)
-    return np.ascontiguousarray(probs.reshape(c, -1).T)
+    planes = [np.ascontiguousarray(probs[k]) for k in range(c)]
+    if extra is not None:
+        planes += [np.ascontiguousarray(extra[:, :, k], dtype=np.float32) for k in range(extra.shape[2])]
+    if len(planes) <= 512:  # cv2.merge's channel limit
+        return cv2.merge(planes).reshape(h * w, len(planes))
+    return np.ascontiguousarray(np.stack(planes, axis=-1).reshape(h * w, len(planes)))
 
 
 class SemanticVoxelMap:
     """Sparse semantic voxel map (see module docstring). Coordinates in metres, world frame."""
 
-    SNAPSHOT_VERSION = 1
-
     def __init__(self, class_names, voxel_size_m: float = 0.02, *, probability_floor: float = 1e-3,
                  measurement_confidence: float = 1.0, max_voxels: int | None = None,
-                 eviction: str = "farthest", clearing_radius_m: float | None = None,
+                 eviction: str = "farthest", eviction_low_water: float = 0.9,
+                 clearing_radius_m: float | None = None,
                  log_storage: str = "uint8", log_range: float = 40.0) -> None:
         self.class_names = tuple(str(c) for c in class_names)
         if len(self.class_names) < 2:
@@ -88,6 +132,8 @@ class SemanticVoxelMap:
             raise ValueError(f"measurement_confidence must be in (0, 1], got {measurement_confidence!r}")
         if max_voxels is not None and max_voxels < 0:
             raise ValueError(f"max_voxels must be >= 0 (0 or None = unlimited), got {max_voxels!r}")
+        if not (0 < eviction_low_water <= 1):
+            raise ValueError(f"eviction_low_water must be in (0, 1], got {eviction_low_water!r}")
         if eviction not in ("farthest", "refuse"):
             raise ValueError(f"eviction must be 'farthest' or 'refuse', got {eviction!r}")
         if clearing_radius_m is not None and not clearing_radius_m > 0:
@@ -97,6 +143,7 @@ class SemanticVoxelMap:
         self.measurement_confidence = float(measurement_confidence)
         self.max_voxels = int(max_voxels) if max_voxels else None
         self.eviction = eviction
+        self.eviction_low_water = float(eviction_low_water)
         self.clearing_radius_m = None if clearing_radius_m is None else float(clearing_radius_m)
         self.codec = LogCodec(log_storage, log_range)
         self.store = VoxelStore(len(self.class_names), self.codec.dtype)
@@ -135,6 +182,18 @@ class SemanticVoxelMap:
             self.frames += 1
             return FrameStats(points=0, voxels_updated=0)
         h, w = depth_m.shape
+        if stride > 1 and probs.shape[1:] == (h, w):
+            # only the stride grid is read: subsample probs and colour first (cheaper layout change)
+            probs = probs[:, ::stride, ::stride]
+            if color is not None:
+                color = color[::stride, ::stride]
+            rows, cols = np.divmod(flat, w)
+            sub_flat = (rows // stride) * probs.shape[2] + cols // stride
+            points = _rays_times_depth(flat, depth_m, intrinsics)
+            if color is not None:
+                return self._integrate(points, pose, probs_to_rows(probs, color), sub_flat, None, sub_flat,
+                                       color_in_features=True)
+            return self._integrate(points, pose, probs_to_rows(probs), sub_flat, None, sub_flat)
         ph, pw = probs.shape[1:]
         rows, cols = np.divmod(flat, w)
         if (ph, pw) == (h, w):
@@ -144,7 +203,11 @@ class SemanticVoxelMap:
             col_map = np.minimum(((np.arange(w) + 0.5) * (pw / w)).astype(np.int64), pw - 1)
             prob_index = row_map[rows] * pw + col_map[cols]
         points = _rays_times_depth(flat, depth_m, intrinsics)
-        # [C,h,w] -> [h*w,C] rows (cv2.merge: ~3x faster than a numpy transpose copy)
+        # [C,h,w] -> [h*w,C] rows (cv2.merge: ~3x faster than a numpy transpose copy); colour
+        # rides along as 3 more channels when it is on the same pixel grid (one sparse product)
+        if color is not None and (ph, pw) == (h, w):
+            features = probs_to_rows(probs, color)
+            return self._integrate(points, pose, features, prob_index, None, flat, color_in_features=True)
         features = probs_to_rows(probs)
         colors = None if color is None else color.reshape(-1, 3)
         return self._integrate(points, pose, features, prob_index, colors, flat)
@@ -185,17 +248,17 @@ class SemanticVoxelMap:
 
     def _integrate(self, points: np.ndarray, pose: np.ndarray, features: np.ndarray,
                    prob_index: np.ndarray, colors: np.ndarray | None, color_index: np.ndarray,
-                   already_world: bool = False) -> FrameStats:
-        if not already_world:
-            r = pose[:3, :3].astype(np.float32)
-            points = points @ r.T + pose[:3, 3].astype(np.float32)
-        xyz = np.floor(points * np.float32(1.0 / self.voxel_size_m)).astype(np.int32)
-        VoxelStore.check_range(xyz)
-        keys = sort_keys(xyz)
-        _, first, mean_probs, mean_color = aggregate_frame(keys, features, prob_index, colors, color_index)
-        xyz_u = xyz[first]
+                   already_world: bool = False, color_in_features: bool = False) -> FrameStats:
+        keys = world_voxel_keys(points, None if already_world else pose, self.voxel_size_m)
+        ukeys, _, mean_probs, mean_color = aggregate_frame(keys, features, prob_index, colors, color_index)
+        if color_in_features:
+            mean_color = np.clip(np.rint(mean_probs[:, -3:]), 0, 255).astype(np.uint8)
+            mean_probs = mean_probs[:, :-3]
+        xyz_u = keys_to_coords(ukeys)
         meas = measurement_log_likelihood(mean_probs, confidence=self.measurement_confidence,
                                           floor=self.probability_floor)
+        if not np.isfinite(meas).all():  # checked before any state changes
+            raise ValueError("probs contains NaN or inf")
         if mean_color is None:
             mean_color = np.full((xyz_u.shape[0], 3), 128, np.uint8)
         stats = self._update(xyz_u, meas, mean_color, pose[:3, 3])
@@ -225,8 +288,11 @@ class SemanticVoxelMap:
         store.insert(xyz[new], pos[new], self.codec.encode(meas[new]), color[new],
                      np.ones(new.size, np.uint8))
         if self.max_voxels is not None and self.eviction == "farthest" and len(store) > self.max_voxels:
+            # evict down to the low-water mark so the O(M) eviction pass runs rarely, not every frame
+            target = max(int(self.max_voxels * self.eviction_low_water), 1)
+            n_drop = len(store) - target
             d = np.linalg.norm(self._centers(store.coords()) - cam, axis=1)
-            drop = np.argpartition(-d, len(store) - self.max_voxels - 1)[: len(store) - self.max_voxels]
+            drop = np.argpartition(-d, n_drop - 1)[:n_drop]
             mask = np.ones(len(store), bool)
             mask[drop] = False
             evicted += store.keep(mask)
@@ -266,13 +332,10 @@ class SemanticVoxelMap:
         return out
 
     def stats(self) -> MapStats:
+        """O(1): voxels, occupied 8^3 blocks, bytes of every array (keys, index, block table)."""
         n = len(self.store)
-        blocks = 0
-        if n:
-            b = self.store.coords() >> 3
-            blocks = int(np.unique(sort_keys(b.astype(np.int32))).size)
         nbytes = self.store.nbytes
-        return MapStats(voxels=n, blocks=blocks, bytes=nbytes,
+        return MapStats(voxels=n, blocks=int(self.store.block_keys.size), bytes=nbytes,
                         bytes_per_voxel=float(nbytes / n) if n else 0.0, frames=self.frames)
 
     # ------------------------------------------------------------------ queries

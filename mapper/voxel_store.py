@@ -20,6 +20,7 @@ import numpy as np
 YZ_BITS = 16
 YZ_OFFSET = 1 << (YZ_BITS - 1)  # y, z stored as unsigned offsets
 COORD_MIN, COORD_MAX = -YZ_OFFSET, YZ_OFFSET - 1
+BLOCK_SHIFT = 3  # 8x8x8-voxel blocks, for MapStats.blocks
 COUNT_MAX = np.iinfo(np.uint8).max  # observation counts saturate at 255
 
 
@@ -32,10 +33,20 @@ def decode_yz(yz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return (yz >> YZ_BITS) - YZ_OFFSET, (yz & ((1 << YZ_BITS) - 1)) - YZ_OFFSET
 
 
+X_OFFSET = 1 << 30
+
+
 def sort_keys(xyz: np.ndarray) -> np.ndarray:
     """Packed int64 key ordering voxels by (x, y, z); used to sort a frame's voxels."""
-    x = xyz[:, 0].astype(np.int64) + (1 << 30)
+    x = xyz[:, 0].astype(np.int64) + X_OFFSET
     return (x << 32) | encode_yz(xyz[:, 1], xyz[:, 2]).astype(np.int64)
+
+
+def keys_to_coords(keys: np.ndarray) -> np.ndarray:
+    """Inverse of sort_keys: int32 [N,3]."""
+    keys = np.asarray(keys, np.int64)
+    y, z = decode_yz(keys & 0xFFFFFFFF)
+    return np.stack([(keys >> 32) - X_OFFSET, y, z], axis=1).astype(np.int32)
 
 
 class VoxelStore:
@@ -50,6 +61,9 @@ class VoxelStore:
         self.logp = np.zeros((0, self.num_classes), self.log_dtype)
         self.color = np.zeros((0, 3), np.uint8)
         self.count = np.zeros(0, np.uint8)
+        # occupied 8^3 blocks, kept incrementally so stats() is O(1): sorted keys + voxel counts
+        self.block_keys = np.zeros(0, np.int64)
+        self.block_count = np.zeros(0, np.uint16)
 
     def __len__(self) -> int:
         return int(self.yz.size)
@@ -57,7 +71,36 @@ class VoxelStore:
     @property
     def nbytes(self) -> int:
         return int(sum(a.nbytes for a in (self.slab_x, self.slab_start, self.yz, self.logp,
-                                          self.color, self.count)))
+                                          self.color, self.count, self.block_keys, self.block_count)))
+
+    @staticmethod
+    def block_key(xyz: np.ndarray) -> np.ndarray:
+        return sort_keys((np.asarray(xyz, np.int32) >> BLOCK_SHIFT).astype(np.int32))
+
+    def _add_blocks(self, xyz: np.ndarray, sign: int) -> None:
+        if xyz.shape[0] == 0:
+            return
+        keys, counts = np.unique(self.block_key(xyz), return_counts=True)
+        pos = np.searchsorted(self.block_keys, keys)
+        have = pos < self.block_keys.size
+        have[have] = self.block_keys[pos[have]] == keys[have]
+        if sign > 0:
+            self.block_count[pos[have]] += counts[have].astype(np.uint16)
+            new = ~have
+            self.block_keys = np.insert(self.block_keys, pos[new], keys[new])
+            self.block_count = np.insert(self.block_count, pos[new], counts[new].astype(np.uint16))
+        else:
+            if not have.all():
+                raise AssertionError("block table out of sync with the voxels")
+            self.block_count[pos] -= counts.astype(np.uint16)
+            alive = self.block_count > 0
+            self.block_keys, self.block_count = self.block_keys[alive], self.block_count[alive]
+
+    def rebuild_blocks(self) -> None:
+        """Recompute the block table from the voxels (after loading a snapshot)."""
+        self.block_keys = np.zeros(0, np.int64)
+        self.block_count = np.zeros(0, np.uint16)
+        self._add_blocks(self.coords(), +1)
 
     @staticmethod
     def check_range(xyz: np.ndarray) -> None:
@@ -68,30 +111,29 @@ class VoxelStore:
     def find(self, xyz_sorted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Look up voxels sorted by sort_keys. Returns (index int64 [N] or -1, insert_pos int64 [N])."""
         n = xyz_sorted.shape[0]
-        index = np.full(n, -1, np.int64)
-        pos = np.zeros(n, np.int64)
-        if n == 0:
-            return index, pos
+        if n == 0 or self.yz.size == 0:
+            return np.full(n, -1, np.int64), np.zeros(n, np.int64)
         x = xyz_sorted[:, 0]
-        qyz = encode_yz(xyz_sorted[:, 1], xyz_sorted[:, 2])
-        bounds = np.flatnonzero(np.diff(x)) + 1
-        group_start = np.r_[0, bounds]
-        group_end = np.r_[bounds, n]
-        slab = np.searchsorted(self.slab_x, x[group_start])
+        qyz = encode_yz(xyz_sorted[:, 1], xyz_sorted[:, 2]).astype(np.int64)
+        s = np.searchsorted(self.slab_x, x)                  # slab of each query (or where it would go)
         num_slabs = self.slab_x.size
-        for g0, g1, s in zip(group_start.tolist(), group_end.tolist(), slab.tolist()):
-            lo = int(self.slab_start[s])
-            if s < num_slabs and self.slab_x[s] == x[g0]:
-                hi = int(self.slab_start[s + 1])
-                seg = self.yz[lo:hi]
-                p = np.searchsorted(seg, qyz[g0:g1])
-                hit = p < (hi - lo)
-                hit[hit] = seg[p[hit]] == qyz[g0:g1][hit]
-                pos[g0:g1] = lo + p
-                index[g0:g1][hit] = (lo + p)[hit]
-            else:
-                pos[g0:g1] = lo
-        return index, pos
+        present = s < num_slabs
+        present[present] = self.slab_x[s[present]] == x[present]
+        s_lo, s_hi = int(s[0]), min(int(s[-1]), num_slabs - 1)  # queries are sorted by x
+        if s_lo > s_hi:                                       # all beyond the last slab
+            return np.full(n, -1, np.int64), np.full(n, self.yz.size, np.int64)
+        a, b = int(self.slab_start[s_lo]), int(self.slab_start[s_hi + 1])
+        # (slab rank << 32 | yz) is sorted over [a, b): one searchsorted for every query
+        combined = np.repeat(np.arange(s_hi - s_lo + 1, dtype=np.int64) << 32,
+                             np.diff(self.slab_start[s_lo:s_hi + 2]))
+        combined |= self.yz[a:b]
+        q = (s - s_lo).astype(np.int64) << 32
+        q[present] |= qyz[present]                            # absent x: first position of slab s
+        p = np.searchsorted(combined, q)
+        hit = present & (p < combined.size)
+        hit[hit] = combined[p[hit]] == q[hit]
+        pos = a + p
+        return np.where(hit, pos, -1), pos
 
     def insert(self, xyz_sorted: np.ndarray, pos: np.ndarray, logp: np.ndarray, color: np.ndarray,
                count: np.ndarray) -> None:
@@ -112,12 +154,14 @@ class VoxelStore:
         self.count = np.insert(self.count, pos, count.astype(np.uint8), axis=0)
         self.slab_x = all_x
         self.slab_start = np.r_[0, np.cumsum(counts)].astype(np.int64)
+        self._add_blocks(xyz_sorted, +1)
 
     def keep(self, mask: np.ndarray) -> int:
         """Delete voxels where mask is False; returns how many were removed."""
         removed = int(mask.size - np.count_nonzero(mask))
         if removed == 0:
             return 0
+        self._add_blocks(self.coords(np.flatnonzero(~mask)), -1)
         slab_of = np.repeat(np.arange(self.slab_x.size), np.diff(self.slab_start))
         counts = np.bincount(slab_of[mask], minlength=self.slab_x.size)
         nonempty = counts > 0
@@ -158,18 +202,21 @@ class VoxelStore:
             return np.zeros(0, np.int64)
         key_lo = int(encode_yz(np.array([ylo]), np.array([COORD_MIN]))[0])
         key_hi = int(encode_yz(np.array([yhi]), np.array([COORD_MAX]))[0])
-        starts = self.slab_start[s0:s1]
-        ends = self.slab_start[s0 + 1:s1 + 1]
-        # y range is a contiguous yz range inside each slab (sorted by (y, z))
-        pieces = []
-        for a, b in zip(starts.tolist(), ends.tolist()):
-            seg = self.yz[a:b]
-            i0 = a + int(np.searchsorted(seg, key_lo, side="left"))
-            i1 = a + int(np.searchsorted(seg, key_hi, side="right"))
-            if i1 > i0:
-                pieces.append((i0, i1))
-        if not pieces:
+        a, b = int(self.slab_start[s0]), int(self.slab_start[s1])
+        counts = np.diff(self.slab_start[s0:s1 + 1])
+        ns = s1 - s0
+        # one searchsorted for all slabs: (slab rank << 32 | yz) is sorted over [a, b)
+        rank = np.arange(ns, dtype=np.int64) << 32
+        combined = np.repeat(rank, counts)
+        combined |= self.yz[a:b]
+        i0 = np.searchsorted(combined, rank | key_lo, side="left")
+        i1 = np.searchsorted(combined, rank | key_hi, side="right")
+        lens = i1 - i0
+        total = int(lens.sum())
+        if total == 0:
             return np.zeros(0, np.int64)
-        idx = np.concatenate([np.arange(a, b, dtype=np.int64) for a, b in pieces])
+        # concatenate the ranges [i0, i1) without a Python loop
+        starts = np.repeat(i0 - np.r_[0, np.cumsum(lens)[:-1]], lens)
+        idx = a + starts + np.arange(total, dtype=np.int64)
         z = (self.yz[idx].astype(np.int64) & ((1 << YZ_BITS) - 1)) - YZ_OFFSET
         return idx[(z >= zlo) & (z <= zhi)]

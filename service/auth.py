@@ -44,7 +44,8 @@ def identity(context: grpc.ServicerContext, tokens: dict[str, str]) -> str:
         return ANONYMOUS
     client = lookup(tokens, _bearer(context.invocation_metadata()))
     if client is None:  # unreachable behind the interceptor; fail closed anyway
-        context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or unknown bearer token")
+        from service.errors import Unauthenticated
+        raise Unauthenticated("missing or unknown bearer token")
     return client
 
 

@@ -1,18 +1,19 @@
 """Server configuration: pydantic-settings with MATMAP_* environment variables, CLI on top.
 
 Precedence (highest first): command-line flags of `matmap serve` > `MATMAP_<FIELD>`
-environment variables (e.g. `MATMAP_PORT=50052`, `MATMAP_AUTH_TOKENS='{"tok": "robot-1"}'`)
+environment variables (e.g. `MATMAP_PORT=50052`, `MATMAP_AUTH_TOKENS='{"tok": "robot-1"}'`, or MATMAP_AUTH_TOKENS_FILE=/secrets/tokens.json)
 > the defaults below. `Settings.with_overrides(**flags)` applies the flags that were given
 (None means "not given") on top of the environment.
 """
 from __future__ import annotations
 
+import json
 import math
 import os
 from pathlib import Path
 from typing import Optional
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, PrivateAttr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
@@ -23,6 +24,7 @@ class Settings(BaseSettings):
     """Every knob of the matmap server; units in the names."""
 
     model_config = SettingsConfigDict(env_prefix="MATMAP_", extra="ignore", validate_default=True)
+    _file_tokens: dict = PrivateAttr(default_factory=dict)
 
     # Network
     host: str = "0.0.0.0"
@@ -53,6 +55,7 @@ class Settings(BaseSettings):
     auth_token: Optional[str] = Field(None, description="one shared token (client identity 'default')")
     auth_tokens: dict[str, str] = Field(default_factory=dict,
                                         description="token -> client name; sessions are isolated per client")
+    auth_tokens_file: Optional[Path] = Field(None, description="JSON file {token: client}, e.g. a mounted Secret")
     tls_cert_file: Optional[Path] = None
     tls_key_file: Optional[Path] = None
     tls_client_ca_file: Optional[Path] = Field(None, description="set to require client certificates (mTLS)")
@@ -80,6 +83,15 @@ class Settings(BaseSettings):
             path = getattr(self, name)
             if path is not None and not Path(path).is_file():
                 raise ValueError(f"{name}: no such file {path}")
+        if self.auth_tokens_file is not None:
+            try:
+                table = json.loads(Path(self.auth_tokens_file).read_text())
+            except (OSError, ValueError) as exc:
+                raise ValueError(f"auth_tokens_file: cannot read a JSON object from {self.auth_tokens_file}: {exc}") from exc
+            if not isinstance(table, dict) or not all(isinstance(k, str) and isinstance(v, str) and k and v
+                                                      for k, v in table.items()):
+                raise ValueError("auth_tokens_file: must hold a JSON object {token: client name} of non-empty strings")
+            self._file_tokens = table
         if self.auth_token is not None and self.auth_token in self.auth_tokens:
             raise ValueError("auth_token is also a key of auth_tokens")
         return self
@@ -92,7 +104,8 @@ class Settings(BaseSettings):
     @property
     def tokens(self) -> dict[str, str]:
         """token -> client identity; empty means authentication is off."""
-        table = dict(self.auth_tokens)
+        table = dict(self._file_tokens)
+        table.update(self.auth_tokens)
         if self.auth_token:
             table[self.auth_token] = "default"
         return table

@@ -6,6 +6,7 @@ overlay PNG with a legend (service.overlay) when --out is given.
 """
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 from typing import Optional
@@ -25,7 +26,7 @@ def _read_rgb(path: Path) -> np.ndarray:
 
 def run(image: Path, *, depth: Optional[Path], depth_scale: float, server: Optional[str], token: Optional[str],
         model_dir: Optional[Path], out: Optional[Path], with_crf: bool) -> dict:
-    console = Console()
+    console = Console(width=None if sys.stdout.isatty() else 110)
     rgb = _read_rgb(image)
     t0 = time.perf_counter()
     if server:
@@ -57,7 +58,8 @@ def run(image: Path, *, depth: Optional[Path], depth_scale: float, server: Optio
         depth_m = raw.astype(np.float32) / (depth_scale if raw.dtype == np.uint16 else 1.0)
 
     counts = np.bincount(labels.reshape(-1), minlength=len(classes))[:len(classes)]
-    table = Table(title=f"{image.name}: {labels.shape[1]}x{labels.shape[0]} via {where} in {elapsed_ms:.0f} ms")
+    console.print(f"{image.name}: {labels.shape[1]}x{labels.shape[0]} via {where} in {elapsed_ms:.0f} ms")
+    table = Table()
     table.add_column("material")
     table.add_column("pixels %", justify="right")
     if depth_m is not None:

@@ -9,6 +9,8 @@ map, and integrate under the session's lock.
 from __future__ import annotations
 
 import functools
+from collections import deque
+from concurrent import futures
 import inspect
 import io
 import logging
@@ -17,7 +19,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterator, Optional
+from typing import Any, Callable, Optional
 
 import cv2
 import grpc
@@ -38,6 +40,7 @@ log = logging.getLogger(__name__)
 SERVER_VERSION = "0.1.0"
 MAX_QUERY_VOXELS = 500_000          # QueryRegion return_voxels cap (ExportMap has no cap)
 MIN_CHUNK_BYTES = 1024
+STREAM_WINDOW = 2                   # StreamSegment requests in flight per stream
 
 
 @dataclass
@@ -80,20 +83,19 @@ def _rpc(name: str) -> Callable:
 
     def decorate(method: Callable) -> Callable:
         def finish(self, context, t0: float, exc: BaseException | None) -> None:
-            code = grpc.StatusCode.OK
+            code, message = (grpc.StatusCode.OK, "") if exc is None else status_of(exc)
             if exc is not None:
-                code, message = status_of(exc)
                 if not isinstance(exc, MatmapError):
                     log.error("unhandled error", exc_info=exc, extra={"fields": {"rpc": name}})
                 self.state.metrics.failures.labels(name, code.name).inc()
             elapsed = time.perf_counter() - t0
             self.state.metrics.latency.labels(name).observe(elapsed)
-            level = logging.INFO if code in (grpc.StatusCode.OK,) else logging.WARNING
-            log.log(level, "rpc", extra={"fields": {"rpc": name, "code": code.name, "ms": round(elapsed * 1e3, 2),
-                                                    "peer": context.peer(),
-                                                    **({"error": status_of(exc)[1]} if exc else {})}})
+            fields = {"rpc": name, "code": code.name, "ms": round(elapsed * 1e3, 2), "peer": context.peer()}
             if exc is not None:
-                context.abort(code, status_of(exc)[1])
+                fields["error"] = message
+            log.log(logging.INFO if exc is None else logging.WARNING, "rpc", extra={"fields": fields})
+            if exc is not None:
+                context.abort(code, message)
 
         if inspect.isgeneratorfunction(method):
             @functools.wraps(method)
@@ -149,10 +151,11 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
             raise FailedPrecondition("options.disable_crf: this model directory has no fcn.onnx")
         if not request.HasField("image"):
             raise InvalidArgument(f"{field_prefix}image", "required")
-        with self.state.metrics.time_stage("decode", timings):
-            rgb = frames.decode_color(request.image, f"{field_prefix}image", self.state.settings.max_pixels)
-        _check_deadline(context, "inference")
+        _check_deadline(context, "decode")
+        # Admission before decoding: a refused call costs no decode CPU.
         with self.state.limiter.slot(_time_remaining(context), wait_beyond_queue=wait_beyond_queue):
+            with self.state.metrics.time_stage("decode", timings):
+                rgb = frames.decode_color(request.image, f"{field_prefix}image", self.state.settings.max_pixels)
             with self.state.metrics.time_stage("inference", timings):
                 result = engine.segment(rgb, working_size=self._working_size(request.options),
                                         with_crf=not request.options.disable_crf)
@@ -170,14 +173,31 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
 
     @_rpc("StreamSegment")
     def StreamSegment(self, request_iterator, context):
-        # One request at a time, in order: the next request is read only after the previous
-        # response is handed to gRPC, so HTTP/2 flow control pushes back on a fast sender.
-        for index, request in enumerate(request_iterator):
+        # In order, with a window of STREAM_WINDOW requests in flight (each holding its own
+        # admission slot): the next request is read only when fewer are pending, so HTTP/2 flow
+        # control pushes back on a fast sender, and a stream can use two cores.
+        pending: deque = deque()
+
+        def result(item):
+            index, request, future = item
             try:
-                yield self._segment(request, context, field_prefix=f"requests[{index}].", wait_beyond_queue=True)
+                return future.result()
             except MatmapError as exc:
                 exc.message = f"message {index} (sequence {request.sequence}): {exc.message}"
                 raise
+
+        with futures.ThreadPoolExecutor(STREAM_WINDOW, thread_name_prefix="matmap-segstream") as pool:
+            try:
+                for index, request in enumerate(request_iterator):
+                    pending.append((index, request, pool.submit(
+                        self._segment, request, context, field_prefix=f"requests[{index}].", wait_beyond_queue=True)))
+                    if len(pending) >= STREAM_WINDOW:
+                        yield result(pending.popleft())
+                while pending:
+                    yield result(pending.popleft())
+            finally:
+                for _, _, future in pending:
+                    future.cancel()
 
     @_rpc("GetModelInfo")
     def GetModelInfo(self, request, context):
@@ -212,10 +232,11 @@ class _PreparedFrame:
     """An IntegrateFrameRequest that passed validation (nothing has changed yet)."""
 
     session: Session
-    rgb: np.ndarray             # uint8 [H, W, 3] colour as sent
-    depth_m: np.ndarray         # float32 [h, w] at the session's intrinsics size
     camera_to_world: Optional[np.ndarray]
     request: mapping_pb2.IntegrateFrameRequest
+    prefix: str
+    rgb: Optional[np.ndarray] = None      # uint8 [H, W, 3] colour as sent (after decode())
+    depth_m: Optional[np.ndarray] = None  # float32 [h, w] metres at the session's intrinsics size
 
 
 class MappingServicer(mapping_pb2_grpc.MappingServicer):
@@ -241,10 +262,9 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             self.state.metrics.voxels.set(sessions.total_voxels())
 
     # --------------------------------------------------------------------------- frames
-    def _prepare(self, request: mapping_pb2.IntegrateFrameRequest, context, prefix: str,
-                 timings: dict[str, float]) -> _PreparedFrame:
+    def _prepare(self, request: mapping_pb2.IntegrateFrameRequest, context, prefix: str) -> _PreparedFrame:
+        """The cheap checks (session, fields, pose), before admission."""
         session = self._session(request.session_id, context, f"{prefix}session_id")
-        max_pixels = self.state.settings.max_pixels
         if not request.HasField("frame"):
             raise InvalidArgument(f"{prefix}frame", "required")
         frame = request.frame
@@ -255,46 +275,61 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         validation.segment_options(request.segment_options, f"{prefix}segment_options")
         if request.segment_options.disable_crf and not self.state.engine.has_fcn:
             raise FailedPrecondition(f"{prefix}segment_options.disable_crf: this model has no fcn.onnx")
-        with self.state.metrics.time_stage("decode", timings):
-            rgb = frames.decode_color(frame.color, f"{prefix}frame.color", max_pixels)
-            depth_m = frames.decode_depth(frame.depth, f"{prefix}frame.depth", max_pixels)
-        k = session.config.intrinsics
-        if depth_m.shape != (k.height, k.width):
-            raise InvalidArgument(f"{prefix}frame.depth", f"{depth_m.shape[1]}x{depth_m.shape[0]} does not match the "
-                                                         f"session intrinsics {k.width}x{k.height}")
         camera_to_world = None
         if session.config.pose_source == mapping_pb2.CLIENT:
             if not request.HasField("camera_to_world"):
                 raise InvalidArgument(f"{prefix}camera_to_world", "required: this session's pose_source is CLIENT")
             camera_to_world = validation.pose(request.camera_to_world, f"{prefix}camera_to_world")
-        return _PreparedFrame(session, rgb, depth_m, camera_to_world, request)
+        return _PreparedFrame(session, camera_to_world, request, prefix)
 
-    def _integrate(self, prepared: _PreparedFrame, context, timings: dict[str, float], t0: float,
-                   *, wait_beyond_queue: bool = False) -> mapping_pb2.IntegrateFrameResponse:
-        request, session = prepared.request, prepared.session
-        options = request.segment_options
-        engine = self.state.engine
+    def _decode(self, prepared: _PreparedFrame, timings: dict[str, float]) -> None:
+        """Decode and check both images (inside the admission slot; still before any change)."""
+        frame, prefix, max_pixels = prepared.request.frame, prepared.prefix, self.state.settings.max_pixels
+        with self.state.metrics.time_stage("decode", timings):
+            prepared.depth_m = frames.decode_depth(frame.depth, f"{prefix}frame.depth", max_pixels)
+            k = prepared.session.config.intrinsics
+            if prepared.depth_m.shape != (k.height, k.width):
+                raise InvalidArgument(f"{prefix}frame.depth",
+                                      f"{prepared.depth_m.shape[1]}x{prepared.depth_m.shape[0]} does not match the "
+                                      f"session intrinsics {k.width}x{k.height}")
+            prepared.rgb = frames.decode_color(frame.color, f"{prefix}frame.color", max_pixels)
+
+    def _segment_frame(self, prepared: _PreparedFrame, context, timings: dict[str, float]
+                       ) -> tuple[SegmentResult, np.ndarray]:
+        """Decode + segment (caller holds an admission slot): (result, colour at depth size)."""
+        options = prepared.request.segment_options
+        self._decode(prepared, timings)
         _check_deadline(context, "inference")
-        with self.state.limiter.slot(_time_remaining(context), wait_beyond_queue=wait_beyond_queue):
-            with self.state.metrics.time_stage("inference", timings):
-                result = engine.segment(prepared.rgb, working_size=self.segmentation._working_size(options),
-                                        with_crf=not options.disable_crf)
-            depth_h, depth_w = prepared.depth_m.shape
-            rgb_at_depth = prepared.rgb if prepared.rgb.shape[:2] == (depth_h, depth_w) else \
-                cv2.resize(prepared.rgb, (depth_w, depth_h), interpolation=cv2.INTER_AREA)
-            response = mapping_pb2.IntegrateFrameResponse(session_id=session.session_id,
-                                                          timestamp_ns=request.frame.timestamp_ns,
-                                                          sequence=request.frame.sequence)
-            with session.lock:
-                if session.closed:
-                    raise NotFound(f"session_id {session.session_id}: closed while this frame was processed")
-                with self.state.metrics.time_stage("integration", timings):
-                    self._integrate_locked(session, prepared, result, rgb_at_depth, context, response)
+        with self.state.metrics.time_stage("inference", timings):
+            result = self.state.engine.segment(prepared.rgb, working_size=self.segmentation._working_size(options),
+                                               with_crf=not options.disable_crf)
+        depth_h, depth_w = prepared.depth_m.shape
+        rgb_at_depth = prepared.rgb if prepared.rgb.shape[:2] == (depth_h, depth_w) else \
+            cv2.resize(prepared.rgb, (depth_w, depth_h), interpolation=cv2.INTER_AREA)
+        return result, rgb_at_depth
+
+    def _fuse(self, prepared: _PreparedFrame, result: SegmentResult, rgb_at_depth: np.ndarray, context,
+              timings: dict[str, float], t0: float) -> mapping_pb2.IntegrateFrameResponse:
+        """Integrate one segmented frame under the session lock; the response."""
+        request, session = prepared.request, prepared.session
+        response = mapping_pb2.IntegrateFrameResponse(session_id=session.session_id,
+                                                      timestamp_ns=request.frame.timestamp_ns,
+                                                      sequence=request.frame.sequence)
+        with session.lock:
+            if session.closed:
+                raise NotFound(f"session_id {session.session_id}: closed while this frame was processed")
+            with self.state.metrics.time_stage("integration", timings):
+                self._integrate_locked(session, prepared, result, rgb_at_depth, context, response)
         if request.return_labels:
-            response.labels.CopyFrom(frames.encode_labels(result.labels, options.label_encoding))
+            response.labels.CopyFrom(frames.encode_labels(result.labels, request.segment_options.label_encoding))
         response.stats.CopyFrom(session.stats())
         response.timings.CopyFrom(_timings(timings, t0))
         return response
+
+    def _segment_in_slot(self, prepared: _PreparedFrame, context, timings: dict[str, float]):
+        _check_deadline(context, "decode")
+        with self.state.limiter.slot(_time_remaining(context), wait_beyond_queue=True):
+            return self._segment_frame(prepared, context, timings)
 
     def _integrate_locked(self, session: Session, prepared: _PreparedFrame, result: SegmentResult,
                           rgb_at_depth: np.ndarray, context, response: mapping_pb2.IntegrateFrameResponse) -> None:
@@ -321,6 +356,8 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         stats = session.voxel_map.integrate_frame(
             prepared.depth_m, result.probs, session.intrinsics, camera_to_world, color=rgb_at_depth,
             min_depth=config.min_depth_m, max_depth=config.max_depth_m, stride=int(config.pixel_stride))
+        if session.tsdf is not None:
+            session.tsdf.integrate(prepared.depth_m, rgb_at_depth, session.intrinsics, camera_to_world)
         session.frames_integrated += 1
         session.last_keyframe_pose = camera_to_world
         session.touch()
@@ -342,8 +379,6 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         config = validation.session_config(request.config, max_pixels=s.max_pixels,
                                            max_voxels_cap=s.default_max_voxels,
                                            num_classes=self.state.engine.num_classes)
-        if config.enable_tsdf:
-            raise InvalidArgument("config.enable_tsdf", "TSDF meshes are not available in this server version")
         session = sessions.create(config, self._owner(context), requested)
         self._refresh_gauges()
         return session.info()
@@ -352,34 +387,68 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
     def IntegrateFrame(self, request, context):
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
-        prepared = self._prepare(request, context, "", timings)
-        response = self._integrate(prepared, context, timings, t0)
+        prepared = self._prepare(request, context, "")
+        _check_deadline(context, "decode")
+        with self.state.limiter.slot(_time_remaining(context)):  # one slot: decode, inference, fusion
+            result, rgb_at_depth = self._segment_frame(prepared, context, timings)
+            response = self._fuse(prepared, result, rgb_at_depth, context, timings, t0)
         self._refresh_gauges()
         return response
 
     @_rpc("IntegrateFrames")
     def IntegrateFrames(self, request_iterator, context):
+        """Two-stage pipeline, in order: frame k+1 is decoded and segmented (holding an
+        admission slot, on a helper thread) while frame k is fused into the map (under the
+        session lock) on this thread. At most one frame is read ahead, so flow control still
+        pushes back on a fast sender."""
         summary = mapping_pb2.IntegrateFramesSummary()
         limit = self.state.settings.max_stream_frames
-        for index, request in enumerate(request_iterator):
-            if index >= limit:
-                raise ResourceExhausted(f"more than {limit} frames in one IntegrateFrames call")
-            t0 = time.perf_counter()
-            timings: dict[str, float] = {}
-            prefix = f"requests[{index}]."
+        pending = None  # (index, request, prepared, timings, t0, future of _segment_in_slot)
+
+        def finish(item) -> None:
+            index, request, prepared, timings, t0, future = item
             try:
-                prepared = self._prepare(request, context, prefix, timings)
-                response = self._integrate(prepared, context, timings, t0, wait_beyond_queue=True)
+                result, rgb_at_depth = future.result()
+                response = self._fuse(prepared, result, rgb_at_depth, context, timings, t0)
             except MatmapError as exc:
-                exc.message = (f"frame {index} (sequence {request.frame.sequence}) refused, "
-                               f"{summary.frames_integrated} earlier frames stay integrated: {exc.message}")
-                raise
+                raise self._stream_error(exc, index, request, summary) from None
             summary.frames_received += 1
             summary.frames_integrated += int(response.integrated)
             response.ClearField("labels")  # label maps would overflow one message; use IntegrateFrame
             summary.responses.append(response)
+
+        with futures.ThreadPoolExecutor(1, thread_name_prefix="matmap-stream") as pool:
+            try:
+                for index, request in enumerate(request_iterator):
+                    if index >= limit:
+                        raise ResourceExhausted(f"more than {limit} frames in one IntegrateFrames call")
+                    t0 = time.perf_counter()
+                    timings: dict[str, float] = {}
+                    try:
+                        prepared = self._prepare(request, context, f"requests[{index}].")
+                    except MatmapError as exc:
+                        if pending is not None:
+                            finish(pending)  # the frame before a refused one still counts
+                            pending = None
+                        raise self._stream_error(exc, index, request, summary) from None
+                    future = pool.submit(self._segment_in_slot, prepared, context, timings)
+                    if pending is not None:
+                        finish(pending)
+                    pending = (index, request, prepared, timings, t0, future)
+                if pending is not None:
+                    finish(pending)
+                    pending = None
+            finally:
+                if pending is not None:  # let a running segmentation end before the pool closes
+                    pending[-1].cancel()
         self._refresh_gauges()
         return summary
+
+    @staticmethod
+    def _stream_error(exc: MatmapError, index: int, request, summary) -> MatmapError:
+        exc.message = (f"frame {index} (sequence {request.frame.sequence}) refused, "
+                       f"{summary.frames_integrated} earlier frames stay integrated: {exc.message}")
+        return exc
 
     @_rpc("QueryRegion")
     def QueryRegion(self, request, context):
@@ -404,7 +473,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         if fmt not in mapping_pb2.ExportFormat.values():
             raise InvalidArgument("format", f"unknown value {request.format}")
         with session.lock:
-            data = export_bytes(session, fmt)
+            data = export_bytes(session, fmt, self.state.engine.palette)
         total = len(data)
         for offset in range(0, max(total, 1), chunk):
             piece = data[offset:offset + chunk]
@@ -467,17 +536,20 @@ def region_response(answer: Any, with_voxels: bool) -> mapping_pb2.QueryRegionRe
     return response
 
 
-def export_bytes(session: Session, fmt: int) -> bytes:
+def export_bytes(session: Session, fmt: int, palette) -> bytes:
     """The whole file of one export format (caller holds the session lock)."""
     voxel_map = session.voxel_map
-    if fmt == mapping_pb2.POINTS_PLY:
-        with tempfile.TemporaryDirectory(prefix="matmap-export-") as tmp:
-            path = Path(tmp) / "map.ply"
-            voxel_map.export_ply(path)
-            return path.read_bytes()
     if fmt == mapping_pb2.VOXELS_NPZ:
         return voxels_npz(voxel_map)
-    raise FailedPrecondition("format MESH_PLY: this session has no TSDF (enable_tsdf is not available)")
+    if fmt == mapping_pb2.MESH_PLY and session.tsdf is None:
+        raise FailedPrecondition("format MESH_PLY: this session has no TSDF (create it with config.enable_tsdf)")
+    with tempfile.TemporaryDirectory(prefix="matmap-export-") as tmp:
+        path = Path(tmp) / "map.ply"
+        if fmt == mapping_pb2.MESH_PLY:  # TSDF mesh, vertices coloured by the material map
+            session.tsdf.export_mesh_ply(path, voxel_map, palette)
+        else:
+            voxel_map.export_ply(path, palette=palette)
+        return path.read_bytes()
 
 
 def voxels_npz(voxel_map: Any) -> bytes:

@@ -32,6 +32,7 @@ log = logging.getLogger(__name__)
 
 KEYFRAME_TRANSLATION_M = 0.10   # keyframes_only with client poses: integrate after this motion
 KEYFRAME_ROTATION_DEG = 10.0    # ... or this rotation since the last integrated frame
+TSDF_INITIAL_BLOCKS = 256       # Open3D VoxelBlockGrid capacity at start (16^3 voxels per block)
 
 
 def new_id() -> str:
@@ -57,6 +58,7 @@ class Session:
     voxel_map: Any                      # mapper.voxel_map.SemanticVoxelMap
     intrinsics: Any                     # mapper.geometry.Intrinsics of the depth image
     tracker: Any = None                 # mapper.odometry.OdometryTracker when pose_source ODOMETRY
+    tsdf: Any = None                    # mapper.tsdf.DenseGeometry when enable_tsdf (not in snapshots)
     created_ns: int = field(default_factory=_now_ns)
     last_used_ns: int = field(default_factory=_now_ns)
     frames_received: int = 0
@@ -64,18 +66,31 @@ class Session:
     last_keyframe_pose: Optional[np.ndarray] = None
     lock: threading.Lock = field(default_factory=threading.Lock)
     closed: bool = False
+    _stats_cache: Optional[tuple] = None
 
     def touch(self) -> None:
         self.last_used_ns = _now_ns()
 
-    def stats(self) -> mapping_pb2.MapStatistics:
-        stats = self.voxel_map.stats()
-        return mapping_pb2.MapStatistics(voxels=int(stats.voxels), blocks=int(stats.blocks), bytes=int(stats.bytes),
-                                         frames_integrated=self.frames_integrated,
-                                         frames_received=self.frames_received)
+    def stats(self, *, blocks: bool = False) -> mapping_pb2.MapStatistics:
+        """Map statistics. The mapper's full `stats()` (block count) costs O(map) (~1.4 s at 1M
+        voxels), so per-frame responses carry voxels and bytes only (blocks = 0) and SessionInfo
+        asks for blocks, cached until the map changes."""
+        voxel_map = self.voxel_map
+        store = getattr(voxel_map, "store", None)
+        out = mapping_pb2.MapStatistics(voxels=len(voxel_map), frames_integrated=self.frames_integrated,
+                                        frames_received=self.frames_received)
+        if blocks or store is None:
+            key = (getattr(voxel_map, "frames", None), len(voxel_map))
+            if self._stats_cache is None or self._stats_cache[0] != key:
+                self._stats_cache = (key, voxel_map.stats())
+            full = self._stats_cache[1]
+            out.blocks, out.bytes = int(full.blocks), int(full.bytes)
+        else:
+            out.bytes = int(store.nbytes)
+        return out
 
     def info(self) -> mapping_pb2.SessionInfo:
-        return mapping_pb2.SessionInfo(session_id=self.session_id, config=self.config, stats=self.stats(),
+        return mapping_pb2.SessionInfo(session_id=self.session_id, config=self.config, stats=self.stats(blocks=True),
                                        created_unix_ns=self.created_ns, last_used_unix_ns=self.last_used_ns)
 
     def is_keyframe(self, camera_to_world: np.ndarray) -> bool:
@@ -104,7 +119,8 @@ class SessionManager:
         self._on_change = on_change or (lambda: None)
 
     # ------------------------------------------------------------------ lifecycle
-    def _build(self, config: mapping_pb2.SessionConfig, voxel_map: Any = None) -> tuple[Any, Any, Any]:
+    def _build(self, config: mapping_pb2.SessionConfig, voxel_map: Any = None,
+               initial_pose: Optional[np.ndarray] = None) -> tuple[Any, Any, Any, Any]:
         geometry, voxel_map_mod = _mapper()
         k = config.intrinsics
         intrinsics = geometry.Intrinsics(k.width, k.height, k.fx, k.fy, k.cx, k.cy, k.skew)
@@ -116,8 +132,15 @@ class SessionManager:
         tracker = None
         if config.pose_source == mapping_pb2.ODOMETRY:
             from mapper.odometry import OdometryTracker
-            tracker = OdometryTracker(intrinsics)
-        return voxel_map, intrinsics, tracker
+            tracker = OdometryTracker(intrinsics, initial_pose=initial_pose, min_depth=config.min_depth_m,
+                                      max_depth=config.max_depth_m)
+        tsdf = None
+        if config.enable_tsdf:
+            from mapper.tsdf import DenseGeometry
+            # 256 initial blocks (~21 MB) instead of Open3D's usual thousands (~330 MB per session);
+            # the block hash map grows as the scene does.
+            tsdf = DenseGeometry(config.voxel_size_m, initial_blocks=TSDF_INITIAL_BLOCKS, max_depth=config.max_depth_m)
+        return voxel_map, intrinsics, tracker, tsdf
 
     def _insert(self, session: Session) -> Session:
         with self._lock:
@@ -141,8 +164,8 @@ class SessionManager:
     def create(self, config: mapping_pb2.SessionConfig, owner: str, requested_id: str = "") -> Session:
         """`config` must already be validated (service.validation.session_config)."""
         self._check_capacity(requested_id)
-        voxel_map, intrinsics, tracker = self._build(config)
-        return self._insert(Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker))
+        voxel_map, intrinsics, tracker, tsdf = self._build(config)
+        return self._insert(Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker, tsdf))
 
     def get(self, session_id: str, owner: str) -> Session:
         with self._lock:
@@ -175,7 +198,7 @@ class SessionManager:
     def total_voxels(self) -> int:
         with self._lock:
             sessions = list(self._sessions.values())
-        return sum(int(s.voxel_map.stats().voxels) for s in sessions)
+        return sum(len(s.voxel_map) for s in sessions)
 
     # ------------------------------------------------------------------ snapshots
     def save(self, session: Session) -> tuple[str, int, str]:
@@ -195,6 +218,7 @@ class SessionManager:
             "config": json_format.MessageToDict(session.config), "frames_integrated": session.frames_integrated,
             "frames_received": session.frames_received, "saved_unix_ns": _now_ns(), "bytes": len(data),
             "sha256": sha, "classes": self.class_names,
+            "last_pose": None if session.last_keyframe_pose is None else session.last_keyframe_pose.reshape(-1).tolist(),
         }
         _atomic_write(self.snapshot_dir / f"{snapshot_id}.map", data)
         _atomic_write(self.snapshot_dir / f"{snapshot_id}.json", json.dumps(meta, indent=1).encode())
@@ -230,10 +254,12 @@ class SessionManager:
         except SnapshotError as exc:
             raise FailedPrecondition(f"snapshot_id {snapshot_id}: {exc}") from exc
         config = json_format.ParseDict(meta["config"], mapping_pb2.SessionConfig())
-        _, intrinsics, tracker = self._build(config, voxel_map)
-        session = Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker,
+        last_pose = None if meta.get("last_pose") is None else np.asarray(meta["last_pose"], np.float64).reshape(4, 4)
+        # Odometry resumes from the last integrated pose, so new frames land in the same frame.
+        _, intrinsics, tracker, tsdf = self._build(config, voxel_map, last_pose)
+        session = Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker, tsdf,
                           frames_integrated=int(meta.get("frames_integrated", 0)),
-                          frames_received=int(meta.get("frames_received", 0)))
+                          frames_received=int(meta.get("frames_received", 0)), last_keyframe_pose=last_pose)
         return self._insert(session)
 
     # ------------------------------------------------------------------ housekeeping

@@ -89,6 +89,10 @@ def session_config(config: mapping_pb2.SessionConfig, *, max_pixels: int, max_vo
         raise InvalidArgument("config.pose_source", f"unknown value {config.pose_source}")
     if config.pose_source == mapping_pb2.POSE_SOURCE_UNSPECIFIED:
         out.pose_source = mapping_pb2.CLIENT
+    if config.enable_tsdf and config.intrinsics.skew != 0:
+        raise InvalidArgument("config.intrinsics.skew", "must be 0 with enable_tsdf (Open3D's TSDF has no skew)")
+    if config.pose_source == mapping_pb2.ODOMETRY and config.intrinsics.skew != 0:
+        raise InvalidArgument("config.intrinsics.skew", "must be 0 with pose_source ODOMETRY (Open3D odometry has no skew)")
     if config.max_voxels > max_voxels_cap:
         raise InvalidArgument("config.max_voxels", f"{config.max_voxels} exceeds this server's cap {max_voxels_cap}")
     out.max_voxels = config.max_voxels or max_voxels_cap

@@ -85,7 +85,7 @@ def write_trashnet(root: str | Path, per_class: int = 3, seed: int = 0) -> Path:
                 img = np.clip(np.full((TRASHNET_H, TRASHNET_W, 3), 242) + _noise(rng, (TRASHNET_H, TRASHNET_W, 3), 4),
                               0, 255).astype(np.uint8)
                 x0, y0, x1, y1 = trashnet_box(k)
-                cv2.ellipse(img, ((x0 + x1) / 2, (y0 + y1) / 2), ((x1 - x0), (y1 - y0)), 0, 0, 360, COLOURS[c], -1)
+                cv2.ellipse(img, ((x0 + x1) // 2, (y0 + y1) // 2), ((x1 - x0) // 2, (y1 - y0) // 2), 0, 0, 360, COLOURS[c], -1)
                 cv2.imwrite(str(root / split / c / f"{c}{n}.jpg"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR),
                             [cv2.IMWRITE_JPEG_QUALITY, 95])
                 # photo = landscape frame rotated 90 degrees clockwise: frame (x, y) -> photo (fh - y, x)

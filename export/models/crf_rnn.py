@@ -152,7 +152,7 @@ class CrfRnn(nn.Module):
 
     def spatial_taps(self) -> torch.Tensor:
         """1-D Gaussian taps [2r+1] over grid cells, sigma = theta_gamma / grid_stride."""
-        d = torch.arange(-self.spatial_radius, self.spatial_radius + 1, dtype=torch.float32,
+        d = torch.arange(-self.spatial_radius, self.spatial_radius + 1, dtype=self.log_theta_gamma.dtype,
                          device=self.log_theta_gamma.device)
         return torch.exp(-0.5 * (d * self.grid_stride / self.theta_gamma) ** 2)
 

@@ -68,8 +68,11 @@ class VGG16Backbone(nn.Module):
         if not path.is_file():
             raise FileNotFoundError(f"backbone_weights: no VGG-16 state dict at {path}")
         state = torch.load(path, map_location="cpu", weights_only=True)
-        if "state_dict" in state and isinstance(state["state_dict"], dict):
+        if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
             state = state["state_dict"]
+        self.load_torchvision_state(state, source=str(path))
+
+    def load_torchvision_state(self, state: dict[str, torch.Tensor], *, source: str = "state dict") -> None:
         ours = {k: v for k, v in state.items() if k.startswith("features.")}
         try:
             ours["fc6.weight"] = state["classifier.0.weight"].reshape(4096, 512, 7, 7)
@@ -77,8 +80,20 @@ class VGG16Backbone(nn.Module):
             ours["fc7.weight"] = state["classifier.3.weight"].reshape(4096, 4096, 1, 1)
             ours["fc7.bias"] = state["classifier.3.bias"]
         except (KeyError, RuntimeError) as exc:
-            raise ValueError(f"backbone_weights: {path} is not a torchvision VGG-16 state dict ({exc})") from exc
-        missing, unexpected = self.load_state_dict(ours, strict=False)
+            raise ValueError(f"backbone_weights: {source} is not a torchvision VGG-16 state dict ({exc})") from exc
+        try:
+            missing, unexpected = self.load_state_dict(ours, strict=False)
+        except RuntimeError as exc:  # shape mismatch
+            raise ValueError(f"backbone_weights: {source} does not match VGG-16 ({exc})") from exc
         if missing or unexpected:
-            raise ValueError(f"backbone_weights: {path} does not match VGG-16 (missing {missing[:4]}, "
+            raise ValueError(f"backbone_weights: {source} does not match VGG-16 (missing {missing[:4]}, "
                              f"unexpected {unexpected[:4]})")
+
+    def torchvision_state(self) -> dict[str, torch.Tensor]:
+        """The inverse of load_torchvision_state (fc6/fc7 flattened back to Linear weights)."""
+        state = {k: v for k, v in self.state_dict().items() if k.startswith("features.")}
+        state["classifier.0.weight"] = self.fc6.weight.detach().reshape(4096, -1)
+        state["classifier.0.bias"] = self.fc6.bias.detach()
+        state["classifier.3.weight"] = self.fc7.weight.detach().reshape(4096, 4096)
+        state["classifier.3.bias"] = self.fc7.bias.detach()
+        return state

@@ -28,8 +28,8 @@ class ClassifierConfig:
     out_dir: Path
     size: int = 192             # input side (px) of every training image/patch
     batch_size: int = 16
-    epochs: int = 5
-    iters_per_epoch: int = 100
+    epochs: int = 4
+    iters_per_epoch: int = 80
     lr: float = 1e-3
     weight_decay: float = 1e-4
     frozen_blocks: int = 3      # stem + this many MBConv blocks stay at their ImageNet weights

@@ -76,6 +76,25 @@ def stage_checkpoint_to_matmap(stage_ckpt: Path, out: Path, training: str) -> Pa
     return save_checkpoint(out, segmenter=load_segmenter(stage_ckpt), training=training)
 
 
+def calibration_folder(data_root: Path, run_dir: Path, per_source: int = 24) -> Path:
+    """run_dir/calib: symlinks to training photos only (SMDRA train, TrashNet train), so int8
+    calibration never sees a held-out image."""
+    from export.data.smdra import SmdraDataset
+    from export.data.trashnet import TrashnetDataset
+
+    folder = Path(run_dir) / "calib"
+    folder.mkdir(parents=True, exist_ok=True)
+    smdra = SmdraDataset(Path(data_root) / "smdra", "train", read_depth=False)
+    trash = TrashnetDataset(Path(data_root) / "trashnet", "train")
+    picks = [Path(data_root) / "smdra" / r["rgb"] for r in smdra.records[:: max(1, len(smdra) // per_source)]]
+    picks += [it.path for it in trash.items[:: max(1, len(trash) // per_source)]]
+    for k, src in enumerate(picks):
+        link = folder / f"{k:03d}_{src.name}"
+        if not link.exists():
+            link.symlink_to(src.resolve())
+    return folder
+
+
 def export_recipe(run_dir: Path, export_dir: Path, *, int8_calib_dir: Path | None = None) -> list[Path]:
     """ONNX of final.ckpt into export_dir (segmenter T=5, fcn, classifier; int8 if calib dir given),
     and the FCN-8s trained alone (before the CRF stage) into run_dir/fcn8s_alone/fcn.onnx."""

@@ -34,8 +34,8 @@ class StageSchedule:
 
 
 def default_schedules() -> dict[str, StageSchedule]:
-    return {"fcn32s": StageSchedule(1, 40, 1e-3), "fcn16s": StageSchedule(1, 40, 1e-3),
-            "fcn8s": StageSchedule(6, 60, 1e-3), "crf": StageSchedule(3, 40, 2e-4)}
+    return {"fcn32s": StageSchedule(1, 30, 1e-3), "fcn16s": StageSchedule(1, 30, 1e-3),
+            "fcn8s": StageSchedule(5, 50, 1e-3), "crf": StageSchedule(2, 40, 2e-4)}
 
 
 @dataclass
@@ -43,7 +43,7 @@ class SegmenterConfig:
     data_root: Path
     out_dir: Path
     crop: int = 224
-    batch_size: int = 6
+    batch_size: int = 4
     crf_iterations: int = 5
     frozen_blocks: int = 3
     backbone_lr_scale: float = 0.3   # backbone learns slower than the new FCN head

@@ -72,9 +72,9 @@ def parse(path: Path) -> tuple[dict[str, str], list[Stage]]:
 
 def map_paths(text: str, root: Path) -> str:
     """Rewrite the image's absolute paths in `text` to live under `root`."""
-    for prefix in IMAGE_ROOTS:
-        text = re.sub(rf"(?<![\w./-]){re.escape(prefix)}(?=/|\b|$)", str(root) + prefix, text)
-    return text
+    # One pass, so a mapped path (itself often under /tmp) is never mapped again.
+    alternation = "|".join(re.escape(p) for p in IMAGE_ROOTS)
+    return re.sub(rf"(?<![\w./-])({alternation})(?=/|\b|$)", lambda m: str(root) + m.group(1), text)
 
 
 def _expand(text: str, env: dict[str, str]) -> str:

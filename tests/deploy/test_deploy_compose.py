@@ -39,8 +39,11 @@ def test_compose_matmap_service_is_hardened_and_builds_the_dockerfile():
     assert any(v.endswith(":/var/lib/matmap/snapshots") for v in svc["volumes"])
     assert int(svc["environment"]["MATMAP_INTRA_OP_THREADS"]) == svc["cpus"]
     assert "50051:50051" in svc["ports"]
-    grace_s = int(svc["stop_grace_period"].rstrip("s"))
-    assert grace_s > 20  # server default drain_grace_s
+    from service.config import Settings
+
+    fields = Settings.model_fields
+    drain_s = fields["drain_notice_s"].default + fields["drain_grace_s"].default
+    assert int(svc["stop_grace_period"].rstrip("s")) >= drain_s + 10  # + time to write snapshots
     for name, service in _compose()["services"].items():
         image = service["image"]
         assert ":" in image and not image.endswith(":latest"), name

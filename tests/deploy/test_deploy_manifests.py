@@ -245,3 +245,44 @@ def test_dockerfiles_runtime_stage_contract():
         assert (DEPLOY / f"{name}.dockerignore").is_file()
     assert "onnxruntime-gpu==" in (DEPLOY / "Dockerfile.gpu").read_text()
     assert "FROM nvidia/cuda:" in (DEPLOY / "Dockerfile.gpu").read_text()
+
+
+def _import_type(type_url: str) -> None:
+    """Import the xds-protos module that defines `type_url` so ParseDict can resolve it."""
+    import importlib
+    import pkgutil
+
+    full_name = type_url.rsplit("/", 1)[-1]
+    package = full_name.rsplit(".", 1)[0]
+    module = importlib.import_module(package)
+    for info in pkgutil.iter_modules(module.__path__):
+        if info.name.endswith("_pb2"):
+            importlib.import_module(f"{package}.{info.name}")
+
+
+def _type_urls(node) -> set[str]:
+    if isinstance(node, dict):
+        urls = {node["@type"]} if "@type" in node else set()
+        return urls.union(*(_type_urls(v) for v in node.values()))
+    if isinstance(node, list):
+        return set().union(*(_type_urls(v) for v in node)) if node else set()
+    return set()
+
+
+def test_envoy_config_parses_as_an_envoy_v3_bootstrap():
+    """No Envoy binary here: parse the gateway config with Envoy's own API protos (xds-protos),
+    which rejects unknown fields, wrong types and unknown typed_config types."""
+    pytest.importorskip("envoy.config.bootstrap.v3", reason="pip install xds-protos (dev extra)")
+    from envoy.config.bootstrap.v3 import bootstrap_pb2
+    from google.protobuf import json_format
+
+    config = _envoy_config()
+    urls = _type_urls(config)
+    assert len(urls) >= 5
+    for url in urls:
+        _import_type(url)
+    bootstrap = json_format.ParseDict(config, bootstrap_pb2.Bootstrap())
+    clusters = {c.name: c for c in bootstrap.static_resources.clusters}
+    assert clusters["mapping"].lb_policy == clusters["mapping"].RING_HASH
+    assert clusters["segmentation"].lb_policy == clusters["segmentation"].LEAST_REQUEST
+    assert {l.address.socket_address.port_value for l in bootstrap.static_resources.listeners} == {8080, 9902}

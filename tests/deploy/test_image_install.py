@@ -111,6 +111,17 @@ def test_fresh_venv_has_the_locked_set_and_no_torch(image):
     assert where.stdout.strip().startswith(str(_venv(image))), where.stdout
 
 
+def _read_only_tree(image: replay.Replay) -> dict[str, tuple[int, int]]:
+    """(size, mtime_ns) of every file of the replayed image outside its writable mounts."""
+    writable = [image.root / "tmp", image.root / "var" / "lib" / "matmap" / "snapshots", image.root / "root"]
+    tree = {}
+    for path in image.root.rglob("*"):
+        if path.is_file() and not any(path.is_relative_to(w) for w in writable):
+            stat = path.stat()
+            tree[str(path.relative_to(image.root))] = (stat.st_size, stat.st_mtime_ns)
+    return tree
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(3600)
 def test_server_from_fresh_venv_serves_health_and_segment(image, tmp_path):
@@ -136,6 +147,7 @@ def test_server_from_fresh_venv_serves_health_and_segment(image, tmp_path):
     down = subprocess.run(health_cmd, capture_output=True, text=True, env=env, cwd=image.cwd, timeout=60)
     assert down.returncode == 1, down.stdout + down.stderr
 
+    before = _read_only_tree(image)
     log = tmp_path / "serve.log"
     with log.open("w") as out:
         proc = subprocess.Popen([exe, *image.entrypoint[1:]], stdout=out, stderr=subprocess.STDOUT,
@@ -191,8 +203,12 @@ def test_server_from_fresh_venv_serves_health_and_segment(image, tmp_path):
         proc.send_signal(signal.SIGTERM)
         returncode = proc.wait(timeout=60)
         assert returncode == 0, f"SIGTERM exit {returncode}:\n{_tail(log)}"
-        metas = [json.loads(p.read_text()) for p in snapshot_dir.glob("*.json")]
-        assert [m["session_id"] for m in metas] == [session_id], f"snapshots: {metas}\n{_tail(log)}"
+        files = {p.name: json.loads(p.read_text()) for p in snapshot_dir.glob("*.json")}
+        metas = [m for m in files.values() if "snapshot_id" in m]
+        assert [m["session_id"] for m in metas] == [session_id], f"snapshots: {files}\n{_tail(log)}"
+        assert (snapshot_dir / f'{metas[0]["snapshot_id"]}.map').stat().st_size == metas[0]["bytes"]
+        # Read-only-friendly: the server wrote nothing outside /tmp and the snapshot volume.
+        assert _read_only_tree(image) == before
     finally:
         channel.close()
         if proc.poll() is None:
@@ -215,20 +231,13 @@ def _runtime_apt_packages() -> list[str]:
 
 
 def _apt_closure(roots: set[str]) -> set[str]:
-    """roots plus everything they Depend/Pre-Depend on (apt-cache, host package lists)."""
-    seen: set[str] = set()
-    todo = sorted(roots)
-    while todo:
-        batch, todo = todo[:200], todo[200:]
-        out = subprocess.run(["apt-cache", "depends", "--no-recommends", "--no-suggests", "--no-conflicts",
-                              "--no-breaks", "--no-replaces", "--no-enhances", *batch],
-                             capture_output=True, text=True, check=True).stdout
-        seen.update(batch)
-        for match in re.finditer(r"^\s*\|?(?:Pre)?Depends: <?([^\s>]+)>?", out, re.M):
-            dep = match.group(1).split(":")[0]
-            if dep not in seen and dep not in todo:
-                todo.append(dep)
-    return seen
+    """roots plus everything they Depend/Pre-Depend on, alternatives included (a superset of
+    what apt installs), from one `apt-cache depends --recurse` over the host's package lists."""
+    out = subprocess.run(["apt-cache", "depends", "--recurse", "--no-recommends", "--no-suggests",
+                          "--no-conflicts", "--no-breaks", "--no-replaces", "--no-enhances", *sorted(roots)],
+                         capture_output=True, text=True, check=True).stdout
+    return {line.split(":")[0] for line in out.splitlines() if line and not line[0].isspace()
+            and not line.startswith("<")} | roots
 
 
 def test_runtime_apt_packages_provide_every_shared_library_the_wheels_load():
@@ -247,28 +256,30 @@ def test_runtime_apt_packages_provide_every_shared_library_the_wheels_load():
     for name in locked:
         dist = metadata.distribution(name)
         vendored = {file.name for file in dist.files or []}
-        for file in dist.files or []:
-            if re.search(r"\.so(\.\d+)*$", file.name):
-                path = Path(dist.locate_file(file))
-                out = subprocess.run(["ldd", str(path)], capture_output=True, text=True).stdout
-                links = re.findall(r"^\s*(\S+) => (\S+)", out, re.M)
-                if any(OPTIONAL_FRAMEWORK_LIB.match(lib) for lib, _ in links):
-                    continue  # open3d's optional TF/PyTorch ops, loaded only by open3d.ml.*
-                for lib, resolved in links:
-                    if resolved == "not" and lib in vendored:
-                        continue  # auditwheel-vendored sibling, found through the loader's RPATH
-                    assert resolved != "not", f"{path.name}: {lib} not found on this host"
-                    if "site-packages" not in resolved:
-                        libraries.add(os.path.realpath(resolved))
+        objects = [str(dist.locate_file(f)) for f in dist.files or [] if re.search(r"\.so(\.\d+)*$", f.name)]
+        if not objects:
+            continue
+        # one ldd call per distribution; with several files it prints a "path:" header for each
+        out = subprocess.run(["ldd", *objects], capture_output=True, text=True).stdout
+        sections = re.split(r"^(\S.*):\n", out if len(objects) > 1 else f"{objects[0]}:\n{out}", flags=re.M)[1:]
+        for path, body in zip(sections[::2], sections[1::2]):
+            links = re.findall(r"^\s*(\S+) => (\S+)", body, re.M)
+            if any(OPTIONAL_FRAMEWORK_LIB.match(lib) for lib, _ in links):
+                continue  # open3d's optional TF/PyTorch ops, loaded only by open3d.ml.*
+            for lib, resolved in links:
+                if resolved == "not" and lib in vendored:
+                    continue  # auditwheel-vendored sibling, found through the loader's RPATH
+                assert resolved != "not", f"{Path(path).name}: {lib} not found on this host"
+                if "site-packages" not in resolved:
+                    libraries.add(os.path.realpath(resolved))
     assert libraries, "found no shared libraries: ldd did not run?"
     owners: dict[str, str] = {}
     for lib in sorted(libraries):
-        out = subprocess.run(["dpkg", "-S", lib], capture_output=True, text=True)
-        if out.returncode != 0:  # usrmerge: /lib/... is registered as /usr/lib/... or vice versa
-            alt = lib.replace("/usr/lib/", "/lib/", 1) if lib.startswith("/usr/lib/") else "/usr" + lib
-            out = subprocess.run(["dpkg", "-S", alt], capture_output=True, text=True)
-        assert out.returncode == 0, f"no Debian package owns {lib}"
-        owners[lib] = out.stdout.split(":")[0].strip()
+        # usrmerge: /lib/... may be registered as /usr/lib/... or the other way round
+        alt = lib.replace("/usr/lib/", "/lib/", 1) if lib.startswith("/usr/lib/") else "/usr" + lib
+        out = subprocess.run(["dpkg", "-S", lib, alt], capture_output=True, text=True).stdout
+        assert out, f"no Debian package owns {lib}"
+        owners[lib] = out.split(":")[0].strip()
     required = subprocess.run(["dpkg-query", "-W", "-f", "${Package} ${Priority}\n"],
                               capture_output=True, text=True, check=True).stdout
     base = {line.split()[0] for line in required.splitlines() if line.endswith(" required")}

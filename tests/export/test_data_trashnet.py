@@ -42,7 +42,7 @@ def test_object_mask_matches_the_drawn_object(root):
         rgb = ds.read(i)
         x0, y0, x1, y1 = trashnet_box(i)
         truth = np.zeros(rgb.shape[:2], np.uint8)
-        cv2.ellipse(truth, ((x0 + x1) / 2, (y0 + y1) / 2), ((x1 - x0), (y1 - y0)), 0, 0, 360, 1, -1)
+        cv2.ellipse(truth, ((x0 + x1) // 2, (y0 + y1) // 2), ((x1 - x0) // 2, (y1 - y0) // 2), 0, 0, 360, 1, -1)
         m = ds.mask(i, rgb)
         iou = (m & (truth > 0)).sum() / (m | (truth > 0)).sum()
         assert iou > 0.9, (i, iou)
@@ -52,7 +52,8 @@ def test_mask_without_box_uses_the_whole_photo():
     rgb = np.full((60, 40, 3), 245, np.uint8)
     rgb[10:30, 5:25] = (200, 30, 30)
     m = object_mask(rgb)
-    assert m[20, 15] and not m[50, 35] and m.sum() == 400
+    assert m[20, 15] and not m[50, 35]
+    assert m.sum() == pytest.approx(400, rel=0.05)   # the 7 px opening rounds the corners
 
 
 def test_voc_parse_errors_name_the_field():

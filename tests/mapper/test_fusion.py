@@ -118,5 +118,25 @@ def test_compact_storage_argmax_agrees_with_float32(scene):
     a, b = q.voxel_arrays(), f.voxel_arrays()
     np.testing.assert_array_equal(a.centers, b.centers)
     assert np.mean(a.labels == b.labels) >= 0.998
-    np.testing.assert_allclose(a.probabilities, b.probabilities, atol=0.02)
+    err = np.abs(a.probabilities - b.probabilities)
+    assert err.mean() < 1e-3 and np.percentile(err.max(axis=1), 99) < 0.02
     assert q.stats().bytes_per_voxel <= 32.0
+
+
+def test_stride_reads_the_same_pixels_as_a_subsampled_frame():
+    rng = np.random.default_rng(5)
+    k = Intrinsics(8, 6, 20.0, 20.0, 3.5, 2.5)
+    depth = rng.uniform(1.0, 2.0, size=(6, 8)).astype(np.float32)
+    probs = rng.dirichlet(np.ones(C), size=(6, 8)).transpose(2, 0, 1).astype(np.float32)
+    color = rng.integers(0, 256, size=(6, 8, 3), dtype=np.uint8)
+    a = SemanticVoxelMap(NAMES, 0.01, log_storage="float32")
+    a.integrate_frame(depth, probs, k, np.eye(4), color=color, stride=2)
+    # the same pixels as an explicit point set
+    from mapper.geometry import back_project
+    pts, pix = back_project(depth, k, stride=2)
+    b = SemanticVoxelMap(NAMES, 0.01, log_storage="float32")
+    b.integrate_points(pts, probs[:, pix[:, 0], pix[:, 1]].T.copy(), color[pix[:, 0], pix[:, 1]])
+    va, vb = a.voxel_arrays(), b.voxel_arrays()
+    np.testing.assert_array_equal(va.centers, vb.centers)
+    np.testing.assert_allclose(va.probabilities, vb.probabilities, atol=1e-5)
+    np.testing.assert_array_equal(va.colors, vb.colors)

@@ -11,10 +11,9 @@ from concurrent import futures
 from pathlib import Path
 
 import grpc
-import numpy as np
 import pytest
 
-from svc_fixtures import tiny_model_dir  # noqa: F401 (fixtures)
+from svc_fixtures import running, tiny_model_dir  # noqa: F401 (fixtures)
 from svc_helpers import INTRINSICS, make_settings, start_server, translation, wall_frame
 from svc_tiny_model import palette_image
 
@@ -288,8 +287,26 @@ def test_settings_precedence_cli_over_env_over_defaults(monkeypatch, tmp_path):
     assert settings.tokens == {"t1": "robot-1"} and settings.model_dir == tmp_path
     with pytest.raises(ValueError, match="tls_key_file"):
         Settings(tls_cert_file=tmp_path / "x.pem")
+    tokens_file = tmp_path / "tokens.json"
+    tokens_file.write_text('{"t2": "robot-2"}')
+    monkeypatch.setenv("MATMAP_AUTH_TOKENS_FILE", str(tokens_file))
+    assert Settings.with_overrides(auth_token="t3").tokens == {"t1": "robot-1", "t2": "robot-2", "t3": "default"}
+    tokens_file.write_text('["not", "a", "map"]')
+    with pytest.raises(ValueError, match="auth_tokens_file"):
+        Settings()
 
 
 def test_usable_cpus_respects_affinity():
     import os
     assert 1 <= usable_cpus() <= len(os.sched_getaffinity(0))
+
+
+def test_server_reflection_lists_the_services(running):
+    from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+    _, port = running
+    with grpc.insecure_channel(f"127.0.0.1:{port}") as channel:
+        stub = reflection_pb2_grpc.ServerReflectionStub(channel)
+        request = reflection_pb2.ServerReflectionRequest(list_services="")
+        response = next(iter(stub.ServerReflectionInfo(iter([request]), timeout=5)))
+    names = {s.name for s in response.list_services_response.service}
+    assert {"matmap.v1.Segmentation", "matmap.v1.Mapping", "grpc.health.v1.Health"} <= names

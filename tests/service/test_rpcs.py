@@ -211,3 +211,56 @@ def test_stream_segment_reports_bad_message_index(client):
         list(client.segmentation.StreamSegment(iter([good, bad]), timeout=10))
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
     assert "message 1" in err.value.details() and "requests[1].image.data" in err.value.details()
+
+
+def test_odometry_session_tracks_synthetic_frames(client):
+    """pose_source ODOMETRY: the server tracks the camera (mapper.odometry) from RGB-D alone."""
+    synthetic = pytest.importorskip("mapper.synthetic")
+    from mapper.geometry import Intrinsics
+
+    intrinsics = Intrinsics(160, 120, 140.0, 140.0, 79.5, 59.5)
+    scene = synthetic.make_scene(seed=0)
+    poses = synthetic.orbit_poses(40)[:3]
+    sid = client.create_session(intrinsics, pose_source="odometry", voxel_size_m=0.05)
+    responses = []
+    for pose in poses:
+        frame = scene.render(pose, intrinsics)
+        depth_mm = np.clip(np.rint(frame.depth_m * 1000), 0, 65535).astype(np.uint16)
+        responses.append(client.integrate_frame(sid, frame.rgb, depth_mm))
+    assert all(r.tracking == mapping_pb2.TRACKING_OK for r in responses)
+    assert all(r.integrated for r in responses[:1])
+    first = np.asarray(responses[0].camera_to_world.matrix).reshape(4, 4)
+    np.testing.assert_allclose(first, np.eye(4), atol=1e-9)  # odometry starts at the identity
+    # Relative motion estimated by the server matches the true relative motion.
+    true_rel = np.linalg.inv(poses[0]) @ poses[2]
+    est_rel = np.asarray(responses[2].camera_to_world.matrix).reshape(4, 4)
+    assert np.linalg.norm(est_rel[:3, 3] - true_rel[:3, 3]) < 0.03
+    client.close_session(sid)
+
+
+def test_odometry_refuses_skewed_intrinsics(client):
+    with pytest.raises(grpc.RpcError) as err:
+        client.create_session({**INTRINSICS, "skew": 0.5}, pose_source="odometry")
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "config.intrinsics.skew" in err.value.details()
+
+
+def test_tsdf_session_exports_a_material_mesh(client, tmp_path):
+    """enable_tsdf: ExportMap MESH_PLY streams a TSDF mesh coloured by material (mapper.tsdf)."""
+    synthetic = pytest.importorskip("mapper.synthetic")
+    from mapper.geometry import Intrinsics
+
+    intrinsics = Intrinsics(160, 120, 140.0, 140.0, 79.5, 59.5)
+    scene = synthetic.make_scene(seed=0)
+    sid = client.create_session(intrinsics, voxel_size_m=0.04, enable_tsdf=True)
+    for pose in synthetic.orbit_poses(4):
+        frame = scene.render(pose, intrinsics)
+        depth_mm = np.clip(np.rint(frame.depth_m * 1000), 0, 65535).astype(np.uint16)
+        assert client.integrate_frame(sid, frame.rgb, depth_mm, camera_to_world=pose).integrated
+    mesh = client.export_map(sid, "mesh_ply", chunk_bytes=64 * 1024, path=tmp_path / "mesh.ply")
+    header = mesh[:mesh.index(b"end_header")].decode()
+    faces = int(next(line.split()[-1] for line in header.splitlines() if line.startswith("element face")))
+    assert mesh.startswith(b"ply") and faces > 100
+    import open3d as o3d
+    loaded = o3d.io.read_triangle_mesh(str(tmp_path / "mesh.ply"))
+    assert len(loaded.triangles) == faces
+    client.close_session(sid)

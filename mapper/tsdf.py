@@ -1,0 +1,73 @@
+"""Optional dense geometry: a TSDF in an Open3D VoxelBlockGrid, meshed and coloured by material.
+
+The semantic map stores labels on surface voxels; the TSDF gives a watertight-looking
+surface. Mesh vertices take the dominant material of the semantic voxel they fall in
+(label 255 and grey where the semantic map has no voxel).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from mapper.geometry import Intrinsics, check_pose
+
+
+class DenseGeometry:
+    """TSDF + colour fusion (Open3D VoxelBlockGrid, 16^3 blocks, CPU)."""
+
+    def __init__(self, voxel_size_m: float = 0.01, *, block_resolution: int = 16, initial_blocks: int = 4000,
+                 max_depth: float = 4.0, trunc_voxel_multiplier: float = 8.0) -> None:
+        import open3d as o3d
+        import open3d.core as o3c
+        if not voxel_size_m > 0:
+            raise ValueError(f"voxel_size_m must be > 0, got {voxel_size_m!r}")
+        self._o3d, self._o3c = o3d, o3c
+        self.voxel_size_m = float(voxel_size_m)
+        self.max_depth = float(max_depth)
+        self.trunc = float(trunc_voxel_multiplier)
+        self.grid = o3d.t.geometry.VoxelBlockGrid(
+            ("tsdf", "weight", "color"), (o3c.float32, o3c.float32, o3c.float32), ((1,), (1,), (3,)),
+            self.voxel_size_m, block_resolution, initial_blocks, o3c.Device("CPU:0"))
+        self.frames = 0
+
+    def integrate(self, depth_m: np.ndarray, rgb: np.ndarray, intrinsics: Intrinsics, camera_to_world) -> None:
+        """depth_m float32 [H,W] metres, rgb uint8 [H,W,3], camera_to_world 4x4."""
+        o3d, o3c = self._o3d, self._o3c
+        pose = check_pose(camera_to_world)
+        if intrinsics.skew != 0:
+            raise ValueError("DenseGeometry: Open3D's TSDF has no skew term (intrinsics.skew must be 0)")
+        depth_mm = np.rint(np.nan_to_num(depth_m, nan=0.0) * 1000.0).clip(0, 65535).astype(np.uint16)
+        depth = o3d.t.geometry.Image(o3c.Tensor(depth_mm))
+        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb, dtype=np.uint8)))
+        k = o3c.Tensor(intrinsics.matrix())
+        ext = o3c.Tensor(np.linalg.inv(pose))
+        blocks = self.grid.compute_unique_block_coordinates(depth, k, ext, 1000.0, self.max_depth, self.trunc)
+        self.grid.integrate(blocks, depth, color, k, ext, 1000.0, self.max_depth, self.trunc)
+        self.frames += 1
+
+    def triangle_mesh(self, semantic_map=None, palette=None):
+        """(vertices float32 [V,3], triangles int32 [T,3], colors uint8 [V,3], labels uint8 [V])."""
+        from mapper.ply import palette_array
+        mesh = self.grid.extract_triangle_mesh().to_legacy()
+        v = np.asarray(mesh.vertices, np.float32)
+        tri = np.asarray(mesh.triangles, np.int32)
+        colors = (np.clip(np.asarray(mesh.vertex_colors), 0, 1) * 255).astype(np.uint8) if mesh.has_vertex_colors() \
+            else np.full((v.shape[0], 3), 160, np.uint8)
+        labels = np.full(v.shape[0], 255, np.uint8)
+        if semantic_map is not None and v.shape[0]:
+            idx = semantic_map.lookup(v)
+            hit = idx >= 0
+            if hit.any():
+                arr = semantic_map.voxel_arrays(idx[hit])
+                labels[hit] = arr.labels
+                pal = palette_array(palette, semantic_map.num_classes)
+                colors[hit] = pal[arr.labels]
+                colors[~hit] = 160
+        return v, tri, colors, labels
+
+    def export_mesh_ply(self, path: str | Path, semantic_map=None, palette=None) -> int:
+        """Write the mesh (coloured by material when semantic_map is given); returns triangles."""
+        from mapper.ply import write_mesh_ply
+        v, tri, colors, labels = self.triangle_mesh(semantic_map, palette)
+        return write_mesh_ply(path, v, tri, colors, labels)

@@ -1,0 +1,116 @@
+"""`matmap map DIR [--server ADDR] [--out DIR] [--voxel-size 0.02]`.
+
+Streams a recorded RGB-D sequence (TUM RGB-D or Redwood/Open3D folder, read with
+mapper.sequences) into one mapping session over gRPC (IntegrateFrames, client streaming) with
+a progress bar, then writes `map.ply` (ExportMap POINTS_PLY), `map.png` (a rendered view
+coloured by material, mapper.render) and `summary.json`. Without --server it starts a
+loopback server in this process. Frames without a file pose use server-side odometry.
+"""
+from __future__ import annotations
+
+import sys
+import io
+import json
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator, Optional
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+from tqdm import tqdm
+
+
+@contextmanager
+def loopback_server(model_dir: Optional[Path], snapshot_dir: Path, **overrides) -> Iterator[str]:
+    """A matmap server on 127.0.0.1:<free port> in this process; yields its address."""
+    from service.config import DEFAULT_MODEL_DIR, Settings
+    from service.server import create_server
+
+    settings = Settings(host="127.0.0.1", port=0, metrics_port=0, model_dir=model_dir or DEFAULT_MODEL_DIR,
+                        snapshot_dir=snapshot_dir, **overrides)
+    server, port = create_server(settings)
+    server.start(load_in_background=False)
+    if not server.state.ready.is_set():
+        server.stop()
+        raise SystemExit(f"error: the model did not load: {server.state.load_error}")
+    try:
+        yield f"127.0.0.1:{port}"
+    finally:
+        server.stop(grace_s=1.0)
+
+
+def run(folder: Path, *, server: Optional[str], token: Optional[str], out: Path, voxel_size_m: float,
+        max_frames: int = 0, model_dir: Optional[Path] = None, odometry: bool = False) -> dict:
+    from mapper.sequences import open_sequence
+
+    console = Console(width=None if sys.stdout.isatty() else 110)
+    sequence = open_sequence(folder)
+    count = len(sequence) if not max_frames else min(max_frames, len(sequence))
+    if count == 0:
+        raise SystemExit(f"error: no frames in {folder}")
+    use_odometry = odometry or not sequence.has_poses
+    out.mkdir(parents=True, exist_ok=True)
+    if server:
+        return _map(console, server, token, sequence, count, out, voxel_size_m, use_odometry)
+    with loopback_server(model_dir, out / "snapshots") as address:
+        return _map(console, address, token, sequence, count, out, voxel_size_m, use_odometry)
+
+
+def _map(console: Console, address: str, token: Optional[str], sequence, count: int, out: Path,
+         voxel_size_m: float, use_odometry: bool) -> dict:
+    from service.client import MatmapClient
+
+    with MatmapClient(address, token=token, timeout_s=None) as client:
+        client.wait_ready(120)
+        info = client.model_info()
+        sid = client.create_session(sequence.intrinsics, voxel_size_m=voxel_size_m,
+                                    pose_source="odometry" if use_odometry else "client",
+                                    name=f"matmap map {sequence.root.name}")
+        progress = tqdm(total=count, unit="frame", desc=f"mapping {sequence.root.name}")
+
+        def frames():
+            for i in range(count):
+                frame = sequence[i]
+                depth_mm = np.clip(np.rint(frame.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+                yield frame.rgb, depth_mm, None if use_odometry else frame.camera_to_world
+                progress.update(1)
+
+        t0 = time.perf_counter()
+        summary = client.integrate_frames(sid, frames(), depth_scale=1000.0)
+        elapsed_s = time.perf_counter() - t0
+        progress.close()
+        ply = client.export_map(sid, "points_ply", path=out / "map.ply")
+        voxels = np.load(io.BytesIO(client.export_map(sid, "voxels_npz")))
+        everything = client.query_box(sid, [-1e4] * 3, [1e4] * 3)
+        client.close_session(sid)
+
+    palette = [(c.r, c.g, c.b) for c in info.palette]
+    rendered = None
+    if voxels["labels"].size:
+        from mapper.render import render_points_png
+        rendered = render_points_png(out / "map.png", voxels["centers"], voxels["labels"], class_names=list(info.classes),
+                                     palette=palette, voxel_size_m=voxel_size_m,
+                                     title=f"{sequence.root.name}: {voxels['labels'].size} voxels")
+    lost = sum(1 for r in summary.responses if r.tracking == 2)
+    report = {
+        "sequence": str(sequence.root), "frames": int(summary.frames_received),
+        "frames_integrated": int(summary.frames_integrated), "tracking_lost": lost,
+        "pose_source": "odometry" if use_odometry else "file", "voxel_size_m": voxel_size_m,
+        "voxels": int(everything.voxel_count), "seconds": round(elapsed_s, 3),
+        "frames_per_s": round(summary.frames_received / elapsed_s, 3) if elapsed_s > 0 else None,
+        "ply": str(out / "map.ply"), "ply_bytes": len(ply), "png": str(rendered) if rendered else None,
+        "classes": [{"class": c.class_name, "voxels": int(c.voxel_count), "volume_m3": round(c.volume_m3, 6),
+                     "mean_posterior": round(c.mean_posterior, 4)} for c in everything.classes],
+    }
+    (out / "summary.json").write_text(json.dumps(report, indent=2))
+    table = Table(title=f"{report['frames_integrated']}/{report['frames']} frames integrated, "
+                        f"{report['voxels']} voxels, {report['frames_per_s']} frames/s")
+    for column in ("material", "voxels", "volume m3", "mean posterior"):
+        table.add_column(column, justify="left" if column == "material" else "right")
+    for row in report["classes"][:10]:
+        table.add_row(row["class"], str(row["voxels"]), f"{row['volume_m3']:.4f}", f"{row['mean_posterior']:.3f}")
+    console.print(table)
+    console.print(f"wrote {report['ply']}" + (f", {report['png']}" if rendered else "") + f", {out / 'summary.json'}")
+    return report

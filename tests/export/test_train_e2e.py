@@ -1,0 +1,90 @@
+"""A tiny end-to-end run on generated data: train all stages -> export ONNX -> matmap eval."""
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from export.data.fakes import write_smdra, write_trashnet
+
+pytest.importorskip("torch")
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    from service.cli import app
+
+    tmp = tmp_path_factory.mktemp("e2e")
+    data = tmp / "data"
+    write_smdra(data / "smdra", n_images=10)
+    write_trashnet(data / "trashnet", per_class=2)
+    out, onnx_dir = tmp / "run", tmp / "onnx"
+    result = CliRunner().invoke(app, ["train", "all", "--data", str(data), "--out", str(out), "--export",
+                                      str(onnx_dir), "--quick", "--threads", "1"])
+    assert result.exit_code == 0, result.output + repr(result.exception)
+    return app, data, out, onnx_dir
+
+
+def test_every_stage_leaves_a_checkpoint_log_and_loss_png(run):
+    _, _, out, onnx_dir = run
+    for name in ("classifier.pt", "fcn32s.pt", "fcn16s.pt", "fcn8s.pt", "crf.pt", "final.ckpt",
+                 "train_log.txt", "loss_curves.png", "history.json", "stage_times.json"):
+        assert (out / name).is_file(), name
+    hist = json.loads((out / "history.json").read_text())
+    assert set(hist) == {"classify", "fcn32s", "fcn16s", "fcn8s", "crf"}
+    assert all(len(v["loss"]) == 2 and np.isfinite(v["loss"]).all() for v in hist.values())
+    for name in ("segmenter.onnx", "fcn.onnx", "classifier.onnx"):
+        assert (onnx_dir / name).is_file()
+    assert (out / "fcn8s_alone" / "fcn.onnx").is_file()
+
+
+def test_rerun_resumes_and_skips_finished_stages(run):
+    app, data, out, _ = run
+    before = (out / "crf.pt").stat().st_mtime_ns
+    result = CliRunner().invoke(app, ["train", "all", "--data", str(data), "--out", str(out), "--quick",
+                                      "--threads", "1"])
+    assert result.exit_code == 0, result.output
+    assert (out / "crf.pt").stat().st_mtime_ns == before
+    assert "already trained" in (out / "train_log.txt").read_text()
+
+
+def test_eval_segmenter_json_and_confusion_png(run, tmp_path):
+    app, data, _, onnx_dir = run
+    for model, t in (("segmenter.onnx", "5"), ("fcn.onnx", "0")):
+        res = CliRunner().invoke(app, ["eval", "--model", str(onnx_dir / model), "--dataset", "smdra", "--root",
+                                       str(data / "smdra"), "--size", "96", "--json", "--out", str(tmp_path / model)])
+        assert res.exit_code == 0, res.output
+        m = json.loads(res.output[res.output.index("{"):])
+        assert m["crf_iterations"] == t and m["images"] == 2
+        for key in ("pixel_acc", "mean_acc", "mean_iou", "fw_iou"):
+            assert 0.0 <= m[key] <= 1.0
+        assert "tile" in m["per_class"] and "plastic" in m["per_class"]
+        assert (tmp_path / model / "confusion.png").stat().st_size > 1000
+
+
+def test_eval_classifier_accuracy_and_patch_table(run):
+    app, data, _, onnx_dir = run
+    res = CliRunner().invoke(app, ["eval", "--model", str(onnx_dir / "classifier.onnx"), "--dataset", "trashnet",
+                                   "--root", str(data / "trashnet"), "--size", "64", "--json"])
+    assert res.exit_code == 0, res.output
+    m = json.loads(res.output[res.output.index("{"):])
+    assert m["samples"] == 10 and 0.0 <= m["accuracy"] <= 1.0
+    assert set(m["per_class"]) == {"glass", "metal", "paper", "plastic"}   # cardboard counts as paper
+    res = CliRunner().invoke(app, ["eval", "--model", str(onnx_dir / "classifier.onnx"), "--dataset", "smdra",
+                                   "--root", str(data / "smdra"), "--size", "64", "--json"])
+    assert res.exit_code == 0, res.output
+    m = json.loads(res.output[res.output.index("{"):])
+    assert set(m["accuracy_by_patch_size"]) == {"56"}          # 96 px photos: only 56 px patches fit
+
+
+def test_eval_errors_are_clear(run, tmp_path):
+    app, data, _, onnx_dir = run
+    res = CliRunner().invoke(app, ["eval", "--model", str(tmp_path / "none.onnx"), "--dataset", "smdra", "--root",
+                                   str(data / "smdra")])
+    assert res.exit_code == 2 and "--model" in res.output
+    res = CliRunner().invoke(app, ["eval", "--model", str(onnx_dir / "segmenter.onnx"), "--dataset", "trashnet",
+                                   "--root", str(data / "trashnet")])
+    assert res.exit_code == 2 and "smdra or minc" in res.output
+    res = CliRunner().invoke(app, ["eval", "--model", str(onnx_dir / "segmenter.onnx"), "--dataset", "coco",
+                                   "--root", str(data)])
+    assert res.exit_code != 0

@@ -1,0 +1,99 @@
+"""Unit level: frame codecs, header size parsing, pose validation, the onnxruntime engine."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import onnx
+import pytest
+
+from svc_fixtures import tiny_model_dir  # noqa: F401 (fixture)
+from svc_tiny_model import palette_image
+
+from matmap.v1 import types_pb2
+from service import frames, validation
+from service.errors import InvalidArgument
+from service.inference import ModelError, SegmenterEngine
+
+E = types_pb2
+RNG = np.random.default_rng(0)
+RGB = RNG.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+
+
+@pytest.mark.parametrize("encoding", [E.RGB8, E.BGR8, E.PNG])
+def test_colour_round_trip_is_exact(encoding):
+    msg = frames.color_image(RGB, encoding)
+    np.testing.assert_array_equal(frames.decode_color(msg, "image", 10**7), RGB)
+
+
+def test_jpeg_and_mono8():
+    smooth = cv2.GaussianBlur(RGB, (9, 9), 3)
+    decoded = frames.decode_color(frames.color_image(smooth, E.JPEG, jpeg_quality=95), "image", 10**7)
+    assert decoded.shape == smooth.shape and np.abs(decoded.astype(int) - smooth).mean() < 4
+    grey = RGB[:, :, 0].copy()
+    mono = frames.decode_color(types_pb2.Image(width=53, height=37, encoding=E.MONO8, data=grey.tobytes()), "i", 10**7)
+    assert mono.shape == (37, 53, 3) and np.array_equal(mono[:, :, 2], grey)
+
+
+@pytest.mark.parametrize("ext,encoding", [(".png", E.PNG), (".jpg", E.JPEG)])
+def test_header_sizes(ext, encoding):
+    data = cv2.imencode(ext, RGB)[1].tobytes()
+    assert frames.compressed_size(data, encoding, "image") == (53, 37)
+
+
+def test_depth_round_trips():
+    depth_mm = RNG.integers(0, 5000, (20, 30)).astype(np.uint16)
+    for encoding in (E.DEPTH_16UC1, E.PNG):
+        msg = frames.depth_image(depth_mm, encoding, 1000.0)
+        np.testing.assert_allclose(frames.decode_depth(msg, "depth", 10**7), depth_mm / 1000.0, rtol=1e-6)
+    metres = depth_mm / 1000.0
+    metres = metres.astype(np.float32)
+    metres[0, 0], metres[0, 1], metres[0, 2] = np.nan, -1.0, np.inf
+    decoded = frames.decode_depth(frames.depth_image(metres, E.DEPTH_32FC1), "depth", 10**7)
+    assert decoded[0, 0] == decoded[0, 1] == decoded[0, 2] == 0.0
+    np.testing.assert_array_equal(decoded[1:], metres[1:])
+    tum = frames.depth_image(np.full((4, 4), 5000, np.uint16), E.DEPTH_16UC1, 5000.0)
+    np.testing.assert_allclose(frames.decode_depth(tum, "depth", 100), 1.0)
+
+
+def test_label_encodings_round_trip():
+    labels = RNG.integers(0, 23, (17, 29), dtype=np.uint8)
+    for encoding in (E.LABELS_8UC1, E.PNG):
+        np.testing.assert_array_equal(frames.decode_labels(frames.encode_labels(labels, encoding)), labels)
+
+
+def test_pose_validation_tolerates_float32_noise_and_rejects_shear():
+    angle = 0.3
+    rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    pose = np.eye(4)
+    pose[:3, :3] = rot.astype(np.float32)
+    pose[:3, 3] = (1, 2, 3)
+    np.testing.assert_allclose(validation.pose(validation.pose_message(pose), "p"), pose)
+    pose[0, 1] += 0.05  # shear
+    with pytest.raises(InvalidArgument, match="not rigid"):
+        validation.pose(validation.pose_message(pose), "p")
+
+
+def test_engine_resizes_both_ways(tiny_model_dir):
+    engine = SegmenterEngine(tiny_model_dir, threads=1)
+    assert engine.has_fcn and engine.num_classes == 23 and engine.crf_iterations == 5
+    image = np.concatenate([palette_image(0, 120, 100), palette_image(22, 120, 100)], axis=1)
+    result = engine.segment(image, working_size=(64, 48))
+    assert result.labels.shape == (120, 200) and result.probs.shape == (23, 48, 64)
+    assert np.all(result.labels[:, :90] == 0) and np.all(result.labels[:, 110:] == 22)
+    assert result.confidence().shape == (120, 200)
+    assert set(result.timings) == {"resize_ms", "inference_ms", "upsample_ms"}
+    same = engine.segment(image[:48, :64], working_size=(64, 48))  # no resize at working size
+    assert same.labels.shape == (48, 64)
+
+
+def test_engine_refuses_models_off_contract(tmp_path, tiny_model_dir):
+    with pytest.raises(ModelError, match="no segmenter model"):
+        SegmenterEngine(tmp_path)
+    model = onnx.load(str(tiny_model_dir / "segmenter.onnx"))
+    del model.metadata_props[:]
+    onnx.save(model, str(tmp_path / "segmenter.onnx"))
+    with pytest.raises(ModelError, match="metadata_props"):
+        SegmenterEngine(tmp_path)
+    (tmp_path / "segmenter.onnx").write_bytes(b"not onnx")
+    with pytest.raises(ModelError, match="cannot load"):
+        SegmenterEngine(tmp_path)
