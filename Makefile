@@ -11,7 +11,7 @@ STAMP_TOOLS := $(TOOLS_VENV)/.stamp-tools
 # torch is pinned to the CPU build on local disk; an unpinned torch would pull a CUDA build.
 TORCH_PIN := torch==2.13.0
 
-.PHONY: demo test bench protos sysdeps clean
+.PHONY: demo test bench protos lock sysdeps clean
 
 # open3d needs the system library libusb-1.0-0.
 sysdeps:
@@ -52,6 +52,10 @@ bench: sysdeps $(STAMP_DEV)
 # Regenerate the Python stubs from protos/ (tests/test_protos.py fails if they drift).
 protos: $(STAMP_DEV)
 	$(BIN)/python -m service.protogen
+
+# Re-pin the runtime image's dependency set from .venv (tests fail when the lock is stale).
+lock: $(STAMP_DEV)
+	$(BIN)/python deploy/lock_runtime.py
 
 clean:
 	rm -rf out .pytest_cache

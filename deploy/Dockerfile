@@ -28,8 +28,9 @@ RUN /opt/matmap/venv/bin/pip install --no-deps --no-build-isolation .
 RUN /opt/matmap/venv/bin/pip check
 
 # ---------------------------------------------------------------------------------------------
-# runtime: slim Python + the shared libraries the wheels load (open3d: libusb, libudev, GL/EGL
-# loaders, X11 client libs; onnxruntime/opencv: libgomp), nothing else.
+# runtime: slim Python + the shared libraries the wheels load: open3d links libusb, libudev,
+# the GL/EGL loaders and X11 client libraries (tests/deploy checks every wheel with ldd);
+# libgomp1 (OpenMP, ~0.3 MB) is linked by no locked wheel today, kept for OpenMP builds.
 FROM python:3.11-slim-bookworm AS runtime
 RUN apt-get update \
     && apt-get install -y --no-install-recommends \

@@ -128,12 +128,12 @@ def build_million_voxel_map(n_side: int = 1000, voxel_size_m: float = 0.02, seed
     return vmap
 
 
-def bench_query(repeats: int = 200) -> dict:
+def bench_query(repeats: int = 200, n_side: int = 1000) -> dict:
     t0 = time.perf_counter()
-    vmap = build_million_voxel_map()
+    vmap = build_million_voxel_map(n_side)
     build_s = time.perf_counter() - t0
     rng = np.random.default_rng(1)
-    extent = 1000 * vmap.voxel_size_m
+    extent = n_side * vmap.voxel_size_m
     res = {"map_voxels": len(vmap), "build_s": build_s}
     kinds = {
         "aabb_1m": lambda c: vmap.query_aabb(c - 0.5, c + 0.5),

@@ -6,10 +6,10 @@ only the unnormalised offset; posteriors are always recovered by a softmax).
 
 Measurement model (Kimera-Semantics style): the frame's class probabilities p (one fused
 measurement per voxel per frame: the mean over the pixels that fall into the voxel) are
-mixed with uniform by the measurement confidence c, p' = c p + (1 - c) / C, clamped to at
-least `floor` and renormalised. The floor bounds what one wrong frame can do: a voxel's
-log-odds between two classes move by at most log(1/floor) per frame, so later correct frames
-win it back.
+mixed with uniform by the measurement confidence c, p' = c p + (1 - c) / C, and clamped to
+at least `floor` (its normaliser cancels in eq. 5's Z). The floor bounds what one wrong frame
+can do: a voxel's log-odds between two classes move by at most log(1/floor) per frame, so
+later correct frames win it back.
 """
 from __future__ import annotations
 
@@ -68,11 +68,12 @@ class LogCodec:
 
     'uint8': the gap to the best class, d = max_l - l >= 0 nats, companded as
     q = round(255 * (d / log_range) ** (1/3)) (clipped to 255). The cube root spends the 256
-    levels where argmax decisions are made, near the top (step ~0.004 nats at d = 0.1,
-    ~0.47 nats at d = log_range = 40); a square root or linear code agreed less often with
-    float32 fusion on the synthetic benchmark. Beyond log_range a class is treated as log_range below the best, which only
-    forgets evidence against already hopeless classes. 'float32': normalised log-probs as is
-    (the reference fusion the quantised store is measured against).
+    levels where argmax decisions are made, near the top (step ~0.009 nats at d = 0.1,
+    ~0.47 nats at d = log_range = 40); a square-root or linear code agreed less often with
+    float32 fusion on the synthetic benchmark. Beyond log_range a class is treated as
+    log_range below the best, which only forgets evidence against already hopeless classes.
+    'float32': normalised log-probs as is (the reference the quantised store is measured
+    against).
     """
 
     kind: str = "uint8"

@@ -126,8 +126,12 @@ def query_obb(vmap, center, extent, rotation, *, min_observations: int = 1,
     half = np.abs(r) @ (ext / 2)
     idx = _candidates(vmap, c - half, c + half)
     if idx.size:
-        local = (vmap._centers(vmap.store.coords(idx)).astype(np.float64) - c) @ r
-        idx = idx[np.all(np.abs(local) <= ext / 2 + 1e-9, axis=1)]
+        d = vmap._centers(vmap.store.coords(idx)).astype(np.float64) - c
+        inside = np.ones(idx.size, bool)
+        for j in range(3):  # box axis j: |d . r[:, j]| <= ext_j / 2 (no BLAS: thin matmuls stall on busy CPUs)
+            proj = d[:, 0] * r[0, j] + d[:, 1] * r[1, j] + d[:, 2] * r[2, j]
+            inside &= np.abs(proj) <= ext[j] / 2 + 1e-9
+        idx = idx[inside]
     return _answer(vmap, idx, min_observations=min_observations, min_confidence=min_confidence,
                    return_voxels=return_voxels)
 

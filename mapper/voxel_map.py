@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from mapper.fusion import LogCodec, aggregate_frame, measurement_log_likelihood, softmax_rows
-from mapper.geometry import Intrinsics, _rays_times_depth, check_pose, valid_pixels
+from mapper.geometry import Intrinsics, check_pose, ray_table, valid_pixels
 from mapper.voxel_store import COORD_MAX, COORD_MIN, COUNT_MAX, X_OFFSET, VoxelStore, keys_to_coords, sort_keys
 
 
@@ -61,14 +61,21 @@ class VoxelArrays:
         return int(self.labels.size)
 
 
-def world_voxel_keys(points_cam: np.ndarray, pose: np.ndarray | None, voxel_size_m: float) -> np.ndarray:
-    """Sort keys (see voxel_store.sort_keys) of the voxels floor(T p / voxel_size), int64 [N].
+def camera_columns(flat: np.ndarray, depth_m: np.ndarray, k: Intrinsics) -> list[np.ndarray]:
+    """Back-projected camera coordinates (X, Y, Z) of flat pixel indices, 3 float32 [N] columns."""
+    x_n, y_n = ray_table(k)
+    z = depth_m.ravel()[flat].astype(np.float32, copy=False)
+    return [x_n[flat] * z, y_n[flat] * z, z]
+
+
+def world_voxel_keys(cols: list[np.ndarray], pose: np.ndarray | None, voxel_size_m: float) -> np.ndarray:
+    """Sort keys (see voxel_store.sort_keys) of the voxels floor(T p / voxel_size), int64 [N];
+    cols = the X, Y, Z float32 columns of the points (camera frame, or world if pose is None).
 
     Written per component on contiguous columns: numpy's thin [N,3] @ [3,3] matmul goes
     through BLAS threads and was 10x slower on a busy machine."""
-    n = points_cam.shape[0]
+    n = cols[0].shape[0]
     inv = np.float32(1.0 / voxel_size_m)
-    cols = [np.ascontiguousarray(points_cam[:, j]) for j in range(3)]
     acc = np.empty(n, np.float32)
     tmp = np.empty(n, np.float32)
     keys = np.empty(n, np.int64)
@@ -189,7 +196,7 @@ class SemanticVoxelMap:
                 color = color[::stride, ::stride]
             rows, cols = np.divmod(flat, w)
             sub_flat = (rows // stride) * probs.shape[2] + cols // stride
-            points = _rays_times_depth(flat, depth_m, intrinsics)
+            points = camera_columns(flat, depth_m, intrinsics)
             if color is not None:
                 return self._integrate(points, pose, probs_to_rows(probs, color), sub_flat, None, sub_flat,
                                        color_in_features=True)
@@ -202,7 +209,7 @@ class SemanticVoxelMap:
             row_map = np.minimum(((np.arange(h) + 0.5) * (ph / h)).astype(np.int64), ph - 1)
             col_map = np.minimum(((np.arange(w) + 0.5) * (pw / w)).astype(np.int64), pw - 1)
             prob_index = row_map[rows] * pw + col_map[cols]
-        points = _rays_times_depth(flat, depth_m, intrinsics)
+        points = camera_columns(flat, depth_m, intrinsics)
         # [C,h,w] -> [h*w,C] rows (cv2.merge: ~3x faster than a numpy transpose copy); colour
         # rides along as 3 more channels when it is on the same pixel grid (one sparse product)
         if color is not None and (ph, pw) == (h, w):
@@ -235,7 +242,8 @@ class SemanticVoxelMap:
             self.frames += 1
             return FrameStats(points=0, voxels_updated=0)
         index = np.arange(pts.shape[0])
-        return self._integrate(pts, pose, probs, index, colors, index, already_world=True)
+        cols = [np.ascontiguousarray(pts[:, j]) for j in range(3)]
+        return self._integrate(cols, pose, probs, index, colors, index, already_world=True)
 
     def _check_probs(self, probs, *, ndim: int, channel_axis: int = 0) -> np.ndarray:
         probs = np.asarray(probs)
@@ -246,7 +254,7 @@ class SemanticVoxelMap:
             probs = probs.astype(np.float32)
         return probs
 
-    def _integrate(self, points: np.ndarray, pose: np.ndarray, features: np.ndarray,
+    def _integrate(self, points: list[np.ndarray], pose: np.ndarray, features: np.ndarray,
                    prob_index: np.ndarray, colors: np.ndarray | None, color_index: np.ndarray,
                    already_world: bool = False, color_in_features: bool = False) -> FrameStats:
         keys = world_voxel_keys(points, None if already_world else pose, self.voxel_size_m)
@@ -263,7 +271,7 @@ class SemanticVoxelMap:
             mean_color = np.full((xyz_u.shape[0], 3), 128, np.uint8)
         stats = self._update(xyz_u, meas, mean_color, pose[:3, 3])
         self.frames += 1
-        return FrameStats(points=int(points.shape[0]), **stats)
+        return FrameStats(points=int(points[0].shape[0]), **stats)
 
     def _update(self, xyz: np.ndarray, meas: np.ndarray, color: np.ndarray, cam: np.ndarray) -> dict:
         store = self.store

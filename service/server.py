@@ -34,7 +34,8 @@ from service.config import Settings
 from service.inference import SegmenterEngine
 from service.limiter import Limiter
 from service.metrics import Metrics
-from service.servicers import MappingServicer, SegmentationServicer, ServiceState
+from service.mapping_servicer import MappingServicer
+from service.servicers import SegmentationServicer, ServiceState
 from service.sessions import SessionManager
 
 log = logging.getLogger(__name__)

@@ -56,6 +56,20 @@ def _tail(path: Path, chars: int = 4000) -> str:
     return path.read_text(errors="replace")[-chars:] if path.exists() else "(no log)"
 
 
+def _wheelhouse_complete() -> bool:
+    """Whether WHEELHOUSE holds a wheel of every pinned name==version of the lock."""
+    have = set()
+    for wheel in WHEELHOUSE.glob("*.whl"):
+        name, version = wheel.name.split("-")[:2]
+        have.add((re.sub(r"[-_.]+", "_", name).lower(), version))
+    for line in LOCK.read_text().splitlines():
+        if "==" in line and not line.lstrip().startswith("#"):
+            name, version = line.strip().split("==")
+            if (re.sub(r"[-_.]+", "_", name).lower(), version) not in have:
+                return False
+    return True
+
+
 @pytest.fixture(scope="session")
 def image(tmp_path_factory) -> replay.Replay:
     """The replayed image: builder stage run, runtime stage's ENV/COPY applied."""
@@ -65,13 +79,14 @@ def image(tmp_path_factory) -> replay.Replay:
     assert builder.base == runtime.base == "python:3.11-slim-bookworm"
     assert sys.version_info[:2] == (3, 11), "the image runs CPython 3.11; so must this test"
     WHEELHOUSE.mkdir(parents=True, exist_ok=True)
-    log = tmp_path_factory.mktemp("logs") / "pip-download.log"
-    with log.open("w") as out:
-        result = subprocess.run(
-            [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
-             "--progress-bar", "off", "-r", str(LOCK), "-d", str(WHEELHOUSE)],
-            stdout=out, stderr=subprocess.STDOUT, timeout=1800)
-    assert result.returncode == 0, f"pip download failed:\n{_tail(log)}"
+    if not _wheelhouse_complete():  # a full mirror needs no index (works offline)
+        log = tmp_path_factory.mktemp("logs") / "pip-download.log"
+        with log.open("w") as out:
+            result = subprocess.run(
+                [sys.executable, "-m", "pip", "download", "--no-deps", "--only-binary=:all:",
+                 "--progress-bar", "off", "-r", str(LOCK), "-d", str(WHEELHOUSE)],
+                stdout=out, stderr=subprocess.STDOUT, timeout=1800)
+        assert result.returncode == 0, f"pip download failed:\n{_tail(log)}"
     root = tmp_path_factory.mktemp("image")
     state = replay.Replay(root=root, context=REPO_ROOT,
                           base_path=f"{_base_python_dir()}:/usr/local/bin:/usr/bin:/bin",

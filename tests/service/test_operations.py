@@ -66,7 +66,7 @@ def test_health_not_serving_until_model_loaded_then_serving_then_draining(server
         gate.wait(20)
         return SegmenterEngine(settings.model_dir, threads=1)
 
-    server, port = server_factory(engine_factory=gated, wait=False, drain_notice_s=0.8)
+    server, port = server_factory(engine_factory=gated, wait=False, drain_notice_s=2.0)
     with MatmapClient(f"127.0.0.1:{port}") as client:
         assert client.health() == "NOT_SERVING"
         assert client.health("matmap.v1.Mapping") == "NOT_SERVING"
@@ -194,22 +194,28 @@ def test_tls_server_only(server_factory, certs):
 
 
 def test_over_capacity_gets_resource_exhausted_fast(server_factory):
-    delay = 0.6
+    delay = 1.0
     server, port = server_factory(engine_factory=slow_factory(delay), max_concurrent_requests=1, max_queue=1)
     image = palette_image(0, 20, 20)
     outcomes = []
+    clients = [MatmapClient(f"127.0.0.1:{port}") for _ in range(6)]
+    for c in clients:
+        c.wait_ready(10)  # connected before the race starts
+    start = threading.Barrier(6)
 
-    def call():
-        with MatmapClient(f"127.0.0.1:{port}") as client:
-            t0 = time.perf_counter()
-            try:
-                client.segment(image)
-                outcomes.append(("OK", time.perf_counter() - t0))
-            except grpc.RpcError as exc:
-                outcomes.append((exc.code().name, time.perf_counter() - t0))
+    def call(client):
+        start.wait()
+        t0 = time.perf_counter()
+        try:
+            client.segment(image)
+            outcomes.append(("OK", time.perf_counter() - t0))
+        except grpc.RpcError as exc:
+            outcomes.append((exc.code().name, time.perf_counter() - t0))
 
     with futures.ThreadPoolExecutor(6) as pool:
-        list(pool.map(lambda _: call(), range(6)))
+        list(pool.map(call, clients))
+    for c in clients:
+        c.close()
     codes = sorted(code for code, _ in outcomes)
     assert codes.count("OK") == 2 and codes.count("RESOURCE_EXHAUSTED") == 4, outcomes
     rejected = [s for code, s in outcomes if code == "RESOURCE_EXHAUSTED"]
