@@ -182,3 +182,38 @@ def _crf_summary(segmenter) -> dict:
     return {"grid_stride": crf.grid_stride, "window": crf.window, "spatial_radius": crf.spatial_radius,
             "theta_alpha": round(crf.theta_alpha.item(), 4), "theta_beta": round(crf.theta_beta.item(), 4),
             "theta_gamma": round(crf.theta_gamma.item(), 4)}
+
+
+class CrfContract(nn.Module):
+    """The CRF alone (benchmarks, oracle comparisons): `logits` float32 [N,C,H,W] + `image` uint8
+    [N,H,W,3] -> (`labels` uint8 [N,H,W], `probs` float32 [N,C,H,W])."""
+
+    def __init__(self, crf: nn.Module):
+        super().__init__()
+        self.crf = crf
+
+    def forward(self, logits: torch.Tensor, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        from export.models.crf_rnn import upsample_probs
+
+        x = image.permute(0, 3, 1, 2).to(torch.float32)
+        probs = upsample_probs(self.crf(x, logits=logits), x.shape[-2:])
+        return probs.argmax(dim=1).to(torch.uint8), probs
+
+
+def export_crf(crf: nn.Module, path: str | Path, *, example_size: tuple[int, int] = (96, 120)) -> Path:
+    """Write a CrfContract graph (no metadata contract: it is not a deployable model)."""
+    import onnx
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    logits = torch.randn(1, crf.num_classes, *example_size)
+    image = torch.randint(0, 256, (1, *example_size, 3), dtype=torch.uint8)
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(CrfContract(crf).eval(), (logits, image), str(path), input_names=["logits", "image"],
+                          output_names=["labels", "probs"], opset_version=OPSET, do_constant_folding=True,
+                          dynamic_axes={"logits": {0: "N", 2: "H", 3: "W"}, "image": {0: "N", 1: "H", 2: "W"},
+                                        "labels": {0: "N", 1: "H", 2: "W"}, "probs": {0: "N", 2: "H", 3: "W"}},
+                          dynamo=False)
+    onnx.checker.check_model(str(path))
+    return path

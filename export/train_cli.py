@@ -43,14 +43,24 @@ def classify_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path =
                      epochs: int = typer.Option(4, min=1), iters_per_epoch: int = typer.Option(80, min=1),
                      size: int = typer.Option(192, min=32, help="Input side in px."),
                      batch_size: int = typer.Option(16, min=1), seed: int = typer.Option(0),
-                     threads: int = typer.Option(2, min=1), quick: bool = typer.Option(False, "--quick")):
+                     threads: int = typer.Option(2, min=1), quick: bool = typer.Option(False, "--quick"),
+                     init_from: Optional[Path] = typer.Option(None, help="Continue from this classifier.pt "
+                                                              "(its epochs count; the LR schedule restarts)."),
+                     trashnet_share: Optional[float] = typer.Option(None, min=0.0, max=1.0,
+                                                                    help="Share of each batch from TrashNet; the "
+                                                                    "rest SMDRA:texture 3:1.")):
     """Stage 1: ImageNet EfficientNet-Lite0 -> 23-class material patch classifier (classifier.pt)."""
     _check_data(data)
     from export.train.classify import ClassifierConfig, train_classifier
 
     over = _quick_overrides(quick)[0] or {"epochs": epochs, "iters_per_epoch": iters_per_epoch, "size": size,
                                           "batch_size": batch_size}
-    train_classifier(ClassifierConfig(data_root=data, out_dir=out, seed=seed, threads=threads, **over))
+    if trashnet_share is not None:
+        rest = 1.0 - trashnet_share
+        over["source_shares"] = {"trashnet": trashnet_share, "smdra": round(0.75 * rest, 6),
+                                "texture": round(0.25 * rest, 6)}
+    train_classifier(ClassifierConfig(data_root=data, out_dir=out, seed=seed, threads=threads, init_from=init_from,
+                                      **over))
 
 
 @train_app.command("fcn")

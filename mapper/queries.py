@@ -75,7 +75,7 @@ def _answer(vmap, idx: np.ndarray, *, min_observations: int, min_confidence: flo
         return RegionAnswer(0, [], None, None, 0.0, 0.0, vmap.voxel_arrays(idx) if return_voxels else None)
     # posteriors from log-probabilities l (shifted so max l = 0): p = exp(l) / Z,
     # confidence of the MAP class = 1 / Z, entropy = log Z - sum p l
-    logp = vmap.codec.decode(store.logp[idx])
+    logp = vmap.codec.decode(np.take(store.logp, idx, axis=0))
     if vmap.codec.kind == "float32":
         logp = logp - logp.max(axis=1, keepdims=True)
     e = np.exp(logp)

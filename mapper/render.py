@@ -14,14 +14,29 @@ from mapper.geometry import Intrinsics
 from mapper.ply import palette_array
 
 
-def default_view(centers: np.ndarray, width: int, height: int) -> tuple[np.ndarray, Intrinsics]:
-    """An elevated three-quarter view that frames all points."""
+def default_view(centers: np.ndarray, width: int, height: int,
+                 camera_poses=None) -> tuple[np.ndarray, Intrinsics]:
+    """A view that frames all points: behind and above the recording cameras when their
+    camera-to-world poses are given (up = the cameras' mean -y axis, so any world convention
+    works), else an elevated three-quarter view of a z-up world."""
     from mapper.synthetic import look_at
-    lo, hi = centers.min(0), centers.max(0)
+    lo, hi = np.percentile(centers, 1, axis=0), np.percentile(centers, 99, axis=0)
     c = (lo + hi) / 2
     diag = float(np.linalg.norm(hi - lo)) or 1.0
-    eye = c + np.array([-0.55, -0.75, 0.65]) / np.linalg.norm([-0.55, -0.75, 0.65]) * diag * 1.05
-    up = (0.0, 0.0, 1.0) if abs(eye[2] - c[2]) < 0.99 * np.linalg.norm(eye - c) else (0.0, 1.0, 0.0)
+    poses = [np.asarray(p, np.float64) for p in (camera_poses or []) if p is not None]
+    if poses:
+        pos = np.mean([p[:3, 3] for p in poses], axis=0)
+        fwd = np.mean([p[:3, 2] for p in poses], axis=0)
+        up = -np.mean([p[:3, 1] for p in poses], axis=0)
+        fwd /= np.linalg.norm(fwd) or 1.0
+        up /= np.linalg.norm(up) or 1.0
+        eye = pos - fwd * 0.4 * diag + up * 0.5 * diag
+    else:
+        up = np.array([0.0, 0.0, 1.0])
+        eye = c + np.array([-0.55, -0.75, 0.65]) / np.linalg.norm([-0.55, -0.75, 0.65]) * diag * 1.05
+    d = (c - eye) / np.linalg.norm(c - eye)
+    if abs(float(d @ up)) > 0.99:  # looking straight along up: pick another up
+        up = np.array([0.0, 1.0, 0.0]) if abs(up[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
     f = 0.9 * width
     return look_at(eye, c, up), Intrinsics(width, height, f, f, width / 2 - 0.5, height / 2 - 0.5)
 
@@ -78,8 +93,10 @@ def legend(class_names, palette: np.ndarray, counts: np.ndarray, height: int, wi
 def render_map_png(voxel_map, path, *, camera_to_world: np.ndarray | None = None,
                    intrinsics: Intrinsics | None = None, width: int = 960, height: int = 720,
                    with_rgb_panel: bool = True, min_observations: int = 1, palette=None,
-                   title: str | None = None) -> Path:
-    """Write a PNG: the map coloured by material (and, beside it, by observed colour) + legend."""
+                   title: str | None = None, camera_poses=None) -> Path:
+    """Write a PNG: the map coloured by material (and, beside it, by observed colour) + legend.
+    The view: camera_to_world + intrinsics if given, else default_view (pass the sequence's
+    camera_poses, e.g. MappingResult.poses, for a view from behind the cameras)."""
     path = Path(path)
     v = voxel_map.voxel_arrays()
     keep = v.observations >= min_observations
@@ -87,7 +104,7 @@ def render_map_png(voxel_map, path, *, camera_to_world: np.ndarray | None = None
         raise ValueError("render_map_png: the map has no voxels to draw")
     centers, labels, colors = v.centers[keep], v.labels[keep], v.colors[keep]
     if camera_to_world is None or intrinsics is None:
-        camera_to_world, intrinsics = default_view(centers, width, height)
+        camera_to_world, intrinsics = default_view(centers, width, height, camera_poses)
     pal = palette_array(palette, voxel_map.num_classes)
     panels = [splat(centers, pal[labels], voxel_map.voxel_size_m, camera_to_world, intrinsics)]
     if with_rgb_panel:
@@ -105,7 +122,7 @@ def render_map_png(voxel_map, path, *, camera_to_world: np.ndarray | None = None
 
 def render_points_png(path, centers: np.ndarray, labels: np.ndarray, *, class_names, palette=None,
                       voxel_size_m: float | None = None, width: int = 960, height: int = 720,
-                      title: str | None = None) -> Path:
+                      title: str | None = None, camera_poses=None) -> Path:
     """Render labelled points (e.g. an exported map: centres float [N,3], labels uint8 [N])
     coloured by material, with a legend, from the default view. Returns the path."""
     path = Path(path)
@@ -119,7 +136,7 @@ def render_points_png(path, centers: np.ndarray, labels: np.ndarray, *, class_na
         d = np.abs(np.diff(np.sort(centers[:, 0])))
         d = d[d > 1e-6]
         voxel_size_m = float(np.median(d)) if d.size else 0.02
-    pose, k = default_view(centers, width, height)
+    pose, k = default_view(centers, width, height, camera_poses)
     valid = (labels >= 0) & (labels < c)
     img = splat(centers[valid], pal[labels[valid]], voxel_size_m, pose, k)
     counts = np.bincount(labels[valid], minlength=c)

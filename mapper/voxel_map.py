@@ -279,10 +279,14 @@ class SemanticVoxelMap:
         hit = index >= 0
         idx = index[hit]
         if idx.size:
-            store.logp[idx] = self.codec.encode(self.codec.decode(store.logp[idx]) + meas[hit])
+            # np.take(axis=0): ~5x faster than fancy-indexing rows here
+            old = self.codec.decode(np.take(store.logp, idx, axis=0))
+            old += meas[hit]
+            store.logp[idx] = self.codec.encode(old)
             n_old = store.count[idx].astype(np.int32)
             w_old = np.minimum(n_old, 255).astype(np.float32)[:, None]
-            store.color[idx] = np.rint((store.color[idx] * w_old + color[hit]) / (w_old + 1)).astype(np.uint8)
+            store.color[idx] = np.rint((np.take(store.color, idx, axis=0) * w_old + color[hit]) / (w_old + 1)
+                                       ).astype(np.uint8)
             store.count[idx] = np.minimum(n_old + 1, COUNT_MAX).astype(np.uint8)
         new = np.flatnonzero(~hit)
         refused = evicted = 0
@@ -318,7 +322,7 @@ class SemanticVoxelMap:
         """Per-voxel arrays for the given voxel indices (all voxels if None)."""
         store = self.store
         sel = slice(None) if index is None else np.asarray(index, np.int64)
-        post = softmax_rows(self.codec.decode(store.logp[sel]))
+        post = softmax_rows(self.codec.decode(store.logp[sel] if index is None else np.take(store.logp, sel, axis=0)))
         labels = post.argmax(axis=1).astype(np.uint8)
         return VoxelArrays(centers=self._centers(store.coords(None if index is None else sel)),
                            labels=labels, confidence=post[np.arange(labels.size), labels],

@@ -57,6 +57,16 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+# Preferred execution providers, best first; only those this onnxruntime build has are used
+# (onnxruntime-gpu in deploy/Dockerfile.gpu has CUDA; the CPU wheel has only the CPU one).
+PREFERRED_PROVIDERS = ("CUDAExecutionProvider", "CPUExecutionProvider")
+
+
+def available_providers() -> list[str]:
+    have = set(ort.get_available_providers())
+    return [p for p in PREFERRED_PROVIDERS if p in have] or ["CPUExecutionProvider"]
+
+
 class _Model:
     """One ONNX file checked against the contract."""
 
@@ -67,7 +77,7 @@ class _Model:
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         try:
-            self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+            self.session = ort.InferenceSession(str(path), options, providers=available_providers())
         except Exception as exc:  # onnxruntime raises several private types
             raise ModelError(f"{path}: onnxruntime cannot load it: {exc}") from exc
         inputs = {i.name: i for i in self.session.get_inputs()}
@@ -79,6 +89,7 @@ class _Model:
         self.path = path
         self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
         self.sha256 = _sha256(path)
+        self.providers = list(self.session.get_providers())
 
     def run(self, batch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         labels, probs = self.session.run(["labels", "probs"], {"image": batch})
@@ -104,6 +115,7 @@ class SegmenterEngine:
         self.arch = self.metadata.get("arch", "")
         self.training = self.metadata.get("training", "")
         self.model_sha256 = self._crf.sha256
+        self.providers = self._crf.providers
         self.model_path = segmenter
         log.info("model loaded", extra={"fields": {"model": str(segmenter), "threads": self.threads,
                                                     "classes": len(self.classes), "fcn": self.has_fcn}})

@@ -104,7 +104,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         self._decode(prepared, timings)
         _check_deadline(context, "inference")
         with self.state.metrics.time_stage("inference", timings):
-            result = self.state.engine.segment(prepared.rgb, working_size=self.segmentation._working_size(options),
+            result = self.state.engine.segment(prepared.rgb, working_size=self.segmentation.working_size(options),
                                                with_crf=not options.disable_crf)
         depth_h, depth_w = prepared.depth_m.shape
         rgb_at_depth = prepared.rgb if prepared.rgb.shape[:2] == (depth_h, depth_w) else \

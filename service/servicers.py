@@ -130,7 +130,7 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
         self.state = state
 
     # --------------------------------------------------------------------------- helpers
-    def _working_size(self, options: segmentation_pb2.SegmentOptions) -> tuple[int, int]:
+    def working_size(self, options: segmentation_pb2.SegmentOptions) -> tuple[int, int]:
         s = self.state.settings
         return (options.working_width or s.working_width, options.working_height or s.working_height)
 
@@ -150,7 +150,7 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
             with self.state.metrics.time_stage("decode", timings):
                 rgb = frames.decode_color(request.image, f"{field_prefix}image", self.state.settings.max_pixels)
             with self.state.metrics.time_stage("inference", timings):
-                result = engine.segment(rgb, working_size=self._working_size(request.options),
+                result = engine.segment(rgb, working_size=self.working_size(request.options),
                                         with_crf=not request.options.disable_crf)
         with self.state.metrics.time_stage("encode", timings):
             response = segment_response(result, request.options, engine.num_classes)
@@ -203,7 +203,7 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
             working_width=s.working_width, working_height=s.working_height, max_pixels=s.max_pixels,
             training=engine.training, server_version=SERVER_VERSION,
             onnxruntime_version=onnxruntime.__version__, model_sha256=engine.model_sha256,
-            execution_providers=["CPUExecutionProvider"])
+            execution_providers=engine.providers)
 
 
 def segment_response(result: SegmentResult, options: segmentation_pb2.SegmentOptions,

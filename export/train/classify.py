@@ -42,6 +42,8 @@ class ClassifierConfig:
     # share of each batch per source (class-balanced inside a source): TrashNet objects,
     # SMDRA surface patches, texture patches
     source_shares: dict = field(default_factory=lambda: {"trashnet": 0.6, "smdra": 0.3, "texture": 0.1})
+    ckpt_name: str = "classifier.pt"
+    init_from: Path | None = None     # a classifier checkpoint to continue from (its epoch count carries on)
 
 
 def freeze_early(backbone: torch.nn.Module, blocks: int) -> list[torch.nn.Module]:
@@ -67,32 +69,42 @@ def train_classifier(cfg: ClassifierConfig):
 
     rng = setup_torch(cfg.threads, cfg.seed)
     log = get_logger(cfg.out_dir)
-    ckpt_path = cfg.out_dir / "classifier.pt"
+    ckpt_path = cfg.out_dir / cfg.ckpt_name
+    stage = STAGE if cfg.ckpt_name == "classifier.pt" else Path(cfg.ckpt_name).stem
     model = build_classifier(num_classes=23, pretrained=cfg.pretrained)
     frozen = freeze_early(model.backbone, cfg.frozen_blocks)
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     history = History(cfg.out_dir)
     start_epoch = 0
+    init_epochs = 0   # epochs done in the init_from checkpoint (their losses live under "classify")
+    if cfg.init_from is not None:
+        init_state = load_checkpoint(Path(cfg.init_from))
+        init_epochs = init_state["epoch"] if init_state else 0
     state = load_checkpoint(ckpt_path)
+    if state is None and cfg.init_from is not None:
+        state = load_checkpoint(Path(cfg.init_from))
+        if state is None:
+            raise FileNotFoundError(f"init_from: no classifier checkpoint at {cfg.init_from}")
     if state is not None:
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         start_epoch = state["epoch"]
         rng.bit_generator.state = state["rng"]
-        history.truncate(STAGE, "loss", start_epoch * cfg.iters_per_epoch)
-        log.info("classify: resumed from %s at epoch %d", ckpt_path, start_epoch)
+        history.truncate(stage, "loss", (start_epoch - init_epochs) * cfg.iters_per_epoch)
+        log.info("%s: resumed from %s at epoch %d", stage, ckpt_path if ckpt_path.is_file() else cfg.init_from,
+                 start_epoch)
     else:
-        history.truncate(STAGE, "loss", 0)
+        history.truncate(stage, "loss", 0)
     if start_epoch >= cfg.epochs:
-        log.info("classify: already trained (%d epochs), skipping", start_epoch)
+        log.info(f"{stage}: already trained (%d epochs), skipping", start_epoch)
         return model.eval(), ckpt_path
 
     data = ClassifierSamples.build(cfg.data_root, rng, size=cfg.size, max_trashnet=cfg.max_trashnet,
                                    smdra_points_per_class=cfg.smdra_points_per_class,
                                    texture_entries=cfg.texture_entries)
     counts = {int(c): int(n) for c, n in zip(*np.unique(data.labels, return_counts=True))}
-    log.info("classify: %d entries, per MINC class %s; config %s", len(data.entries), counts,
+    log.info(stage + ": %d entries, per MINC class %s; config %s", len(data.entries), counts,
              {k: str(v) for k, v in asdict(cfg).items()})
     probs = mixed_weights(data.labels, data.sources, cfg.source_shares)
     total = cfg.epochs * cfg.iters_per_epoch
@@ -101,7 +113,7 @@ def train_classifier(cfg: ClassifierConfig):
         model.train()
         for m in frozen:
             m.eval()
-        bar = tqdm(range(cfg.iters_per_epoch), desc=f"classify epoch {epoch + 1}/{cfg.epochs}")
+        bar = tqdm(range(cfg.iters_per_epoch), desc=f"{stage} epoch {epoch + 1}/{cfg.epochs}")
         running = []
         for it in bar:
             step = epoch * cfg.iters_per_epoch + it
@@ -117,12 +129,12 @@ def train_classifier(cfg: ClassifierConfig):
             loss.backward()
             opt.step()
             running.append(loss.item())
-            history.add(STAGE, "loss", running[-1])
+            history.add(stage, "loss", running[-1])
             bar.set_postfix(loss=f"{np.mean(running[-20:]):.3f}")
         save_checkpoint(ckpt_path, model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch + 1,
                         rng=rng.bit_generator.state, config=asdict(cfg))
         history.save()
-        log.info("classify: epoch %d/%d mean loss %.4f, %.0f s so far", epoch + 1, cfg.epochs,
+        log.info(stage + ": epoch %d/%d mean loss %.4f, %.0f s so far", epoch + 1, cfg.epochs,
                  float(np.mean(running)), timer.seconds)
     return model.eval(), ckpt_path
 

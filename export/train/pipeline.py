@@ -22,6 +22,10 @@ TRAINING_LINE = ("matmap staged recipe on ../shared/data: ImageNet EfficientNet-
                  "SMDRA every 5th image by id, TrashNet val")
 
 
+FINAL_CLASSIFIER_EPOCHS = 10
+FINAL_CLASSIFIER_SHARES = {"trashnet": 0.8, "smdra": 0.15, "texture": 0.05}
+
+
 @dataclass
 class RecipeConfig:
     data_root: Path
@@ -31,6 +35,10 @@ class RecipeConfig:
     classifier: dict = field(default_factory=dict)    # ClassifierConfig overrides
     segmenter: dict = field(default_factory=dict)     # SegmenterConfig overrides
     schedules: dict[str, StageSchedule] = field(default_factory=default_schedules)
+    # The shipped classifier keeps training after the FCN took its backbone (warm restart of the
+    # cosine schedule, more TrashNet per batch): out_dir/classifier_final/classifier.pt.
+    final_classifier_epochs: int = FINAL_CLASSIFIER_EPOCHS
+    final_classifier_shares: dict = field(default_factory=lambda: dict(FINAL_CLASSIFIER_SHARES))
 
 
 def run_all(cfg: RecipeConfig) -> Path:
@@ -59,6 +67,11 @@ def run_all(cfg: RecipeConfig) -> Path:
     prev, data = classifier, None
     for stage in FCN_STAGES + ("crf",):
         prev, _, data = timed(stage, lambda s=stage, p=prev, d=data: train_stage(s, scfg, p, d))
+    if cfg.final_classifier_epochs > ccfg.epochs:
+        fcfg = ClassifierConfig(**{**ccfg.__dict__, "out_dir": out / "classifier_final",
+                                   "epochs": cfg.final_classifier_epochs, "init_from": out / "classifier.pt",
+                                   "source_shares": cfg.final_classifier_shares})
+        classifier, _ = timed("classify_final", lambda: train_classifier(fcfg))
     final = out / "final.ckpt"
     save_checkpoint(final, segmenter=prev, classifier=classifier,
                     training=TRAINING_LINE.format(t=prev.crf_iterations),

@@ -34,8 +34,8 @@ class StageSchedule:
 
 
 def default_schedules() -> dict[str, StageSchedule]:
-    return {"fcn32s": StageSchedule(1, 30, 1e-3), "fcn16s": StageSchedule(1, 30, 1e-3),
-            "fcn8s": StageSchedule(5, 50, 1e-3), "crf": StageSchedule(2, 40, 2e-4)}
+    return {"fcn32s": StageSchedule(1, 60, 1e-3), "fcn16s": StageSchedule(1, 60, 1e-3),
+            "fcn8s": StageSchedule(16, 50, 1e-3), "crf": StageSchedule(5, 40, 2e-4)}
 
 
 @dataclass

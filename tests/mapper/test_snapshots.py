@@ -9,11 +9,11 @@ from mapper.persistence import MAGIC, SnapshotError
 from mapper.voxel_map import SemanticVoxelMap
 
 
-@pytest.fixture
-def filled_map():
+@pytest.fixture(params=["uint8", "float32"])
+def filled_map(request):
     rng = np.random.default_rng(0)
     m = SemanticVoxelMap(MINC_CLASSES, 0.05, probability_floor=2e-3, measurement_confidence=0.8,
-                         max_voxels=50000)
+                         max_voxels=50000, log_storage=request.param)
     for _ in range(3):
         pts = rng.uniform(-2, 2, size=(4000, 3))
         probs = rng.dirichlet(np.ones(23) * 0.3, size=4000).astype(np.float32)
@@ -27,10 +27,10 @@ def test_round_trip_is_exact(filled_map, tmp_path):
     filled_map.save(path)
     assert [p.name for p in path.parent.iterdir()] == ["a.map"]  # no temp file left behind
     loaded = SemanticVoxelMap.load(path)
-    for name in ("slab_x", "slab_start", "yz", "logp", "color", "count"):
+    for name in ("slab_x", "slab_start", "yz", "logp", "color", "count", "block_keys", "block_count"):
         a, b = getattr(filled_map.store, name), getattr(loaded.store, name)
         assert a.dtype == b.dtype and np.array_equal(a, b), name
-    assert loaded.class_names == filled_map.class_names
+    assert loaded.class_names == filled_map.class_names and loaded.codec == filled_map.codec
     assert (loaded.voxel_size_m, loaded.probability_floor, loaded.measurement_confidence, loaded.max_voxels,
             loaded.frames) == (0.05, 2e-3, 0.8, 50000, 3)
     q1 = filled_map.query_sphere([0, 0, 0], 1.0)
