@@ -258,6 +258,27 @@ def bench_odometry() -> dict:
     return out
 
 
+def bench_odometry_synthetic(frames: int = 12, width: int = 320, height: int = 240) -> dict:
+    """Drift of frame-to-keyframe odometry along a synthetic orbit (exact ground-truth poses)."""
+    from mapper.geometry import Intrinsics
+    from mapper.odometry import OdometryTracker, trajectory_errors
+    from mapper.synthetic import make_scene, orbit_poses
+    k = Intrinsics(width, height, 0.82 * width, 0.82 * width, width / 2 - 0.5, height / 2 - 0.5)
+    scene = make_scene(0)
+    poses = orbit_poses(frames, arc_deg=40.0)
+    tracker = OdometryTracker(k, initial_pose=poses[0])
+    est, ok = [], []
+    for p in poses:
+        f = scene.render(p, k)
+        r = tracker.track(f.rgb, f.depth_m)
+        est.append(r.camera_to_world)
+        ok.append(r.success)
+    out = trajectory_errors(est, poses)
+    out.update({"sequence": f"synthetic orbit, {frames} frames over 40 deg, {width}x{height}",
+                "tracked": int(sum(ok)), "keyframes": tracker.keyframes})
+    return out
+
+
 def run(progress: bool = True, quick: bool = False, artifacts_dir: Path | None = None) -> dict:
     """All mapper benchmarks; artifacts_dir (optional) receives fusion_map_view.png."""
     t0 = time.perf_counter()
@@ -271,6 +292,7 @@ def run(progress: bool = True, quick: bool = False, artifacts_dir: Path | None =
     out["memory"] = fusion.pop("memory")
     out["fusion"] = fusion
     out["odometry"] = bench_odometry()
+    out["odometry_synthetic"] = bench_odometry_synthetic(frames=6 if quick else 12)
     out["targets_met"] = {
         "integrate_ratio_le_1": out["integrate"]["ratio_median"] <= 1.0,
         "query_median_le_5ms": out["query"]["aabb_1m"]["median_ms"] <= 5.0,

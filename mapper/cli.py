@@ -51,4 +51,8 @@ def _print_summary(r: dict) -> None:
     o = r["odometry"]
     if "skipped" not in o:
         t.add_row("odometry ATE final (m) / rot (deg)", f"{o['ate_final_m']:.4f} / {o['rot_final_deg']:.3f}", "report")
+    s = r.get("odometry_synthetic")
+    if s:
+        t.add_row("synthetic-orbit odometry ATE final (m) / rot (deg)",
+                  f"{s['ate_final_m']:.4f} / {s['rot_final_deg']:.3f}", "report")
     Console().print(t)

@@ -272,6 +272,13 @@ class MatmapClient:
                                         **self._kw(session_id))
         return info.session_id
 
+    def resume_session(self, session_id: str) -> str:
+        """Load the latest snapshot of `session_id` under the same id, on whichever replica the
+        `x-matmap-session` hash routes to now (after a pod loss, drain or idle eviction)."""
+        info = self.mapping.LoadSession(mapping_pb2.LoadSessionRequest(session_id=session_id),
+                                        **self._kw(session_id))
+        return info.session_id
+
     def close_session(self, session_id: str, *, save: bool = False) -> str:
         """Returns the snapshot id when save=True, else ''."""
         return self.mapping.CloseSession(mapping_pb2.CloseSessionRequest(session_id=session_id, save=save),

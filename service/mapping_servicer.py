@@ -292,7 +292,8 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
     @_rpc("LoadSession")
     def LoadSession(self, request, context):
         sessions = self.state.require_sessions()
-        validation.snapshot_id(request.snapshot_id)
+        if request.snapshot_id or not request.session_id:
+            validation.snapshot_id(request.snapshot_id)
         requested = valid_requested_id(request.session_id)
         session = sessions.load(request.snapshot_id, self._owner(context), requested)
         self._refresh_gauges()

@@ -25,7 +25,7 @@ import numpy as np
 from google.protobuf import json_format
 
 from matmap.v1 import mapping_pb2
-from service.errors import AlreadyExists, FailedPrecondition, Internal, NotFound, ResourceExhausted
+from service.errors import AlreadyExists, FailedPrecondition, Internal, InvalidArgument, NotFound, ResourceExhausted
 from service.validation import SESSION_ID_RE
 
 log = logging.getLogger(__name__)
@@ -222,12 +222,32 @@ class SessionManager:
         }
         _atomic_write(self.snapshot_dir / f"{snapshot_id}.map", data)
         _atomic_write(self.snapshot_dir / f"{snapshot_id}.json", json.dumps(meta, indent=1).encode())
+        # Written last: the pointer only ever names a complete snapshot.
+        self._latest_path(session.session_id).parent.mkdir(exist_ok=True)
+        _atomic_write(self._latest_path(session.session_id), json.dumps({"snapshot_id": snapshot_id}).encode())
         log.info("session saved", extra={"fields": {"session": session.session_id, "snapshot": snapshot_id,
                                                     "bytes": len(data)}})
         return snapshot_id
 
+    def _latest_path(self, session_id: str) -> Path:
+        return self.snapshot_dir / "latest" / f"{session_id}.json"
+
+    def latest_snapshot(self, session_id: str) -> str:
+        """Id of the newest snapshot of a session id (NOT_FOUND when it was never saved)."""
+        try:
+            return str(json.loads(self._latest_path(session_id).read_text())["snapshot_id"])
+        except FileNotFoundError:
+            raise NotFound(f"session_id {session_id}: no snapshot of this session") from None
+        except (OSError, ValueError, KeyError) as exc:
+            raise FailedPrecondition(f"session_id {session_id}: unreadable snapshot pointer ({exc})") from exc
+
     def load(self, snapshot_id: str, owner: str, requested_id: str = "") -> Session:
-        """A new session from a snapshot of the same owner (others get NOT_FOUND)."""
+        """A new session from a snapshot of the same owner (others get NOT_FOUND). With no
+        snapshot_id, the latest snapshot of requested_id (resume after a pod moved)."""
+        if not snapshot_id:
+            if not requested_id:
+                raise InvalidArgument("snapshot_id", "is required unless session_id names a saved session")
+            snapshot_id = self.latest_snapshot(requested_id)
         meta_path = self.snapshot_dir / f"{snapshot_id}.json"
         map_path = self.snapshot_dir / f"{snapshot_id}.map"
         try:
@@ -330,6 +350,5 @@ def _atomic_write(path: Path, data: bytes) -> None:
 def valid_requested_id(value: str, field: str = "session_id") -> str:
     """'' (server draws one) or a 128-bit hex id."""
     if value and not SESSION_ID_RE.match(value):
-        from service.errors import InvalidArgument
         raise InvalidArgument(field, "must be empty or 32 lowercase hex digits (a 128-bit id)")
     return value

@@ -78,6 +78,8 @@ class CrfRnn(nn.Module):
                  spatial_weight: float = DEFAULT_SPATIAL_WEIGHT,
                  bilateral_weight: float = DEFAULT_BILATERAL_WEIGHT):
         super().__init__()
+        if spatial_radius > window // 2:
+            raise ValueError(f"spatial_radius ({spatial_radius}) must fit in the window ({window})")
         if num_classes < 2:
             raise ValueError(f"num_classes must be >= 2, got {num_classes}")
         if window < 1 or window % 2 == 0:

@@ -95,5 +95,13 @@ def test_sigterm_drains_in_flight_work_and_snapshots(tiny_model_dir, tmp_path):
             assert info.session_id == restored and info.stats.frames_integrated == 7
             voxels = client.query_sphere(restored, [0, 0, 1], 0.1, return_voxels=True).voxels
             assert voxels and all(v.observations == 7 for v in voxels)
+            client.close_session(restored)
+            # The robot knows only its session id: it resumes under that id on the new pod.
+            assert client.resume_session(sid) == sid
+            info = client.list_sessions()[0]
+            assert info.session_id == sid and info.stats.frames_integrated == 7
+            with pytest.raises(grpc.RpcError) as missing:
+                client.resume_session("0" * 32)
+            assert missing.value.code() == grpc.StatusCode.NOT_FOUND
     finally:
         server.stop()
