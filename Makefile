@@ -10,6 +10,9 @@ TOOLS_VENV := .venv-tools
 STAMP_TOOLS := $(TOOLS_VENV)/.stamp-tools
 # torch is pinned to the CPU build on local disk; an unpinned torch would pull a CUDA build.
 TORCH_PIN := torch==2.13.0
+# The runtime image's pinned dependency set; every venv installs under it, so tests run
+# exactly what the image runs (and a new upstream release cannot change CI).
+LOCK := deploy/requirements-runtime.txt
 
 .PHONY: demo test bench protos lock sysdeps clean
 
@@ -25,13 +28,13 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 
-$(STAMP_RUNTIME): pyproject.toml | $(BIN)/python sysdeps
-	$(BIN)/pip install -q -e .
+$(STAMP_RUNTIME): pyproject.toml $(LOCK) | $(BIN)/python sysdeps
+	$(BIN)/pip install -q -c $(LOCK) -e .
 	touch $@
 
-$(STAMP_DEV): pyproject.toml | $(BIN)/python sysdeps
+$(STAMP_DEV): pyproject.toml $(LOCK) | $(BIN)/python sysdeps
 	$(BIN)/pip install -q $(TORCH_PIN)
-	$(BIN)/pip install -q -e '.[train,dev]'
+	$(BIN)/pip install -q -c $(LOCK) -e '.[train,dev]'
 	touch $@
 
 $(STAMP_TOOLS): deploy/requirements-tools.txt

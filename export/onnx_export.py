@@ -4,10 +4,11 @@ Segmenter graph: `image` uint8 [N,H,W,3] RGB -> `labels` uint8 [N,H,W], `probs` 
 [N,C,H,W]; classifier graph: `image` uint8 [N,H,W,3] -> `probs` float32 [N,C]. N, H, W are
 dynamic, opset 17, metadata_props `classes`, `palette`, `crf_iterations`, `arch`, `training`.
 
-Exporter: the TorchScript exporter (`dynamo=False`). On this model the dynamo exporter of torch
-2.13 also works, but it needs `dynamic_shapes` specs plus guards on every Slice of the CRF
-window and leaves Shape/Gather chains that ORT's optimiser folds less well; the TorchScript
-graph is smaller and exports in seconds (measured in docs/crf.md). Both use standard ops only.
+Exporter: the TorchScript exporter (`dynamo=False`). It exports the unrolled CRF with dynamic
+H/W in a few seconds, checker-clean, and tests/export/test_onnx_export.py checks ORT against
+torch at two sizes. The dynamo exporter of torch 2.13 (`dynamo=True` with `dynamic_shapes`
+N/H/W) failed on this model in torch.export ("Invalid ranges" from its symbolic-shape
+constraints on the CRF's window slicing), so it is not used.
 """
 from __future__ import annotations
 

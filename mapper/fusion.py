@@ -34,15 +34,34 @@ def measurement_log_likelihood(mean_probs: np.ndarray, *, confidence: float, flo
     return np.log(p, out=p)
 
 
+def measurement_log_likelihood_cm(mean_cm: np.ndarray, *, confidence: float, floor: float) -> np.ndarray:
+    """measurement_log_likelihood on the class-major transpose, float32 [C,V], IN PLACE.
+
+    The same float32 operations in the same order, so the result is bit-identical to
+    measurement_log_likelihood(mean_cm.T).T; the class-major layout is the one the codec and
+    the per-class segment sums work in (no transposes)."""
+    c = mean_cm.shape[0]
+    p = mean_cm
+    if confidence != 1.0:
+        p *= np.float32(confidence)
+        p += np.float32((1.0 - confidence) / c)
+    np.maximum(p, np.float32(floor), out=p)
+    return np.log(p, out=p)
+
+
 def log_normalise(logp: np.ndarray) -> np.ndarray:
     """Normalised log-probabilities (rows log-sum-exp to 0), float32 [K,C].
 
     Works on the class-major transpose: numpy reduces a short contiguous row axis ~10x slower
     than it reduces across rows."""
-    lt = np.ascontiguousarray(logp.T, dtype=np.float32)
+    return _log_normalise_cm(np.array(logp.T, dtype=np.float32, order="C")).T
+
+
+def _log_normalise_cm(lt: np.ndarray) -> np.ndarray:
+    """log_normalise on class-major float32 [C,K], in place."""
     lt -= lt.max(axis=0)
     lt -= np.log(np.exp(lt).sum(axis=0))
-    return lt.T
+    return lt
 
 
 def softmax_rows(logp: np.ndarray) -> np.ndarray:
@@ -90,18 +109,8 @@ class LogCodec:
         return np.dtype(np.uint8 if self.kind == "uint8" else np.float32)
 
     def encode(self, logp: np.ndarray) -> np.ndarray:
-        if self.kind == "float32":
-            return log_normalise(logp)
-        rel = np.ascontiguousarray(logp.T, dtype=np.float32)  # [C,K]: fast reductions (see log_normalise)
-        np.subtract(rel.max(axis=0), rel, out=rel)
-        rel *= np.float32(1.0 / self.log_range)
-        np.clip(rel, 0.0, 1.0, out=rel)
-        # cube root via sqrt + table (np.cbrt is ~50x slower than np.sqrt here)
-        np.sqrt(rel, out=rel)
-        rel *= np.float32(_ENC_STEPS)
-        rel += np.float32(0.5)
-        # np.take: ~7x faster than fancy indexing a table here
-        return np.ascontiguousarray(np.take(_ENC_LUT, rel.astype(np.intp)).T)
+        """Stored form [K,C] of unnormalised log-probabilities float [K,C]."""
+        return np.ascontiguousarray(self.encode_cm(np.array(logp.T, dtype=np.float32, order="C")).T)
 
     def decode(self, stored: np.ndarray) -> np.ndarray:
         """float32 unnormalised log-probabilities [K,C] (normalised for float32 storage)."""
@@ -109,23 +118,90 @@ class LogCodec:
             return stored.astype(np.float32, copy=False)
         return np.take(_decode_lut(self.log_range), stored)
 
+    def encode_cm(self, lt: np.ndarray) -> np.ndarray:
+        """Class-major encode: float32 C-contiguous [C,K] (overwritten) -> stored values [C,K]
+        (the transpose of encode's [K,C]; bit-identical, same operations in the same order).
+        numpy reduces across rows ~10x faster than along a short contiguous row axis."""
+        if self.kind == "float32":
+            return _log_normalise_cm(lt)
+        rel = lt
+        np.subtract(rel.max(axis=0), rel, out=rel)   # >= 0: max - l is exact for l <= max
+        rel *= np.float32(1.0 / self.log_range)
+        np.minimum(rel, np.float32(1.0), out=rel)    # = clip(rel, 0, 1) for rel >= 0, one pass
+        # cube root via sqrt + table (np.cbrt is ~50x slower than np.sqrt here)
+        np.sqrt(rel, out=rel)
+        rel *= np.float32(_ENC_STEPS)
+        rel += np.float32(0.5)
+        # np.take: ~7x faster than fancy indexing a table here; int32 indices halve the traffic
+        return np.take(_ENC_LUT, rel.astype(np.int32))
 
-def _run_sorted_order(keys: np.ndarray) -> np.ndarray:
-    """A stable argsort of keys that sorts runs of equal neighbours once (row-major pixels of
-    one surface fall into the same voxel several pixels in a row, so this sorts ~3x fewer)."""
+    def decode_cm(self, stored: np.ndarray) -> np.ndarray:
+        """Class-major decode: stored [K,C] -> float32 C-contiguous [C,K] (decode(stored).T)."""
+        if self.kind == "float32":
+            return np.array(stored.T, dtype=np.float32, order="C")
+        return np.take(_decode_lut(self.log_range), np.ascontiguousarray(stored.T))
+
+
+def _stable_argsort(keys: np.ndarray) -> np.ndarray:
+    """np.argsort(keys, kind="stable") for int64 keys, int64 [N].
+
+    When the key span leaves room, the position is packed into the low bits and the values
+    are sorted instead (numpy's SIMD value sort beats its stable argsort ~1.5-3x here); the
+    packed values are unique, so the order is exactly the stable one."""
     n = keys.size
+    if n < 2:
+        return np.arange(n, dtype=np.int64)
+    lo = keys.min()
+    shift = (n - 1).bit_length()
+    if int(keys.max()) - int(lo) < (1 << (62 - shift)):
+        packed = keys - lo
+        packed <<= shift
+        packed |= np.arange(n, dtype=np.int64)
+        packed.sort()
+        packed &= (1 << shift) - 1
+        return packed
+    return np.argsort(keys, kind="stable")
+
+
+def _sorted_segments(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Group equal keys: (order int64 [N] = np.argsort(keys, kind="stable"), sorted unique
+    keys [V], segment bounds int64 [V+1] into the sorted order).
+
+    Row-major pixels of one surface fall into the same voxel several pixels in a row, so only
+    the runs of equal neighbours are sorted (~3x fewer keys) and the unique keys and segment
+    bounds are found on the runs, then the runs are expanded back to pixels."""
+    n = keys.size
+    if n == 0:
+        return np.zeros(0, np.int64), keys[:0].copy(), np.zeros(1, np.int64)
     brk = np.empty(n, bool)
-    brk[:1] = True
+    brk[0] = True
     np.not_equal(keys[1:], keys[:-1], out=brk[1:])
     run_start = np.flatnonzero(brk)
-    if run_start.size > n // 2:
-        return np.argsort(keys, kind="stable")
-    run_order = np.argsort(keys[run_start], kind="stable")
-    lens = np.diff(np.r_[run_start, n])[run_order]
-    starts = run_start[run_order]
+    r = run_start.size
+    run_order = _stable_argsort(keys[run_start] if r < n else keys)
+    run_keys = keys[run_start[run_order]] if r < n else keys[run_order]
+    new = np.empty(r, bool)
+    new[0] = True
+    np.not_equal(run_keys[1:], run_keys[:-1], out=new[1:])
+    seg_run = np.flatnonzero(new)
+    if r == n:  # no runs: every key is its own run
+        seg = np.empty(seg_run.size + 1, np.int64)
+        seg[:-1] = seg_run
+        seg[-1] = n
+        return run_order, run_keys[seg_run], seg
+    lens = np.diff(np.append(run_start, n))[run_order]
+    run_first = np.zeros(r + 1, np.int64)        # position in the sorted order of each sorted run
+    np.cumsum(lens, out=run_first[1:])
+    seg = np.append(run_first[seg_run], n)
     # expand each run [start, start + len) in the sorted run order
-    offsets = np.repeat(starts - np.r_[0, np.cumsum(lens)[:-1]], lens)
-    return offsets + np.arange(n, dtype=np.int64)
+    order = np.repeat(run_start[run_order] - run_first[:-1], lens)
+    order += np.arange(n, dtype=np.int64)
+    return order, run_keys[seg_run], seg
+
+
+def _run_sorted_order(keys: np.ndarray) -> np.ndarray:
+    """A stable argsort of keys (see _sorted_segments)."""
+    return _sorted_segments(keys)[0]
 
 
 def aggregate_frame(keys: np.ndarray, features: np.ndarray, feature_index: np.ndarray,
@@ -141,26 +217,18 @@ def aggregate_frame(keys: np.ndarray, features: np.ndarray, feature_index: np.nd
 
     Why a sparse matrix product: numpy has no fast segmented sum (np.add.at / bincount per
     class / reduceat cost 25-45 ms at 640x480 x 23 classes); scipy's CSR x dense kernel does
-    the same sums in one pass (~5 ms).
+    the same sums in one pass (~5 ms). For class-major [C,h,w] probabilities use
+    aggregate_frame_planes (no layout change).
     """
     from scipy import sparse
 
-    n = keys.size
-    order = _run_sorted_order(keys)
-    ks = keys[order]
-    new = np.empty(n, bool)
-    new[:1] = True
-    np.not_equal(ks[1:], ks[:-1], out=new[1:])
-    starts = np.flatnonzero(new)
-    v = starts.size
-    indptr = np.empty(v + 1, np.int64)
-    indptr[:v] = starts
-    indptr[v] = n
-    n_pix = np.diff(indptr).astype(np.float32)[:, None]
+    order, ukeys, seg = _sorted_segments(keys)
+    n, v = keys.size, ukeys.size
+    n_pix = np.diff(seg).astype(np.float32)[:, None]
     ones = np.ones(n, np.float32)
 
     def seg_mean(table: np.ndarray, index: np.ndarray) -> np.ndarray:
-        a = sparse.csr_matrix((ones, index[order], indptr), shape=(v, table.shape[0]))
+        a = sparse.csr_matrix((ones, index[order], seg), shape=(v, table.shape[0]))
         return np.asarray(a @ table, dtype=np.float32) / n_pix
 
     mean = seg_mean(np.ascontiguousarray(features, dtype=np.float32), feature_index)
@@ -168,4 +236,46 @@ def aggregate_frame(keys: np.ndarray, features: np.ndarray, feature_index: np.nd
     if colors_hwc is not None:
         mc = seg_mean(np.ascontiguousarray(colors_hwc, dtype=np.float32), color_index)
         mean_color = np.clip(np.rint(mc), 0, 255).astype(np.uint8)
-    return ks[starts], order[starts], mean, mean_color
+    return ukeys, order[seg[:-1]], mean, mean_color
+
+
+def _index32(index: np.ndarray, size: int) -> np.ndarray:
+    """CSR column indices: int32 when the table fits (what scipy's kernels take without a cast)."""
+    return index.astype(np.int32 if size < 2**31 else np.int64, copy=False)
+
+
+def aggregate_frame_planes(keys: np.ndarray, planes: np.ndarray, plane_index: np.ndarray,
+                           color_rows: np.ndarray | None = None, color_index: np.ndarray | None = None
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """aggregate_frame for class-major probabilities, without the [C,P] -> [P,C] layout change.
+
+    keys int64 [N] (voxel sort key of each valid pixel), planes float32 C-contiguous [F,P]
+    (probs [C,h,w] reshaped to [C,h*w]: no copy), plane_index int [N] (the planes column each
+    pixel reads), color_rows float32 [Q,3] and color_index [N] (optional). Returns (sorted unique
+    keys [V], mean features float32 C-contiguous [F,V] (class-major), mean colour uint8
+    [V,3] | None). Same sums in the same order as aggregate_frame, so the means are equal.
+
+    Why per-class products: moving 640x480x23 floats to rows (cv2.merge) cost ~12-15 ms
+    under load, more than the 23 CSR x vector products over the same pixels take; the
+    class-major output is also the layout the measurement and the codec work in.
+    """
+    from scipy import sparse
+
+    order, ukeys, seg = _sorted_segments(keys)
+    v = ukeys.size
+    n_pix = np.diff(seg).astype(np.float32)
+    a = sparse.csr_matrix((np.ones(keys.size, np.float32), _index32(plane_index[order], planes.shape[1]),
+                           _index32(seg, keys.size + 1)), shape=(v, planes.shape[1]))
+    mean = np.empty((planes.shape[0], v), np.float32)
+    for c in range(planes.shape[0]):
+        mean[c] = a @ planes[c]
+    mean /= n_pix
+    mean_color = None
+    if color_rows is not None:
+        if color_index is not plane_index:
+            a = sparse.csr_matrix((a.data, _index32(color_index[order], color_rows.shape[0]), a.indptr),
+                                  shape=(v, color_rows.shape[0]))
+        mc = np.asarray(a @ np.ascontiguousarray(color_rows, dtype=np.float32), dtype=np.float32)
+        mc /= n_pix[:, None]
+        mean_color = np.clip(np.rint(mc), 0, 255).astype(np.uint8)
+    return ukeys, mean, mean_color
