@@ -13,7 +13,9 @@ VNNI/AMX kernels run fastest on this CPU).
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -95,12 +97,13 @@ def quantize_model(fp32_path: str | Path, int8_path: str | Path, images: list[np
         exclude = [n.name for n in graph.node if any(key in n.name for key in exclude_scopes)]
         if not quantize_depthwise:
             exclude += [n.name for n in graph.node if n.op_type == "Conv" and _group(n) > 1]
-        quantize_static(str(pre), str(int8_path), _ImageReader(images), quant_format=QuantFormat.QDQ,
-                        nodes_to_exclude=exclude,
-                        per_channel=per_channel, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        op_types_to_quantize=list(op_types), calibrate_method=_METHODS[calibration],
-                        reduce_range=reduce_range,
-                        extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
+        with contextlib.redirect_stdout(sys.stderr):  # ORT's calibrator prints progress; keep stdout for JSON
+            quantize_static(str(pre), str(int8_path), _ImageReader(images), quant_format=QuantFormat.QDQ,
+                            nodes_to_exclude=exclude,
+                            per_channel=per_channel, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                            op_types_to_quantize=list(op_types), calibrate_method=_METHODS[calibration],
+                            reduce_range=reduce_range,
+                            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
     source = onnx.load(str(fp32_path), load_external_data=False)
     model = onnx.load(str(int8_path))
     del model.metadata_props[:]

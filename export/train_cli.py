@@ -105,6 +105,9 @@ def all_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
                                                           help="Also export the ONNX models into this folder."),
                 int8: bool = typer.Option(False, "--int8", help="With --export: also *.int8.onnx, calibrated "
                                           "on training photos only."),
+                final_classifier_epochs: Optional[int] = typer.Option(
+                    None, min=0, help="Epochs of the shipped classifier (it continues after the FCN took its "
+                    "backbone); default 10, --quick 2; <= the first stage's 4: no continuation."),
                 seed: int = typer.Option(0), threads: int = typer.Option(2, min=1),
                 quick: bool = typer.Option(False, "--quick", help="Tiny smoke run (seconds).")):
     """The whole recipe: classify -> fcn32s -> fcn16s -> fcn8s -> crf -> final.ckpt [-> ONNX]."""
@@ -112,9 +115,14 @@ def all_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
     from export.train.pipeline import RecipeConfig, calibration_folder, export_recipe, run_all
     from export.train.segment import default_schedules
 
+    from export.train.pipeline import FINAL_CLASSIFIER_EPOCHS
+
     clf_over, seg_over, sched = _quick_overrides(quick)
+    if final_classifier_epochs is None:
+        final_classifier_epochs = 2 if quick else FINAL_CLASSIFIER_EPOCHS
     final = run_all(RecipeConfig(data_root=data, out_dir=out, seed=seed, threads=threads, classifier=clf_over,
-                                 segmenter=seg_over, schedules=sched or default_schedules()))
+                                 segmenter=seg_over, schedules=sched or default_schedules(),
+                                 final_classifier_epochs=final_classifier_epochs))
     typer.echo(str(final))
     if export_dir is not None:
         calib = calibration_folder(data, out) if int8 else None

@@ -10,6 +10,10 @@ mixed with uniform by the measurement confidence c, p' = c p + (1 - c) / C, and 
 at least `floor` (its normaliser cancels in eq. 5's Z). The floor bounds what one wrong frame
 can do: a voxel's log-odds between two classes move by at most log(1/floor) per frame, so
 later correct frames win it back.
+
+Layout: a frame's probabilities arrive class-major ([C,h,w]); aggregation, measurement and
+the codec all work class-major ([C,V]) so the per-frame path has no [C,P] -> [P,C] layout
+change (aggregate_frame_planes; aggregate_frame keeps the row-major [N,C] path for point sets).
 """
 from __future__ import annotations
 
@@ -139,7 +143,7 @@ class LogCodec:
         """Class-major decode: stored [K,C] -> float32 C-contiguous [C,K] (decode(stored).T)."""
         if self.kind == "float32":
             return np.array(stored.T, dtype=np.float32, order="C")
-        return np.take(_decode_lut(self.log_range), np.ascontiguousarray(stored.T))
+        return np.take(_decode_lut(self.log_range), stored.T)
 
 
 def _stable_argsort(keys: np.ndarray) -> np.ndarray:
@@ -193,10 +197,14 @@ def _sorted_segments(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     run_first = np.zeros(r + 1, np.int64)        # position in the sorted order of each sorted run
     np.cumsum(lens, out=run_first[1:])
     seg = np.append(run_first[seg_run], n)
-    # expand each run [start, start + len) in the sorted run order
-    order = np.repeat(run_start[run_order] - run_first[:-1], lens)
-    order += np.arange(n, dtype=np.int64)
-    return order, run_keys[seg_run], seg
+    # expand each run [start, start + len) in the sorted run order: order steps by 1 inside a run
+    # and jumps to the next run's start at its first position (one cumsum; cheaper than
+    # np.repeat + arange)
+    starts = run_start[run_order]
+    step = np.ones(n, np.int64)
+    step[0] = starts[0]
+    step[run_first[1:-1]] = starts[1:] - (starts[:-1] + lens[:-1] - 1)
+    return np.cumsum(step, out=step), run_keys[seg_run], seg
 
 
 def _run_sorted_order(keys: np.ndarray) -> np.ndarray:

@@ -16,12 +16,14 @@ after each frame, keeping a local map.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from mapper.fusion import LogCodec, aggregate_frame, measurement_log_likelihood, softmax_rows
+from mapper.fusion import (LogCodec, aggregate_frame, aggregate_frame_planes, measurement_log_likelihood,
+                           measurement_log_likelihood_cm, softmax_rows)
 from mapper.geometry import Intrinsics, check_pose, ray_table, valid_pixels
 from mapper.voxel_store import COORD_MAX, COORD_MIN, COUNT_MAX, X_OFFSET, VoxelStore, keys_to_coords, sort_keys
 
@@ -68,19 +70,41 @@ def camera_columns(flat: np.ndarray, depth_m: np.ndarray, k: Intrinsics) -> list
     return [x_n[flat] * z, y_n[flat] * z, z]
 
 
+@lru_cache(maxsize=8)
+def _max_ray_norm(k: Intrinsics) -> float:
+    """max over pixels of |K^-1 [u, v, 1]| (a camera point is at most depth x this far away)."""
+    x_n, y_n = ray_table(k)
+    return float(np.sqrt(1.0 + np.max(x_n.astype(np.float64) ** 2 + y_n.astype(np.float64) ** 2)))
+
+
 def world_voxel_keys(cols: list[np.ndarray], pose: np.ndarray | None, voxel_size_m: float) -> np.ndarray:
+    """Sort keys (see voxel_store.sort_keys) of the voxels floor(T p / voxel_size), int64 [N];
+    cols = the X, Y, Z float32 columns of the points (camera frame, or world if pose is None)."""
+    return _world_voxel_keys(cols, pose, voxel_size_m)
+
+
+def _world_voxel_keys(cols: list[np.ndarray], pose: np.ndarray | None, voxel_size_m: float,
+                      max_radius_m: float | None = None) -> np.ndarray:
     """Sort keys (see voxel_store.sort_keys) of the voxels floor(T p / voxel_size), int64 [N];
     cols = the X, Y, Z float32 columns of the points (camera frame, or world if pose is None).
 
     Written per component on contiguous columns: numpy's thin [N,3] @ [3,3] matmul goes
-    through BLAS threads and was 10x slower on a busy machine."""
+    through BLAS threads and was 10x slower on a busy machine. Voxel coordinates go through
+    int32 (a SIMD conversion; float -> int64 is scalar without AVX-512) and y, z are packed in
+    uint32 before the one widening to int64."""
     n = cols[0].shape[0]
     inv = np.float32(1.0 / voxel_size_m)
     acc = np.empty(n, np.float32)
     tmp = np.empty(n, np.float32)
-    keys = np.empty(n, np.int64)
-    part = np.empty(n, np.int64)
     limits = {0: (-X_OFFSET, X_OFFSET - 1), 1: (COORD_MIN, COORD_MAX), 2: (COORD_MIN, COORD_MAX)}
+    coords = []
+    if max_radius_m is not None and pose is not None:
+        # |R p + t| <= |t_i| + |p| per axis: when even that bound is inside the key range, the
+        # per-axis min/max passes are not needed
+        reach = (np.abs(pose[:3, 3]) + max_radius_m) / voxel_size_m + 2.0
+        in_range = bool(reach[0] < X_OFFSET and np.all(reach[1:] < -COORD_MIN))
+    else:
+        in_range = False
     for i in range(3):
         if pose is None:
             np.multiply(cols[i], inv, out=acc)
@@ -93,19 +117,20 @@ def world_voxel_keys(cols: list[np.ndarray], pose: np.ndarray | None, voxel_size
             acc += tmp
             acc += np.float32(pose[i, 3] * inv)
         np.floor(acc, out=acc)
-        if n and (acc.min() < limits[i][0] or acc.max() > limits[i][1]):
+        if n and not in_range and (acc.min() < limits[i][0] or acc.max() > limits[i][1]):
             raise ValueError(f"voxel {'xyz'[i]} coordinates must lie in [{limits[i][0]}, {limits[i][1]}] "
                              f"voxels from the origin; a point is too far away")
-        if i == 0:
-            keys[:] = acc
-            keys += X_OFFSET
-            keys <<= 32
-        else:
-            part[:] = acc
-            part -= COORD_MIN
-            if i == 1:
-                part <<= 16
-            keys |= part
+        coords.append(acc.astype(np.int32))
+    keys = coords[0].astype(np.int64)
+    keys += X_OFFSET
+    keys <<= 32
+    yz = coords[1].view(np.uint32)
+    yz += np.uint32(-COORD_MIN)        # y - COORD_MIN in [0, 65535]: the uint32 view is exact
+    yz <<= np.uint32(16)
+    z = coords[2].view(np.uint32)
+    z += np.uint32(-COORD_MIN)
+    yz |= z
+    keys |= yz
     return keys
 
 
@@ -189,35 +214,27 @@ class SemanticVoxelMap:
             self.frames += 1
             return FrameStats(points=0, voxels_updated=0)
         h, w = depth_m.shape
-        if stride > 1 and probs.shape[1:] == (h, w):
-            # only the stride grid is read: subsample probs and colour first (cheaper layout change)
-            probs = probs[:, ::stride, ::stride]
-            if color is not None:
-                color = color[::stride, ::stride]
-            rows, cols = np.divmod(flat, w)
-            sub_flat = (rows // stride) * probs.shape[2] + cols // stride
-            points = camera_columns(flat, depth_m, intrinsics)
-            if color is not None:
-                return self._integrate(points, pose, probs_to_rows(probs, color), sub_flat, None, sub_flat,
-                                       color_in_features=True)
-            return self._integrate(points, pose, probs_to_rows(probs), sub_flat, None, sub_flat)
-        ph, pw = probs.shape[1:]
-        rows, cols = np.divmod(flat, w)
+        c, ph, pw = probs.shape
+        # int32 pixel indices: the sparse kernels take int32, so the gathers move half the bytes
+        flat_i = flat.astype(np.int32) if h * w < 2**31 else flat
         if (ph, pw) == (h, w):
-            prob_index = flat
+            prob_index = flat_i
         else:  # nearest probs pixel, centre-aligned
+            rows, cols = np.divmod(flat, w)
             row_map = np.minimum(((np.arange(h) + 0.5) * (ph / h)).astype(np.int64), ph - 1)
             col_map = np.minimum(((np.arange(w) + 0.5) * (pw / w)).astype(np.int64), pw - 1)
             prob_index = row_map[rows] * pw + col_map[cols]
         points = camera_columns(flat, depth_m, intrinsics)
-        # [C,h,w] -> [h*w,C] rows (cv2.merge: ~3x faster than a numpy transpose copy); colour
-        # rides along as 3 more channels when it is on the same pixel grid (one sparse product)
-        if color is not None and (ph, pw) == (h, w):
-            features = probs_to_rows(probs, color)
-            return self._integrate(points, pose, features, prob_index, None, flat, color_in_features=True)
-        features = probs_to_rows(probs)
-        colors = None if color is None else color.reshape(-1, 3)
-        return self._integrate(points, pose, features, prob_index, colors, flat)
+        # class-major planes [C, ph*pw] (a view): the per-class segment sums read them in place,
+        # so there is no [C,h,w] -> [h*w,C] layout change (see aggregate_frame_planes)
+        planes = np.ascontiguousarray(probs).reshape(c, ph * pw)
+        color_rows = None if color is None else color.reshape(-1, 3).astype(np.float32)
+        keys = _world_voxel_keys(points, pose, self.voxel_size_m, max_depth * _max_ray_norm(intrinsics))
+        ukeys, mean_cm, mean_color = aggregate_frame_planes(keys, planes, prob_index, color_rows,
+                                                            None if color is None else flat_i)
+        meas_cm = measurement_log_likelihood_cm(mean_cm, confidence=self.measurement_confidence,
+                                                floor=self.probability_floor)
+        return self._fuse(ukeys, meas_cm, mean_color, pose, int(flat.size))
 
     def integrate_points(self, points_world: np.ndarray, probs: np.ndarray,
                          colors: np.ndarray | None = None, *, camera_position=None) -> FrameStats:
@@ -256,37 +273,43 @@ class SemanticVoxelMap:
 
     def _integrate(self, points: list[np.ndarray], pose: np.ndarray, features: np.ndarray,
                    prob_index: np.ndarray, colors: np.ndarray | None, color_index: np.ndarray,
-                   already_world: bool = False, color_in_features: bool = False) -> FrameStats:
+                   already_world: bool = False) -> FrameStats:
+        """Row-major features [P,C] (integrate_points)."""
         keys = world_voxel_keys(points, None if already_world else pose, self.voxel_size_m)
         ukeys, _, mean_probs, mean_color = aggregate_frame(keys, features, prob_index, colors, color_index)
-        if color_in_features:
-            mean_color = np.clip(np.rint(mean_probs[:, -3:]), 0, 255).astype(np.uint8)
-            mean_probs = mean_probs[:, :-3]
-        xyz_u = keys_to_coords(ukeys)
         meas = measurement_log_likelihood(mean_probs, confidence=self.measurement_confidence,
                                           floor=self.probability_floor)
-        if not np.isfinite(meas).all():  # checked before any state changes
+        return self._fuse(ukeys, np.ascontiguousarray(meas.T), mean_color, pose, int(points[0].shape[0]))
+
+    def _fuse(self, ukeys: np.ndarray, meas_cm: np.ndarray, mean_color: np.ndarray | None,
+              pose: np.ndarray, n_points: int) -> FrameStats:
+        """Apply one frame's measurements: sorted unique voxel keys [V], class-major log
+        likelihoods float32 [C,V], mean colours uint8 [V,3] | None."""
+        xyz_u = keys_to_coords(ukeys)
+        if not np.isfinite(meas_cm).all():  # checked before any state changes
             raise ValueError("probs contains NaN or inf")
         if mean_color is None:
             mean_color = np.full((xyz_u.shape[0], 3), 128, np.uint8)
-        stats = self._update(xyz_u, meas, mean_color, pose[:3, 3])
+        stats = self._update(xyz_u, meas_cm, mean_color, pose[:3, 3])
         self.frames += 1
-        return FrameStats(points=int(points[0].shape[0]), **stats)
+        return FrameStats(points=n_points, **stats)
 
     def _update(self, xyz: np.ndarray, meas: np.ndarray, color: np.ndarray, cam: np.ndarray) -> dict:
         store = self.store
         index, pos = store.find(xyz)
         hit = index >= 0
         idx = index[hit]
+        all_hit = idx.size == hit.size
         if idx.size:
-            # np.take(axis=0): ~5x faster than fancy-indexing rows here
-            old = self.codec.decode(np.take(store.logp, idx, axis=0))
-            old += meas[hit]
-            store.logp[idx] = self.codec.encode(old)
+            # class-major [C,K] throughout (the codec reduces across rows, ~10x faster than along
+            # a short row); np.take(axis=0): ~5x faster than fancy-indexing rows here
+            old = self.codec.decode_cm(np.take(store.logp, idx, axis=0))
+            old += meas if all_hit else meas[:, hit]
+            store.logp[idx] = self.codec.encode_cm(old).T
             n_old = store.count[idx].astype(np.int32)
             w_old = np.minimum(n_old, 255).astype(np.float32)[:, None]
-            store.color[idx] = np.rint((np.take(store.color, idx, axis=0) * w_old + color[hit]) / (w_old + 1)
-                                       ).astype(np.uint8)
+            store.color[idx] = np.rint((np.take(store.color, idx, axis=0) * w_old + (color if all_hit else color[hit]))
+                                       / (w_old + 1)).astype(np.uint8)
             store.count[idx] = np.minimum(n_old + 1, COUNT_MAX).astype(np.uint8)
         new = np.flatnonzero(~hit)
         refused = evicted = 0
@@ -297,8 +320,9 @@ class SemanticVoxelMap:
                 keep = np.sort(np.argsort(d, kind="stable")[:room])
                 refused = int(new.size - keep.size)
                 new = new[keep]
-        store.insert(xyz[new], pos[new], self.codec.encode(meas[new]), color[new],
-                     np.ones(new.size, np.uint8))
+        if new.size:
+            store.insert(xyz[new], pos[new], self.codec.encode_cm(meas[:, new]).T, color[new],
+                         np.ones(new.size, np.uint8))
         if self.max_voxels is not None and self.eviction == "farthest" and len(store) > self.max_voxels:
             # evict down to the low-water mark so the O(M) eviction pass runs rarely, not every frame
             target = max(int(self.max_voxels * self.eviction_low_water), 1)

@@ -21,8 +21,10 @@ def rescale(rgb: np.ndarray, labels: np.ndarray | None, scale: float):
     return rgb, labels
 
 
-def random_crop(rgb: np.ndarray, labels: np.ndarray | None, crop: int, rng: np.random.Generator):
-    """crop x crop window; pads (rgb 0, labels IGNORE) when the image is smaller."""
+def random_crop(rgb: np.ndarray, labels: np.ndarray | None, crop: int, rng: np.random.Generator,
+                focus: np.ndarray | None = None):
+    """crop x crop window; pads (rgb 0, labels IGNORE) when the image is smaller. focus (bool
+    [H,W], optional): the window is centred (as far as the border allows) on one of its pixels."""
     h, w = rgb.shape[:2]
     ph, pw = max(0, crop - h), max(0, crop - w)
     if ph or pw:
@@ -32,6 +34,11 @@ def random_crop(rgb: np.ndarray, labels: np.ndarray | None, crop: int, rng: np.r
         h, w = rgb.shape[:2]
     y0 = int(rng.integers(0, h - crop + 1))
     x0 = int(rng.integers(0, w - crop + 1))
+    if focus is not None and focus.any():
+        ys, xs = np.nonzero(focus)
+        k = int(rng.integers(len(ys)))
+        y0 = int(np.clip(ys[k] - crop // 2, 0, h - crop))
+        x0 = int(np.clip(xs[k] - crop // 2, 0, w - crop))
     rgb = rgb[y0:y0 + crop, x0:x0 + crop]
     return rgb, None if labels is None else labels[y0:y0 + crop, x0:x0 + crop]
 
@@ -66,10 +73,15 @@ def color_jitter(rgb: np.ndarray, rng: np.random.Generator, *, brightness: float
     return x
 
 
-def augment_segmentation(rgb, labels, rng, *, crop: int, scale_range=(0.5, 1.0)):
-    """Scale -> crop -> flip/turn -> colour jitter; returns (rgb [crop,crop,3], labels [crop,crop])."""
-    rgb, labels = rescale(rgb, labels, float(rng.uniform(*scale_range)))
-    rgb, labels = random_crop(rgb, labels, crop, rng)
+def augment_segmentation(rgb, labels, rng, *, crop: int, scale_range=(0.5, 1.0), focus=None):
+    """Scale -> crop (centred on a `focus` pixel if given) -> flip/turn -> colour jitter;
+    returns (rgb [crop,crop,3], labels [crop,crop])."""
+    scale = float(rng.uniform(*scale_range))
+    rgb, labels = rescale(rgb, labels, scale)
+    if focus is not None:
+        focus = cv2.resize(focus.astype(np.uint8), (labels.shape[1], labels.shape[0]),
+                           interpolation=cv2.INTER_NEAREST) > 0
+    rgb, labels = random_crop(rgb, labels, crop, rng, focus)
     rgb, labels = random_flip_turn(rgb, labels, rng)
     return color_jitter(rgb, rng), labels
 

@@ -146,10 +146,11 @@ class SegmentationSamples:
     bank: ObjectBank
     heap_prob: float = 0.5
     scale_range: tuple[float, float] = (0.4, 1.0)
+    focus_prob: float = 0.5   # SMDRA crops centred on a random non-floor pixel (the dish, the sample)
 
     @classmethod
     def build(cls, data_root: Path, rng: np.random.Generator, *, crop: int = 224, trashnet_per_class: int = 80,
-              heap_prob: float = 0.5, max_smdra: int | None = None):
+              heap_prob: float = 0.5, max_smdra: int | None = None, focus_prob: float = 0.5):
         smdra = SmdraDataset(data_root / "smdra", "train", read_depth=False)
         photos = []
         bank = ObjectBank()
@@ -174,7 +175,7 @@ class SegmentationSamples:
                 if 0.03 <= frac <= 0.75:
                     lab = np.where(m, label, IGNORE_INDEX).astype(np.uint8)
                     bank.add(img, lab)
-        return cls(crop, photos, bank, heap_prob)
+        return cls(crop, photos, bank, heap_prob, focus_prob=focus_prob)
 
     def draw(self, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         if rng.random() < self.heap_prob:
@@ -182,7 +183,8 @@ class SegmentationSamples:
             rgb, labels = random_flip_turn(rgb, labels, rng)
             return color_jitter(rgb, rng), labels
         rgb, labels = self.smdra[int(rng.integers(len(self.smdra)))]
-        return augment_segmentation(rgb, labels, rng, crop=self.crop, scale_range=self.scale_range)
+        focus = labels != TILE if rng.random() < self.focus_prob else None
+        return augment_segmentation(rgb, labels, rng, crop=self.crop, scale_range=self.scale_range, focus=focus)
 
 
 def _scaled_mask(trash: TrashnetDataset, i: int) -> np.ndarray:

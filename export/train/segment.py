@@ -1,6 +1,11 @@
 """Stages 2-3: FCN-32s -> FCN-16s -> FCN-8s (backbone from the patch classifier, each net
 initialised from the coarser one), then FCN-8s + CRF-RNN trained end to end.
 
+CRF stage: the first `crf_warmup_epochs` train only the CRF parameters on the fixed FCN (a
+CRF at its reference defaults first hurt this FCN: loss 0.40 -> 0.76), then everything end
+to end with an auxiliary loss on the FCN scores (`fcn_aux_weight`), so `fcn.onnx` (the same
+weights without the CRF) stays a sound baseline for the CRF's gain.
+
 Each stage is one checkpoint `out_dir/<stage>.pt` written every epoch; a rerun resumes the
 unfinished stage and skips finished ones. Loss: pixel cross-entropy (255 ignored) on the
 network's final scores (the CRF output in the CRF stage, as the paper trains it).
@@ -35,7 +40,7 @@ class StageSchedule:
 
 def default_schedules() -> dict[str, StageSchedule]:
     return {"fcn32s": StageSchedule(1, 60, 1e-3), "fcn16s": StageSchedule(1, 60, 1e-3),
-            "fcn8s": StageSchedule(16, 50, 1e-3), "crf": StageSchedule(5, 40, 2e-4)}
+            "fcn8s": StageSchedule(14, 50, 1e-3), "crf": StageSchedule(4, 40, 2e-4)}
 
 
 @dataclass
@@ -47,9 +52,12 @@ class SegmenterConfig:
     crf_iterations: int = 5
     frozen_blocks: int = 3
     backbone_lr_scale: float = 0.3   # backbone learns slower than the new FCN head
-    crf_lr_scale: float = 25.0       # CRF kernel weights/thetas/compatibility (O(1) values) learn faster
+    crf_lr_scale: float = 50.0       # CRF kernel weights/thetas/compatibility (O(1) values) learn faster
+    crf_warmup_epochs: int = 1       # CRF stage: first epochs train the CRF parameters only (FCN fixed)
+    fcn_aux_weight: float = 0.4      # CRF stage: + this x cross-entropy of the FCN scores (keeps fcn.onnx sound)
+    focus_prob: float = 0.5          # SMDRA crops centred on a non-floor pixel with this probability
     weight_decay: float = 1e-4
-    heap_prob: float = 0.4
+    heap_prob: float = 0.3
     trashnet_per_class: int = 80
     max_smdra: int | None = None
     seed: int = 0
@@ -106,7 +114,7 @@ def train_stage(stage: str, cfg: SegmenterConfig, init, data: SegmentationSample
             if not n.startswith(("backbone.", "crf.")) and p.requires_grad]
     groups = [{"params": backbone, "scale": cfg.backbone_lr_scale}, {"params": rest, "scale": 1.0}]
     if stage == "crf":  # before this stage T=0 and the CRF parameters get no gradient
-        groups.append({"params": crf, "scale": cfg.crf_lr_scale, "weight_decay": 0.0})
+        groups.append({"params": crf, "scale": cfg.crf_lr_scale, "weight_decay": 0.0, "crf": True})
     opt = torch.optim.AdamW(groups, lr=sched.lr, weight_decay=cfg.weight_decay)
     history = History(cfg.out_dir)
     start_epoch = 0
@@ -124,7 +132,8 @@ def train_stage(stage: str, cfg: SegmenterConfig, init, data: SegmentationSample
         return model.eval(), ckpt_path, data
     if data is None:
         data = SegmentationSamples.build(cfg.data_root, rng, crop=cfg.crop, trashnet_per_class=cfg.trashnet_per_class,
-                                         heap_prob=cfg.heap_prob, max_smdra=cfg.max_smdra)
+                                         heap_prob=cfg.heap_prob, max_smdra=cfg.max_smdra,
+                                         focus_prob=cfg.focus_prob)
         log.info("segmenter data: %d SMDRA photos, %d objects in the heap bank", len(data.smdra), len(data.bank))
     log.info("%s: %s, T=%d, config %s", stage, _arch(stage), model.crf_iterations,
              {k: str(v) for k, v in asdict(cfg).items() if k != "schedules"} | {"schedule": asdict(sched)})
@@ -140,13 +149,16 @@ def train_stage(stage: str, cfg: SegmenterConfig, init, data: SegmentationSample
         for it in bar:
             step = epoch * sched.iters_per_epoch + it
             lr = cosine_lr(sched.lr, step, total, warmup=min(10, total // 5))
+            warm = stage == "crf" and epoch < cfg.crf_warmup_epochs
             for g in opt.param_groups:
-                g["lr"] = lr * g["scale"]
+                g["lr"] = lr * g["scale"] * (0.0 if warm and not g.get("crf") else 1.0)
             batch = [data.draw(rng) for _ in range(cfg.batch_size)]
             x = to_batch([b[0] for b in batch])
             y = torch.from_numpy(np.stack([b[1] for b in batch]).astype(np.int64))
             out = model(x)
             loss = F.cross_entropy(out["scores"], y, ignore_index=IGNORE_INDEX)
+            if stage == "crf" and cfg.fcn_aux_weight > 0 and not warm:
+                loss = loss + cfg.fcn_aux_weight * F.cross_entropy(out["logits"], y, ignore_index=IGNORE_INDEX)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
