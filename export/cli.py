@@ -45,10 +45,11 @@ def bench_model_command(
     sizes: str = typer.Option("224,500,540x960", help="Comma list: N (square) or HxW."),
     repeats: int = typer.Option(0, min=0, help="Timed runs per row (0: per-size default)."),
     out: Optional[Path] = typer.Option(None, help="Write the JSON report here (a folder gets bench_model.json)."),
-    quick: bool = typer.Option(False, "--quick", help="Fewer repeats, skip the slowest rows (smoke run)."),
+    quick: bool = typer.Option(False, "--quick", help="Smoke run: 1 repeat for VGG/pydensecrf rows, <= 3 otherwise, "
+                               "no probe fit, fewer agreement images."),
     checkpoint: Optional[Path] = typer.Option(None, help="Time this checkpoint's segmenter as the default."),
-    calib_dir: Optional[Path] = typer.Option(None, help="Real images for int8 calibration and CRF agreement "
-                                             "(default: ../shared/data when present)."),
+    calib_dir: Optional[Path] = typer.Option(None, help="Real images for int8 calibration "
+                                             "(default: ../shared/data/smdra/rgb when present)."),
 ) -> None:
     """Time the default segmenter, VGG-16 FCN-8s, the CRF alone and the paper pipeline (one run)."""
     from export.bench_model import parse_sizes, run_bench

@@ -34,8 +34,14 @@ def measurement_log_likelihood(mean_probs: np.ndarray, *, confidence: float, flo
     if confidence != 1.0:
         p *= np.float32(confidence)
         p += np.float32((1.0 - confidence) / c)
-    np.maximum(p, np.float32(floor), out=p)
+    np.maximum(p, _row(floor, p.shape[1]), out=p)
     return np.log(p, out=p)
+
+
+def _row(value: float, n: int) -> np.ndarray:
+    """float32 [n] filled with value: np.maximum/np.minimum against a broadcast row are ~5x
+    faster than against a scalar here (numpy's scalar path for them is not vectorised)."""
+    return np.full(n, value, np.float32)
 
 
 def measurement_log_likelihood_cm(mean_cm: np.ndarray, *, confidence: float, floor: float) -> np.ndarray:
@@ -49,7 +55,7 @@ def measurement_log_likelihood_cm(mean_cm: np.ndarray, *, confidence: float, flo
     if confidence != 1.0:
         p *= np.float32(confidence)
         p += np.float32((1.0 - confidence) / c)
-    np.maximum(p, np.float32(floor), out=p)
+    np.maximum(p, _row(floor, p.shape[1]), out=p)
     return np.log(p, out=p)
 
 
@@ -131,7 +137,7 @@ class LogCodec:
         rel = lt
         np.subtract(rel.max(axis=0), rel, out=rel)   # >= 0: max - l is exact for l <= max
         rel *= np.float32(1.0 / self.log_range)
-        np.minimum(rel, np.float32(1.0), out=rel)    # = clip(rel, 0, 1) for rel >= 0, one pass
+        np.minimum(rel, _row(1.0, rel.shape[1]), out=rel)  # = clip(rel, 0, 1) for rel >= 0, one pass
         # cube root via sqrt + table (np.cbrt is ~50x slower than np.sqrt here)
         np.sqrt(rel, out=rel)
         rel *= np.float32(_ENC_STEPS)
