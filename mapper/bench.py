@@ -80,8 +80,6 @@ def bench_integrate(repeats: int = 15) -> dict:
         t0 = time.perf_counter()
         m.integrate_frame(depth, probs, k, pose, color=rgb)
         fresh.append((time.perf_counter() - t0) * 1e3)
-    again = _timed(lambda: vmap.integrate_frame(depth, probs, k, pose, color=rgb), repeats)
-    stride2 = _timed(lambda: vmap.integrate_frame(depth, probs, k, pose, color=rgb, stride=2), repeats)
     # Open3D baseline: TSDF + colour VoxelBlockGrid, 16^3 blocks, same frame and pose
     dev = o3c.Device("CPU:0")
     grid = o3d.t.geometry.VoxelBlockGrid(("tsdf", "weight", "color"), (o3c.float32, o3c.float32, o3c.float32),
@@ -97,7 +95,16 @@ def bench_integrate(repeats: int = 15) -> dict:
         grid.integrate(blocks, depth_img, color_img, kt, ext, 1000.0, 4.0)
 
     o3d_integrate()
-    base = _timed(o3d_integrate, repeats)
+    # interleaved rounds (ours, ours stride 2, Open3D): on a shared machine the load drifts
+    # within seconds, so timing one after the other in blocks can swing the ratio by +-30 %
+    fns = {"again": lambda: vmap.integrate_frame(depth, probs, k, pose, color=rgb),
+           "stride2": lambda: vmap.integrate_frame(depth, probs, k, pose, color=rgb, stride=2),
+           "base": o3d_integrate}
+    runs = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            runs[name] += _timed(fn, 1)
+    again, stride2, base = runs["again"], runs["stride2"], runs["base"]
     ours = _stats(again)
     ref = _stats(base)
     return {
@@ -109,6 +116,7 @@ def bench_integrate(repeats: int = 15) -> dict:
         "ours_stride2": _stats(stride2),
         "open3d_vbg_tsdf_color": ref,
         "ratio_median": ours["median_ms"] / ref["median_ms"],
+        "ratio_paired_median": float(np.median(np.asarray(again) / np.asarray(base))),
         "ratio_stride2_median": _stats(stride2)["median_ms"] / ref["median_ms"],
         "target_ratio": 1.0,
     }

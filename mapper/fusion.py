@@ -164,7 +164,8 @@ def _stable_argsort(keys: np.ndarray) -> np.ndarray:
     lo = keys.min()
     shift = (n - 1).bit_length()
     if int(keys.max()) - int(lo) < (1 << (62 - shift)):
-        packed = keys - lo
+        packed = keys.astype(np.int64)             # a copy; int64 whatever the key dtype
+        packed -= lo
         packed <<= shift
         packed |= np.arange(n, dtype=np.int64)
         packed.sort()

@@ -119,6 +119,17 @@ def _box(lo: Sequence[float], hi: Sequence[float]) -> mapping_pb2.AxisAlignedBox
                                       max=types_pb2.Vector3(x=hi[0], y=hi[1], z=hi[2]))
 
 
+def _object_query_box(region, voxel_size_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """The box a robot would ask about for one object: its bounds grown by half a voxel (a
+    surface voxel's centre lies up to that far outside the surface), with the bottom raised
+    by one voxel so the floor it stands on is not counted."""
+    half = voxel_size_m / 2
+    lo = np.asarray(region.aabb_min, np.float64) - half
+    hi = np.asarray(region.aabb_max, np.float64) + half
+    lo[2] = region.aabb_min[2] + voxel_size_m
+    return lo, hi
+
+
 def _export(stub: mapping_pb2_grpc.MappingStub, session_id: str, fmt: int) -> bytes:
     buffer = io.BytesIO()
     for chunk in stub.ExportMap(mapping_pb2.ExportMapRequest(session_id=session_id, format=fmt), timeout=120):
@@ -197,8 +208,9 @@ def run_demo(out_dir: Path, *, frames: int = 24, width: int = 640, height: int =
         result.frames = len(poses)
 
         for region in scene.objects:
+            lo, hi = _object_query_box(region, voxel_size_m)
             answer = mapping.QueryRegion(mapping_pb2.QueryRegionRequest(
-                session_id=session_id, box=_box(region.aabb_min, region.aabb_max), min_observations=1),
+                session_id=session_id, box=_box(lo, hi), min_observations=1),
                 timeout=10, metadata=metadata)
             result.regions.append({
                 "region": region.name, "truth": classes[region.label],
