@@ -25,6 +25,11 @@ from export.models import vgg
 from export.models.crf_rnn import CrfRnn, upsample_probs
 
 FCN_VARIANTS = {"fcn32s": 32, "fcn16s": 16, "fcn8s": 8}
+# Inputs are padded (edge-replicated, right and bottom) to a multiple of the coarsest stride,
+# so the stride-8/16/32 score maps and the CRF grid tile the image exactly at any size, and
+# the output is cropped back. Without it, at e.g. 500x500 the 2x upsampled stride-32 scores
+# and the stride-8 map cover different extents, and border bands come out wrong.
+PAD_MULTIPLE = 32
 BACKBONES = ("effnet_lite0", "vgg16")
 ARCHS = tuple(f"{b}_{v}" for b in BACKBONES for v in FCN_VARIANTS)
 _TINY = 1e-30  # floor before log: softmax can underflow to 0 for very confident nets
@@ -106,7 +111,9 @@ class Segmenter(nn.Module):
         return self.head(*self.backbone.forward_features(self.normalize(x)))
 
     def grid_scores(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(coarse FCN logits, scores after the CRF on its grid); equal when T == 0."""
+        """(coarse FCN logits, scores after the CRF on its grid); equal when T == 0.
+
+        `x` must be padded to a multiple of PAD_MULTIPLE (see `pad_input`)."""
         _check_image(x)
         coarse = self.coarse_logits(x)
         if self.crf.iterations == 0:
@@ -115,16 +122,23 @@ class Segmenter(nn.Module):
 
     def forward_probs(self, x: torch.Tensor) -> torch.Tensor:
         """Marginals [N,C,H,W] at input size (what the ONNX export computes)."""
-        return upsample_probs(self.grid_scores(x)[1], x.shape[-2:])
+        height, width = x.shape[-2:]
+        padded = pad_input(x)
+        return upsample_probs(self.grid_scores(padded)[1], padded.shape[-2:])[..., :height, :width]
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         """logits/scores are log-marginals at input size (log of the bilinearly upsampled softmax
         of the coarse FCN / CRF scores), so softmax(scores) == probs and F.cross_entropy applies."""
-        coarse, grid = self.grid_scores(x)
-        size = x.shape[-2:]
-        probs = upsample_probs(grid, size)
+        height, width = x.shape[-2:]
+        padded = pad_input(x)
+        coarse, grid = self.grid_scores(padded)
+        size = padded.shape[-2:]
+        probs = upsample_probs(grid, size)[..., :height, :width]
         scores = probs.clamp_min(_TINY).log()
-        logits = scores if grid is coarse else upsample_probs(coarse, size).clamp_min(_TINY).log()
+        if grid is coarse:
+            logits = scores
+        else:
+            logits = upsample_probs(coarse, size)[..., :height, :width].clamp_min(_TINY).log()
         return {"logits": logits, "scores": scores, "probs": probs}
 
     # ----------------------------------------------------------------------------- staged training
@@ -151,6 +165,16 @@ class Segmenter(nn.Module):
         missing, unexpected = self.load_state_dict(coarser.state_dict(), strict=False)
         if unexpected or any(not k.startswith(("head.score16.", "head.score8.")) for k in missing):
             raise ValueError(f"init_from: unexpected state mismatch (missing {missing}, unexpected {unexpected})")
+
+
+def pad_input(x: torch.Tensor, multiple: int = PAD_MULTIPLE) -> torch.Tensor:
+    """[N,3,H,W] -> [N,3,H',W'] with H', W' the next multiples of `multiple` (edge replicated
+    on the right and bottom; a no-op when already aligned). Traces to ONNX Shape/Mod/Pad, so
+    the exported graph keeps dynamic H and W."""
+    height, width = x.shape[-2], x.shape[-1]
+    pad_h = (multiple - height % multiple) % multiple
+    pad_w = (multiple - width % multiple) % multiple
+    return F.pad(x, (0, pad_w, 0, pad_h), mode="replicate")
 
 
 def _check_image(x: torch.Tensor) -> None:
