@@ -16,7 +16,8 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from export.train.common import History, Timer, get_logger, load_checkpoint, save_checkpoint, setup_torch, to_batch
+from export.train.common import (History, Timer, get_logger, load_checkpoint, optimizer_step, save_checkpoint,
+                                  setup_torch, to_batch)
 from export.train.samples import ClassifierSamples, mixed_weights
 
 STAGE = "classify"
@@ -125,12 +126,7 @@ def train_classifier(cfg: ClassifierConfig):
             y = torch.tensor([b[1] for b in batch])
             logits = model(x)
             loss = F.cross_entropy(logits, y, label_smoothing=0.05)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            running.append(loss.item())
-            history.add(stage, "loss", running[-1])
-            bar.set_postfix(loss=f"{np.mean(running[-20:]):.3f}")
+            optimizer_step(opt, loss, running=running, history=history, stage=stage, bar=bar)
         save_checkpoint(ckpt_path, model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch + 1,
                         rng=rng.bit_generator.state, config=asdict(cfg))
         history.save()

@@ -101,6 +101,17 @@ class History:
         plt.close(fig)
 
 
+def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor, *, running: list[float], history,
+                   stage: str, bar) -> None:
+    """One optimiser step on `loss`; records it in `running`, the loss history and the progress bar."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    running.append(loss.item())
+    history.add(stage, "loss", running[-1])
+    bar.set_postfix(loss=f"{np.mean(running[-20:]):.3f}")
+
+
 def to_batch(images: list[np.ndarray]) -> torch.Tensor:
     """uint8 [H,W,3] RGB list -> float32 [N,3,H,W] 0..255 (what the models take)."""
     return torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float().contiguous()

@@ -24,7 +24,8 @@ from tqdm import tqdm
 
 from export.data.labels import IGNORE_INDEX
 from export.train.classify import cosine_lr, freeze_early
-from export.train.common import History, Timer, get_logger, load_checkpoint, save_checkpoint, setup_torch, to_batch
+from export.train.common import (History, Timer, get_logger, load_checkpoint, optimizer_step, save_checkpoint,
+                                  setup_torch, to_batch)
 from export.train.samples import SegmentationSamples
 
 FCN_STAGES = ("fcn32s", "fcn16s", "fcn8s")
@@ -159,12 +160,7 @@ def train_stage(stage: str, cfg: SegmenterConfig, init, data: SegmentationSample
             loss = F.cross_entropy(out["scores"], y, ignore_index=IGNORE_INDEX)
             if stage == "crf" and cfg.fcn_aux_weight > 0 and not warm:
                 loss = loss + cfg.fcn_aux_weight * F.cross_entropy(out["logits"], y, ignore_index=IGNORE_INDEX)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            running.append(loss.item())
-            history.add(stage, "loss", running[-1])
-            bar.set_postfix(loss=f"{np.mean(running[-20:]):.3f}")
+            optimizer_step(opt, loss, running=running, history=history, stage=stage, bar=bar)
         save_checkpoint(ckpt_path, model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch + 1,
                         rng=rng.bit_generator.state, arch=_arch(stage), crf_iterations=model.crf_iterations,
                         config={k: str(v) for k, v in asdict(cfg).items()})

@@ -30,3 +30,16 @@ def test_classifier_numbers_reproduce(shared_data, default_model_dir):
     assert r["samples"] == int(samples) == 311
     assert 100 * r["accuracy"] == pytest.approx(float(accuracy), abs=0.05)
     assert 100 * r["mean_acc"] == pytest.approx(float(mean_acc), abs=0.05)
+
+
+def test_500px_numbers_reproduce_and_match_512px(shared_data, default_model_dir):
+    """At the service's 500x500 working size (not a multiple of 32) the in-graph padding keeps
+    the model as good as at 512x512: the card's 500 px row reproduces and is within 1 point."""
+    card = (default_model_dir / "MODEL_CARD.md").read_text()
+    section = card[card.index("### The same at 500x500"):]
+    t, pixel_acc, mean_acc, mean_iou, fw_iou, images = _card_row(section, "segmenter")
+    r = evaluate(default_model_dir / "segmenter.onnx", "smdra", shared_data / "smdra", size=500)
+    assert 100 * r["mean_iou"] == pytest.approx(float(mean_iou), abs=0.05)
+    assert 100 * r["pixel_acc"] == pytest.approx(float(pixel_acc), abs=0.05)
+    r512 = evaluate(default_model_dir / "segmenter.onnx", "smdra", shared_data / "smdra", size=512)
+    assert abs(r["mean_iou"] - r512["mean_iou"]) < 0.01
