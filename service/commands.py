@@ -110,9 +110,12 @@ def bench_service(
     stream_frames: int = typer.Option(20, help="540x960 RGB-D frames for the streaming test"),
     json_out: bool = typer.Option(False, "--json", help="print the report as JSON"),
     out: Optional[Path] = typer.Option(None, help="also write the JSON report to this file/folder"),
+    quick: bool = typer.Option(False, help="smoke run: 5 requests per level, 5 stream frames"),
 ) -> None:
     """perf_analyzer-style sweep + the issue's service targets (ratios from this run)."""
     from service import bench
+    if quick:
+        requests, stream_frames = min(requests, 5), min(stream_frames, 5)
     report = bench.run(levels=_parse_levels(concurrency), server=server, token=token, model_dir=model_dir,
                        requests_per_level=requests, stream_frames=stream_frames)
     text = json.dumps(report, indent=2)
