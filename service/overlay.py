@@ -9,7 +9,7 @@ from typing import Sequence
 
 import numpy as np
 
-IGNORE_INDEX = 255
+from mapper.classes import IGNORE_INDEX
 
 
 def colorize(labels: np.ndarray, palette: Sequence[Sequence[int]]) -> np.ndarray:
