@@ -44,21 +44,31 @@ class PatchPoint:
     y: float
 
 
-def read_patch_list(path: str | Path, categories: list[str]) -> list[PatchPoint]:
-    """`label,photo_id,x,y` lines -> points; errors name the file and line."""
-    points = []
+def _labelled_rows(path: str | Path, categories: list[str], columns: str):
+    """Yield (line number, MINC index, other fields) of a `label,...` list file; blank lines
+    skipped; a wrong field count or a label outside the categories raises ValueError naming
+    the file and line. `columns` is the expected header, e.g. 'label,photo_id,x,y'."""
+    width = columns.count(",") + 1
     for n, line in enumerate(Path(path).read_text().splitlines(), 1):
         if not line.strip():
             continue
         parts = [p.strip() for p in line.split(",")]
-        if len(parts) != 4:
-            raise ValueError(f"{path}:{n}: expected 'label,photo_id,x,y', got {line!r}")
-        label, photo, x, y = int(parts[0]), parts[1], float(parts[2]), float(parts[3])
+        if len(parts) != width:
+            raise ValueError(f"{path}:{n}: expected {columns!r}, got {line!r}")
+        label = int(parts[0])
         if not 0 <= label < len(categories):
             raise ValueError(f"{path}:{n}: label {label} outside 0..{len(categories) - 1}")
+        yield n, to_minc_index(categories[label]), parts[1:]
+
+
+def read_patch_list(path: str | Path, categories: list[str]) -> list[PatchPoint]:
+    """`label,photo_id,x,y` lines -> points; errors name the file and line."""
+    points = []
+    for n, label, (photo, x, y) in _labelled_rows(path, categories, "label,photo_id,x,y"):
+        x, y = float(x), float(y)
         if not (0.0 <= x <= 1.0 and 0.0 <= y <= 1.0):
             raise ValueError(f"{path}:{n}: x, y must be normalised to 0..1, got {x}, {y}")
-        points.append(PatchPoint(to_minc_index(categories[label]), photo, x, y))
+        points.append(PatchPoint(label, photo, x, y))
     return points
 
 
@@ -97,16 +107,8 @@ def extract_patches(photo: np.ndarray, point: PatchPoint, sizes=PATCH_SIZES) -> 
 def read_segment_list(path: str | Path, categories: list[str]) -> dict[str, list[tuple[int, str]]]:
     """`label,photo_id,shape_id` lines -> photo_id -> [(MINC index, shape_id)]."""
     out: dict[str, list[tuple[int, str]]] = {}
-    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        parts = [p.strip() for p in line.split(",")]
-        if len(parts) != 3:
-            raise ValueError(f"{path}:{n}: expected 'label,photo_id,shape_id', got {line!r}")
-        label = int(parts[0])
-        if not 0 <= label < len(categories):
-            raise ValueError(f"{path}:{n}: label {label} outside 0..{len(categories) - 1}")
-        out.setdefault(parts[1], []).append((to_minc_index(categories[label]), parts[2]))
+    for _, label, (photo, shape) in _labelled_rows(path, categories, "label,photo_id,shape_id"):
+        out.setdefault(photo, []).append((label, shape))
     return out
 
 
