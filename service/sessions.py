@@ -66,31 +66,19 @@ class Session:
     last_keyframe_pose: Optional[np.ndarray] = None
     lock: threading.Lock = field(default_factory=threading.Lock)
     closed: bool = False
-    _stats_cache: Optional[tuple] = None
 
     def touch(self) -> None:
         self.last_used_ns = _now_ns()
 
-    def stats(self, *, blocks: bool = False) -> mapping_pb2.MapStatistics:
-        """Map statistics. The mapper's full `stats()` (block count) costs O(map) (~1.4 s at 1M
-        voxels), so per-frame responses carry voxels and bytes only (blocks = 0) and SessionInfo
-        asks for blocks, cached until the map changes."""
-        voxel_map = self.voxel_map
-        store = getattr(voxel_map, "store", None)
-        out = mapping_pb2.MapStatistics(voxels=len(voxel_map), frames_integrated=self.frames_integrated,
-                                        frames_received=self.frames_received)
-        if blocks or store is None:
-            key = (getattr(voxel_map, "frames", None), len(voxel_map))
-            if self._stats_cache is None or self._stats_cache[0] != key:
-                self._stats_cache = (key, voxel_map.stats())
-            full = self._stats_cache[1]
-            out.blocks, out.bytes = int(full.blocks), int(full.bytes)
-        else:
-            out.bytes = int(store.nbytes)
-        return out
+    def stats(self) -> mapping_pb2.MapStatistics:
+        """Map statistics (the mapper's stats() is O(1), so every response carries them whole)."""
+        full = self.voxel_map.stats()
+        return mapping_pb2.MapStatistics(voxels=int(full.voxels), blocks=int(full.blocks), bytes=int(full.bytes),
+                                         frames_integrated=self.frames_integrated,
+                                         frames_received=self.frames_received)
 
     def info(self) -> mapping_pb2.SessionInfo:
-        return mapping_pb2.SessionInfo(session_id=self.session_id, config=self.config, stats=self.stats(blocks=True),
+        return mapping_pb2.SessionInfo(session_id=self.session_id, config=self.config, stats=self.stats(),
                                        created_unix_ns=self.created_ns, last_used_unix_ns=self.last_used_ns)
 
     def is_keyframe(self, camera_to_world: np.ndarray) -> bool:
