@@ -46,12 +46,14 @@ RUN mkdir -p /var/lib/matmap/snapshots \
     && chown 10001:10001 /var/lib/matmap/snapshots
 
 # Everything the process writes goes to the snapshot volume or /tmp (an emptyDir/tmpfs when the
-# root filesystem is read-only); byte-code is precompiled by pip, caches point at /tmp.
+# root filesystem is read-only); byte-code is precompiled by pip, caches point at /tmp (numba's compiled mapper kernels too:
+# the first frame after a start compiles them, the warm-up does it before SERVING).
 ENV PATH=/opt/matmap/venv/bin:${PATH} \
     PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     HOME=/tmp \
     MPLCONFIGDIR=/tmp/matplotlib \
+    NUMBA_CACHE_DIR=/tmp/numba \
     MATMAP_HOST=0.0.0.0 \
     MATMAP_PORT=50051 \
     MATMAP_METRICS_PORT=9100 \

@@ -1,7 +1,9 @@
 """`matmap bench map`: the mapper's targets measured in one run, with baselines from the same run.
 
 - integrate: one 640x480 frame, 23-class soft probabilities, 2 cm voxels, vs Open3D
-  VoxelBlockGrid TSDF + colour integrate of the same frame (target ratio <= 1.0);
+  VoxelBlockGrid TSDF + colour integrate of the same frame (target ratio <= 1.0); rows for
+  the compiled path (mapper.kernels: default threads and 1 thread), the numpy reference and
+  the service's 540x960 depth / 500x500 probs case;
 - query: region queries on a 1 M-voxel map (target median <= 5 ms);
 - memory: bytes per voxel (every array, keys included; target <= 32) and argmax agreement of
   the uint8 store with float32 fusion of the same frames (target >= 99.9 %);
@@ -65,21 +67,41 @@ def _test_frame():
     return f.rgb, f.depth_m, k, "synthetic scene (shared data absent)"
 
 
+def _service_frame(rgb, depth, k):
+    """The service's streaming case: the 640x480 frame resized to 960x540 (nearest depth) with
+    500x500 probabilities -> (rgb, depth_m, intrinsics, probs)."""
+    import cv2
+    k2 = k.scaled(960, 540)
+    d2 = cv2.resize(depth, (960, 540), interpolation=cv2.INTER_NEAREST)
+    c2 = cv2.resize(rgb, (960, 540), interpolation=cv2.INTER_LINEAR)
+    return c2, d2, k2, soft_probs(np.random.default_rng(1), (500, 500))
+
+
 def bench_integrate(repeats: int = 15) -> dict:
     import open3d as o3d
     import open3d.core as o3c
+    from mapper import kernels
     from mapper.voxel_map import SemanticVoxelMap
+    t0 = time.perf_counter()
+    kernels.warm_up()   # compiles, or loads the numba cache (see mapper/kernels.py)
+    warm_up_s = time.perf_counter() - t0
     rgb, depth, k, source = _test_frame()
     probs = soft_probs(np.random.default_rng(0), depth.shape)
     pose = np.eye(4)
-    vmap = SemanticVoxelMap(MINC_CLASSES, 0.02)
-    vmap.integrate_frame(depth, probs, k, pose, color=rgb)  # warm-up (imports, caches)
-    fresh = []
-    for _ in range(repeats):
-        m = SemanticVoxelMap(MINC_CLASSES, 0.02)
-        t0 = time.perf_counter()
-        m.integrate_frame(depth, probs, k, pose, color=rgb)
-        fresh.append((time.perf_counter() - t0) * 1e3)
+    vmap = SemanticVoxelMap(MINC_CLASSES, 0.02)                     # compiled kernels (default)
+    ref = SemanticVoxelMap(MINC_CLASSES, 0.02, backend="numpy")     # the numpy reference
+    one = SemanticVoxelMap(MINC_CLASSES, 0.02, threads=1)           # compiled, one thread
+    for m in (vmap, ref, one):
+        m.integrate_frame(depth, probs, k, pose, color=rgb)  # warm-up (imports, caches)
+    s_rgb, s_depth, s_k, s_probs = _service_frame(rgb, depth, k)
+    smap = SemanticVoxelMap(MINC_CLASSES, 0.02)
+    smap.integrate_frame(s_depth, s_probs, s_k, pose, color=s_rgb)
+
+    empty_maps = iter([SemanticVoxelMap(MINC_CLASSES, 0.02) for _ in range(repeats)])
+
+    def fresh():  # into an empty map (built outside the timing)
+        next(empty_maps).integrate_frame(depth, probs, k, pose, color=rgb)
+
     # Open3D baseline: TSDF + colour VoxelBlockGrid, 16^3 blocks, same frame and pose
     dev = o3c.Device("CPU:0")
     grid = o3d.t.geometry.VoxelBlockGrid(("tsdf", "weight", "color"), (o3c.float32, o3c.float32, o3c.float32),
@@ -95,29 +117,40 @@ def bench_integrate(repeats: int = 15) -> dict:
         grid.integrate(blocks, depth_img, color_img, kt, ext, 1000.0, 4.0)
 
     o3d_integrate()
-    # interleaved rounds (ours, ours stride 2, Open3D): on a shared machine the load drifts
+    # interleaved rounds (every variant, then Open3D): on a shared machine the load drifts
     # within seconds, so timing one after the other in blocks can swing the ratio by +-30 %
     fns = {"again": lambda: vmap.integrate_frame(depth, probs, k, pose, color=rgb),
+           "fresh": fresh,
            "stride2": lambda: vmap.integrate_frame(depth, probs, k, pose, color=rgb, stride=2),
+           "numpy": lambda: ref.integrate_frame(depth, probs, k, pose, color=rgb),
+           "one_thread": lambda: one.integrate_frame(depth, probs, k, pose, color=rgb),
+           "service1": lambda: smap.integrate_frame(s_depth, s_probs, s_k, pose, color=s_rgb),
+           "service2": lambda: smap.integrate_frame(s_depth, s_probs, s_k, pose, color=s_rgb, stride=2),
            "base": o3d_integrate}
     runs = {name: [] for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
             runs[name] += _timed(fn, 1)
-    again, stride2, base = runs["again"], runs["stride2"], runs["base"]
-    ours = _stats(again)
-    ref = _stats(base)
+    st = {name: _stats(r) for name, r in runs.items()}
+    base = st["base"]["median_ms"]
     return {
         "frame": source, "resolution": [int(depth.shape[1]), int(depth.shape[0])],
         "classes": len(MINC_CLASSES), "voxel_size_m": 0.02,
         "points": int(np.count_nonzero((depth >= 0.1) & (depth <= 4.0))),
         "voxels_per_frame": len(vmap),
-        "ours_update_existing": ours, "ours_into_empty_map": _stats(fresh),
-        "ours_stride2": _stats(stride2),
-        "open3d_vbg_tsdf_color": ref,
-        "ratio_median": ours["median_ms"] / ref["median_ms"],
-        "ratio_paired_median": float(np.median(np.asarray(again) / np.asarray(base))),
-        "ratio_stride2_median": _stats(stride2)["median_ms"] / ref["median_ms"],
+        "mapper_threads": kernels.mapper_threads(), "jit_warm_up_s": warm_up_s,
+        "ours_update_existing": st["again"], "ours_into_empty_map": st["fresh"],
+        "ours_stride2": st["stride2"], "numpy_reference_update_existing": st["numpy"],
+        "ours_update_existing_1_thread": st["one_thread"],
+        "open3d_vbg_tsdf_color": st["base"],
+        "ratio_median": st["again"]["median_ms"] / base,
+        "ratio_into_empty_map_median": st["fresh"]["median_ms"] / base,
+        "ratio_paired_median": float(np.median(np.asarray(runs["again"]) / np.asarray(runs["base"]))),
+        "ratio_stride2_median": st["stride2"]["median_ms"] / base,
+        "ratio_numpy_reference_median": st["numpy"]["median_ms"] / base,
+        "ratio_1_thread_median": st["one_thread"]["median_ms"] / base,
+        "service_540x960_probs500": {"points": int(np.count_nonzero((s_depth >= 0.1) & (s_depth <= 4.0))),
+                                     "stride1": st["service1"], "stride2": st["service2"]},
         "target_ratio": 1.0,
     }
 

@@ -42,6 +42,12 @@ def _print_summary(r: dict) -> None:
     t.add_row("Open3D VBG TSDF+colour (median ms)", f"{i['open3d_vbg_tsdf_color']['median_ms']:.1f}", "")
     t.add_row("ratio", f"{i['ratio_median']:.2f}", "<= 1.0")
     t.add_row("ratio at stride 2", f"{i['ratio_stride2_median']:.2f}", "")
+    t.add_row("ratio into an empty map", f"{i['ratio_into_empty_map_median']:.2f}", "<= 1.0")
+    t.add_row("ratio with 1 mapper thread", f"{i['ratio_1_thread_median']:.2f}", "")
+    t.add_row("numpy reference path (median ms)", f"{i['numpy_reference_update_existing']['median_ms']:.1f}", "")
+    sv = i["service_540x960_probs500"]
+    t.add_row("540x960 depth, 500x500 probs: stride 1 / 2 (median ms)",
+              f"{sv['stride1']['median_ms']:.1f} / {sv['stride2']['median_ms']:.1f}", "")
     t.add_row("AABB 1 m query on 1M voxels (median ms)", f"{q['aabb_1m']['median_ms']:.2f}", "<= 5")
     t.add_row("bytes / voxel", f"{m['bytes_per_voxel']:.2f}", "<= 32")
     t.add_row("argmax agreement uint8 vs float32", f"{100 * m['argmax_agreement_uint8_vs_float32']:.3f}%", ">= 99.9%")

@@ -101,12 +101,17 @@ def depth_to_metres(depth: np.ndarray, depth_scale: float = 1000.0) -> np.ndarra
     raise ValueError(f"depth dtype must be uint16 (16UC1) or float32 (32FC1 metres), got {depth.dtype}")
 
 
-def valid_pixels(depth_m: np.ndarray, *, min_depth: float, max_depth: float, stride: int = 1) -> np.ndarray:
-    """Flat row-major indices (int64) of pixels on the stride grid with min_depth <= d <= max_depth."""
+def check_pixel_selection(*, min_depth: float, max_depth: float, stride: int) -> None:
+    """The argument checks of valid_pixels (shared with the compiled integrate path)."""
     if stride < 1 or int(stride) != stride:
         raise ValueError(f"stride must be a positive integer, got {stride!r}")
     if not (0 <= min_depth < max_depth):
         raise ValueError(f"need 0 <= min_depth < max_depth, got min_depth={min_depth}, max_depth={max_depth}")
+
+
+def valid_pixels(depth_m: np.ndarray, *, min_depth: float, max_depth: float, stride: int = 1) -> np.ndarray:
+    """Flat row-major indices (int64) of pixels on the stride grid with min_depth <= d <= max_depth."""
+    check_pixel_selection(min_depth=min_depth, max_depth=max_depth, stride=stride)
     d = depth_m if stride == 1 else depth_m[::stride, ::stride]
     with np.errstate(invalid="ignore"):
         ok = (d >= min_depth) & (d <= max_depth)  # NaN compares False

@@ -12,9 +12,14 @@ timestamp, which would break the 32 B budget), eviction='refuse' keeps
 the map as is and refuses the new voxels that do not fit (nearest to the camera are admitted
 first). `clearing_radius_m` (optional) clears voxels farther than that from the camera
 after each frame, keeping a local map.
+
+integrate_frame runs compiled kernels (mapper.kernels, backend='numba', the default) or the
+numpy/scipy reference path below (backend='numpy'); both build the same map.
 """
 from __future__ import annotations
 
+import os
+import time
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -24,8 +29,11 @@ import numpy as np
 
 from mapper.fusion import (LogCodec, aggregate_frame, aggregate_frame_planes, measurement_log_likelihood,
                            measurement_log_likelihood_cm, softmax_rows)
-from mapper.geometry import Intrinsics, check_pose, ray_table, valid_pixels
+from mapper.geometry import Intrinsics, check_pixel_selection, check_pose, ray_table, valid_pixels
 from mapper.voxel_store import COORD_MAX, COORD_MIN, COUNT_MAX, X_OFFSET, VoxelStore, keys_to_coords, sort_keys
+
+BACKENDS = ("numba", "numpy")
+_NO_COLOR = np.zeros(0, np.uint8)
 
 
 @dataclass(frozen=True)
@@ -152,7 +160,8 @@ class SemanticVoxelMap:
                  measurement_confidence: float = 1.0, max_voxels: int | None = None,
                  eviction: str = "farthest", eviction_low_water: float = 0.9,
                  clearing_radius_m: float | None = None,
-                 log_storage: str = "uint8", log_range: float = 40.0) -> None:
+                 log_storage: str = "uint8", log_range: float = 40.0,
+                 backend: str = "numba", threads: int | None = None) -> None:
         self.class_names = tuple(str(c) for c in class_names)
         if len(self.class_names) < 2:
             raise ValueError(f"class_names needs at least 2 classes, got {len(self.class_names)}")
@@ -170,6 +179,10 @@ class SemanticVoxelMap:
             raise ValueError(f"eviction must be 'farthest' or 'refuse', got {eviction!r}")
         if clearing_radius_m is not None and not clearing_radius_m > 0:
             raise ValueError(f"clearing_radius_m must be > 0 or None, got {clearing_radius_m!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if threads is not None and (int(threads) != threads or threads < 1):
+            raise ValueError(f"threads must be a positive integer or None, got {threads!r}")
         self.voxel_size_m = float(voxel_size_m)
         self.probability_floor = float(probability_floor)
         self.measurement_confidence = float(measurement_confidence)
@@ -180,6 +193,12 @@ class SemanticVoxelMap:
         self.codec = LogCodec(log_storage, log_range)
         self.store = VoxelStore(len(self.class_names), self.codec.dtype)
         self.frames = 0
+        # integrate_frame's per-frame path: 'numba' (mapper.kernels, compiled, multi-threaded)
+        # or 'numpy' (the reference it is tested against). threads=None: $MATMAP_MAPPER_THREADS,
+        # else 1 or all the CPUs this process may use (affinity, cgroup quota), whichever has
+        # been faster for this frame geometry (kernels.mapper_threads, kernels.ThreadChooser)
+        self.backend = backend
+        self.threads = None if threads is None else int(threads)
 
     @property
     def num_classes(self) -> int:
@@ -194,7 +213,9 @@ class SemanticVoxelMap:
                         min_depth: float = 0.1, max_depth: float = 4.0, stride: int = 1) -> FrameStats:
         """Fuse one RGB-D frame. depth_m float32 [H,W] metres (0/NaN invalid), probs float32
         [C,h,w] at any size (each depth pixel reads its nearest probs pixel), color uint8
-        [H,W,3] | None, camera_to_world 4x4."""
+        [H,W,3] | None, camera_to_world 4x4. backend 'numba': mapper.kernels (the same map
+        as the numpy path, see docs/mapper.md); call kernels.warm_up() first to keep the JIT
+        compile out of the first frame."""
         depth_m = np.asarray(depth_m)
         if depth_m.dtype not in (np.float32, np.float64) or depth_m.ndim != 2:
             raise ValueError(f"depth_m must be float32 [H,W] metres (use depth_to_metres), got "
@@ -209,6 +230,9 @@ class SemanticVoxelMap:
             if color.dtype != np.uint8 or color.shape != depth_m.shape + (3,):
                 raise ValueError(f"color must be uint8 [H,W,3] matching depth {depth_m.shape}, got "
                                  f"{color.dtype} {color.shape}")
+        if self.backend == "numba" and max(depth_m.size * 3, probs[0].size) < 2**31:  # int32 pixel indices
+            return self._integrate_frame_compiled(depth_m, probs, intrinsics, pose, color,
+                                                  min_depth=min_depth, max_depth=max_depth, stride=stride)
         flat = valid_pixels(depth_m, min_depth=min_depth, max_depth=max_depth, stride=stride)
         if flat.size == 0:
             self.frames += 1
@@ -235,6 +259,42 @@ class SemanticVoxelMap:
         meas_cm = measurement_log_likelihood_cm(mean_cm, confidence=self.measurement_confidence,
                                                 floor=self.probability_floor)
         return self._fuse(ukeys, meas_cm, mean_color, pose, int(flat.size))
+
+    def _integrate_frame_compiled(self, depth_m: np.ndarray, probs: np.ndarray, intrinsics: Intrinsics,
+                                  pose: np.ndarray, color: np.ndarray | None, *, min_depth: float,
+                                  max_depth: float, stride: int) -> FrameStats:
+        """integrate_frame through mapper.kernels (same semantics; arguments already checked)."""
+        from mapper import kernels
+        check_pixel_selection(min_depth=min_depth, max_depth=max_depth, stride=stride)
+        t0 = time.perf_counter()
+        threads = kernels.mapper_threads(self.threads)
+        c, ph, pw = probs.shape
+        auto = None
+        if self.threads is None and not os.environ.get(kernels.THREADS_ENV):  # 1 or all: the faster
+            auto = (depth_m.shape, (ph, pw), int(stride), len(self.store) > 0)
+            threads = kernels.AUTO_THREADS.pick(auto, threads)
+        x_n, y_n = ray_table(intrinsics)
+        color_flat = _NO_COLOR if color is None else np.ascontiguousarray(color).reshape(-1)
+        points, ukeys, meas, mean_color, nonfinite = kernels.frame_measurements(
+            np.ascontiguousarray(depth_m), np.ascontiguousarray(probs).reshape(c, ph * pw), ph, pw, x_n, y_n,
+            pose, self.voxel_size_m, color_flat=color_flat, min_depth=min_depth, max_depth=max_depth,
+            stride=int(stride), confidence=self.measurement_confidence, floor=self.probability_floor,
+            threads=threads)
+        if points == 0:
+            self.frames += 1
+            return FrameStats(points=0, voxels_updated=0)
+        if nonfinite:  # checked before any state changes
+            raise ValueError("probs contains NaN or inf")
+        index, pos, rows = kernels.apply_measurements(self.store, self.codec, ukeys, meas, mean_color, threads)
+        new = np.flatnonzero(index < 0)
+        if new.size < ukeys.size:   # (into an empty map every voxel is new: no copies)
+            ukeys, pos, rows, mean_color = ukeys[new], pos[new], rows[new], mean_color[new]
+        stats = self._admit(keys_to_coords(ukeys), pos, rows, mean_color, pose[:3, 3],
+                            hits=int(index.size - new.size))
+        if auto is not None:
+            kernels.AUTO_THREADS.record(auto, threads, time.perf_counter() - t0)
+        self.frames += 1
+        return FrameStats(points=points, **stats)
 
     def integrate_points(self, points_world: np.ndarray, probs: np.ndarray,
                          colors: np.ndarray | None = None, *, camera_position=None) -> FrameStats:
@@ -312,17 +372,27 @@ class SemanticVoxelMap:
                                        / (w_old + 1)).astype(np.uint8)
             store.count[idx] = np.minimum(n_old + 1, COUNT_MAX).astype(np.uint8)
         new = np.flatnonzero(~hit)
+        rows = self.codec.encode_cm(meas[:, new]).T if new.size else np.zeros((0, meas.shape[0]), store.log_dtype)
+        return self._admit(xyz[new], pos[new], rows, color[new], cam, hits=int(idx.size))
+
+    def _admit(self, xyz: np.ndarray, pos: np.ndarray, rows: np.ndarray, color: np.ndarray,
+               cam: np.ndarray, *, hits: int) -> dict:
+        """Insert a frame's new voxels (sorted int32 coordinates [n,3], insert positions from
+        VoxelStore.find, encoded log rows [n,C], colours uint8 [n,3]) under the memory bound,
+        then evict / clear; returns the FrameStats counts (hits = existing voxels updated)."""
+        store = self.store
+        n_new = xyz.shape[0]
         refused = evicted = 0
         if self.max_voxels is not None and self.eviction == "refuse":
             room = max(self.max_voxels - len(store), 0)
-            if new.size > room:
-                d = np.linalg.norm(self._centers(xyz[new]) - cam, axis=1)
+            if n_new > room:
+                d = np.linalg.norm(self._centers(xyz) - cam, axis=1)
                 keep = np.sort(np.argsort(d, kind="stable")[:room])
-                refused = int(new.size - keep.size)
-                new = new[keep]
-        if new.size:
-            store.insert(xyz[new], pos[new], self.codec.encode_cm(meas[:, new]).T, color[new],
-                         np.ones(new.size, np.uint8))
+                refused = int(n_new - keep.size)
+                n_new = int(keep.size)
+                xyz, pos, rows, color = xyz[keep], pos[keep], rows[keep], color[keep]
+        if n_new:
+            store.insert(xyz, pos, rows, color, np.ones(n_new, np.uint8))
         if self.max_voxels is not None and self.eviction == "farthest" and len(store) > self.max_voxels:
             # evict down to the low-water mark so the O(M) eviction pass runs rarely, not every frame
             target = max(int(self.max_voxels * self.eviction_low_water), 1)
@@ -335,7 +405,7 @@ class SemanticVoxelMap:
         if self.clearing_radius_m is not None and len(store):
             d = np.linalg.norm(self._centers(store.coords()) - cam, axis=1)
             evicted += store.keep(d <= self.clearing_radius_m)
-        return dict(voxels_updated=int(idx.size + new.size), voxels_created=int(new.size),
+        return dict(voxels_updated=int(hits + n_new), voxels_created=int(n_new),
                     voxels_evicted=int(evicted), voxels_refused=refused)
 
     # ------------------------------------------------------------------ read access

@@ -7,7 +7,8 @@ table (`slab_x`, `slab_start`). Voxels are kept sorted by (x, y, z), so
 
 - lookup of a batch of keys is one np.searchsorted per touched x slab;
 - a box query is a contiguous index range per slab (y range -> yz range), no scan;
-- insertion is a sorted merge (np.insert, O(M) memcpy per frame), deletion a compress.
+- insertion is a sorted merge (block copies, O(M) memcpy per frame: insert_rows), deletion
+  a compress.
 
 Per voxel: yz uint32 (4 B) + log-probabilities [C] (uint8 quantised: C bytes, or float32
 for the reference map) + colour uint8 [3] + observation count uint8 (1 B, saturating at 255)
@@ -49,6 +50,13 @@ def keys_to_coords(keys: np.ndarray) -> np.ndarray:
     return np.stack([(keys >> 32) - X_OFFSET, y, z], axis=1).astype(np.int32)
 
 
+def insert_rows(old: np.ndarray, pos: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """np.insert(old, pos, new, axis=0) for nondecreasing positions (compiled block copies,
+    mapper.kernels.insert_rows; imported here lazily so loading a store needs no JIT)."""
+    from mapper.kernels import insert_rows as merge
+    return merge(old, pos, new)
+
+
 class VoxelStore:
     """Sorted sparse voxel arrays. All methods take/return int32 voxel coordinates [N,3]."""
 
@@ -87,8 +95,8 @@ class VoxelStore:
         if sign > 0:
             self.block_count[pos[have]] += counts[have].astype(np.uint16)
             new = ~have
-            self.block_keys = np.insert(self.block_keys, pos[new], keys[new])
-            self.block_count = np.insert(self.block_count, pos[new], counts[new].astype(np.uint16))
+            self.block_keys = insert_rows(self.block_keys, pos[new], keys[new])
+            self.block_count = insert_rows(self.block_count, pos[new], counts[new].astype(np.uint16))
         else:
             if not have.all():
                 raise AssertionError("block table out of sync with the voxels")
@@ -148,10 +156,10 @@ class VoxelStore:
         counts = np.zeros(all_x.size, np.int64)
         counts[np.searchsorted(all_x, self.slab_x)] += old_counts
         counts[np.searchsorted(all_x, new_x)] += new_counts
-        self.yz = np.insert(self.yz, pos, encode_yz(xyz_sorted[:, 1], xyz_sorted[:, 2]))
-        self.logp = np.insert(self.logp, pos, logp.astype(self.log_dtype, copy=False), axis=0)
-        self.color = np.insert(self.color, pos, color, axis=0)
-        self.count = np.insert(self.count, pos, count.astype(np.uint8), axis=0)
+        self.yz = insert_rows(self.yz, pos, encode_yz(xyz_sorted[:, 1], xyz_sorted[:, 2]))
+        self.logp = insert_rows(self.logp, pos, logp)
+        self.color = insert_rows(self.color, pos, color)
+        self.count = insert_rows(self.count, pos, count)
         self.slab_x = all_x
         self.slab_start = np.r_[0, np.cumsum(counts)].astype(np.int64)
         self._add_blocks(xyz_sorted, +1)

@@ -27,6 +27,7 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from mapper.kernels import warm_up as warm_mapper_kernels
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, segmentation_pb2, segmentation_pb2_grpc
 from service import logs
 from service.auth import AuthInterceptor
@@ -121,6 +122,9 @@ class MatmapServer:
             engine = self._engine_factory(self.settings)
             warm_s = engine.warmup((self.settings.working_width, self.settings.working_height)) \
                 if self.settings.warmup else 0.0
+            # the mapper's numba kernels: ~1 s from the cache, ~40 s when they must compile; done
+            # here so the first IntegrateFrame does not pay it (health stays NOT_SERVING meanwhile)
+            mapper_warm_s = warm_mapper_kernels() if self.settings.warmup else 0.0
         except Exception as exc:  # stays NOT_SERVING; GetModelInfo says why
             self.state.load_error = f"{type(exc).__name__}: {exc}"
             log.exception("model load failed", extra={"fields": {"model_dir": str(self.settings.model_dir)}})
@@ -135,7 +139,8 @@ class MatmapServer:
             for name in ("",) + SERVICE_NAMES:
                 self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
         log.info("model ready", extra={"fields": {"load_s": round(time.perf_counter() - t0, 3),
-                                                  "warmup_s": round(warm_s, 3), "arch": engine.arch}})
+                                                  "warmup_s": round(warm_s, 3),
+                                                  "mapper_warmup_s": round(mapper_warm_s, 3), "arch": engine.arch}})
 
     def wait_ready(self, timeout_s: float | None = None) -> bool:
         return self.state.ready.wait(timeout_s)

@@ -1,0 +1,672 @@
+"""Compiled (numba) kernels for SemanticVoxelMap.integrate_frame's per-frame path.
+
+Why: the numpy path (fusion.aggregate_frame_planes + the class-major codec: a sort of all
+pixels, 23 CSR x vector products, ~10 whole-array numpy passes, one thread) took ~2x Open3D's
+two-threaded TSDF integrate of the same frame. These kernels do the same float32 operations
+in the same order, in a few passes over the pixels:
+
+1. `_pixel_keys` (parallel over image rows): valid depth pixels on the stride grid -> world
+   voxel sort keys int64 [G] (-1 = invalid pixel), the exact float32 arithmetic of
+   voxel_map._world_voxel_keys (no FMA contraction: fastmath is off everywhere here);
+2. `_assign_voxels` (parallel over hash partitions of the keys): per-frame open-addressing
+   hash tables -> voxel slot per pixel int32 [G] and the unique keys (only the V unique keys
+   are sorted later, never the N pixels);
+3. `_voxel_pixels` (parallel over the same partitions): a counting sort of the pixels by
+   voxel (CSR, pixel order kept);
+4. `_voxel_measurements` (parallel over voxels, rows written in sorted-key order): per-voxel
+   sums of the class probabilities (nearest probs pixel) and colours, each adding its pixels in pixel
+   order from 0 as scipy's CSR product does in the reference (bit-identical sums), then the
+   mean, confidence mix, floor and log;
+5. `_apply_uint8` / `_apply_float32` (parallel over voxels): find each voxel in the store
+   (binary search on slab x, then yz), update existing voxels in place (decode, add,
+   re-encode with the same LogCodec arithmetic, colour running mean, count) and encode the
+   new voxels' rows; new voxels go in through VoxelStore.insert (a sorted merge; its block
+   copies are `_merge_rows` here).
+
+The only result differences from the numpy reference are the float32 log/exp (libm here,
+numpy's SIMD routines there): <= 1 ulp, which changes a uint8 code by at most one step on a
+tiny fraction of values (tests/mapper/test_compiled_integrate.py measures it).
+
+Threads: numba's pool, sized per call from `mapper_threads()`: the MATMAP_MAPPER_THREADS
+environment variable (or SemanticVoxelMap(threads=...)), else the CPUs this process may run
+on (os.sched_getaffinity, and the cgroup CPU quota when there is one), capped at numba's pool
+size (NUMBA_NUM_THREADS). numba schedules prange statically: on a machine shared with other
+busy processes one slow thread holds up each parallel pass, so there 2 threads gain little
+over 1 (measured in docs/mapper.md). Kernel calls are serialised by a module lock (numba's
+fallback 'workqueue' threading layer aborts the process on concurrent launches).
+JIT: `cache=True` writes compiled code next to this file, or to $NUMBA_CACHE_DIR, or (read-only
+install) to <tmp>/matmap-numba-cache; call `warm_up()` once at start-up so the first frame
+does not pay the compile (~40 s cold on 2 busy cores, ~1 s from the cache).
+"""
+from __future__ import annotations
+
+import os
+import threading
+from functools import lru_cache
+
+import numba
+import numpy as np
+from numba import njit, prange
+
+from mapper.voxel_store import COORD_MIN, COORD_MAX, COUNT_MAX, X_OFFSET, YZ_BITS
+
+# libgomp's default wait policy spins, then sleeps in a way that cost 16 ms per parallel pass
+# on this shared 2-core machine (a whole frame: 68 ms vs 23 ms with PASSIVE or 1 thread);
+# PASSIVE threads sleep at once. Read when libgomp loads (numba's first parallel launch).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    # OpenMP first: Open3D ships an older TBB that numba refuses (with a warning) when it
+    # tries TBB first; 'workqueue' remains the fallback
+    numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
+
+if not numba.config.CACHE_DIR and not os.access(os.path.dirname(os.path.abspath(__file__)), os.W_OK):
+    # read-only install (a container image): numba would try ~/.cache next and, when that is
+    # not writable either, refuse to define cache=True functions at all
+    import tempfile
+    numba.config.CACHE_DIR = os.path.join(tempfile.gettempdir(), "matmap-numba-cache")
+
+_LOCK = threading.Lock()
+THREADS_ENV = "MATMAP_MAPPER_THREADS"
+
+
+@lru_cache(maxsize=1)
+def cpu_quota() -> int | None:
+    """read_cpu_quota() of this process's cgroup, read once per process."""
+    return read_cpu_quota()
+
+
+def read_cpu_quota(root: str = "/sys/fs/cgroup") -> int | None:
+    """CPUs allowed by the cgroup CPU quota under root (v2 cpu.max or v1 cfs_quota_us /
+    cfs_period_us), rounded up; None when there is no quota. A container limited to 2 CPUs
+    may still have every host core in its affinity mask."""
+    import math
+    try:
+        quota, period = open(f"{root}/cpu.max").read().split()[:2]
+        if quota == "max":
+            return None
+        return max(1, math.ceil(int(quota) / int(period)))
+    except (OSError, ValueError):
+        pass
+    try:
+        quota = int(open(f"{root}/cpu/cpu.cfs_quota_us").read())
+        period = int(open(f"{root}/cpu/cpu.cfs_period_us").read())
+        return max(1, math.ceil(quota / period)) if quota > 0 and period > 0 else None
+    except (OSError, ValueError):
+        return None
+
+
+def mapper_threads(requested: int | None = None) -> int:
+    """Threads for the kernels: requested, else $MATMAP_MAPPER_THREADS, else the CPUs this
+    process may use (its affinity mask and cgroup CPU quota, not the host's cores); capped at
+    numba's pool size (NUMBA_NUM_THREADS)."""
+    n = requested
+    if n is None:
+        env = os.environ.get(THREADS_ENV, "").strip()
+        if env:
+            try:
+                n = int(env)
+            except ValueError:
+                raise ValueError(f"{THREADS_ENV} must be a positive integer, got {env!r}") from None
+    if n is None:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        quota = cpu_quota()
+        if quota is not None:
+            n = min(n, quota)
+    if int(n) != n or n < 1:
+        raise ValueError(f"mapper threads must be a positive integer, got {n!r}")
+    return int(min(int(n), numba.config.NUMBA_NUM_THREADS))
+
+
+class ThreadChooser:
+    """Picks 1 or `most` threads per frame geometry from measured frame times.
+
+    Why: numba schedules prange statically and every frame has five parallel passes, so when
+    another process holds the second core each pass waits for the slower thread; on this
+    shared 2-core machine a frame took 15 ms with 2 threads and 23 ms with 1 when it was
+    quiet, but 50 ms with 2 and 23 ms with 1 while other jobs ran (docs/mapper.md). The
+    thread count never changes the result (tests/mapper/test_compiled_integrate.py), so it
+    is chosen for speed: an exponential moving average of the frame time per (geometry,
+    threads), the faster one used, the other re-measured every `probe_every` frames."""
+
+    def __init__(self, probe_every: int = 8, alpha: float = 0.5) -> None:
+        self.probe_every = int(probe_every)
+        self.alpha = float(alpha)
+        self._avg: dict[tuple, float] = {}
+        self._frames: dict[tuple, int] = {}
+        self._lock = threading.Lock()
+
+    def pick(self, key: tuple, most: int) -> int:
+        if most <= 1:
+            return 1
+        with self._lock:
+            n = self._frames.get(key, 0)
+            self._frames[key] = n + 1
+            t1, tn = self._avg.get(key + (1,)), self._avg.get(key + (most,))
+        if tn is None:
+            return most
+        if t1 is None:
+            return 1
+        best, other = (1, most) if t1 < tn else (most, 1)
+        return other if n % self.probe_every == self.probe_every - 1 else best
+
+    def record(self, key: tuple, threads: int, seconds: float) -> None:
+        with self._lock:
+            k = key + (threads,)
+            old = self._avg.get(k)
+            self._avg[k] = seconds if old is None else old + self.alpha * (seconds - old)
+
+
+AUTO_THREADS = ThreadChooser()
+
+
+# ---------------------------------------------------------------------------------- 1. keys
+@njit(cache=True, parallel=True)
+def _pixel_keys(depth, x_n, y_n, stride, dmin, dmax, coef, keys):
+    """depth [H,W] (float32/64), rays x_n/y_n float32 [H*W], coef float32 [12] (rows of
+    [R | t] / voxel size, each rounded to float32 as the reference does) -> keys int64 [gh*gw]
+    (-1 where invalid). Returns out-of-range counts per axis int64 [3] (the caller raises)."""
+    h, w = depth.shape
+    gh = (h + stride - 1) // stride
+    gw = (w + stride - 1) // stride
+    bad = np.zeros((gh, 3), np.int64)
+    x_lo = np.float32(-X_OFFSET)
+    x_hi = np.float32(X_OFFSET - 1)
+    c_lo = np.float32(COORD_MIN)
+    c_hi = np.float32(COORD_MAX)
+    for gr in prange(gh):
+        r = gr * stride
+        for gc in range(gw):
+            c = gc * stride
+            g = gr * gw + gc
+            d = depth[r, c]
+            if not (d >= dmin and d <= dmax):   # NaN compares False: invalid
+                keys[g] = -1
+                continue
+            z = np.float32(d)
+            p = r * w + c
+            px = x_n[p] * z
+            py = y_n[p] * z
+            fx = np.floor(px * coef[0] + py * coef[1] + z * coef[2] + coef[3])
+            fy = np.floor(px * coef[4] + py * coef[5] + z * coef[6] + coef[7])
+            fz = np.floor(px * coef[8] + py * coef[9] + z * coef[10] + coef[11])
+            ok = True
+            if fx < x_lo or fx > x_hi:
+                bad[gr, 0] += 1
+                ok = False
+            if fy < c_lo or fy > c_hi:
+                bad[gr, 1] += 1
+                ok = False
+            if fz < c_lo or fz > c_hi:
+                bad[gr, 2] += 1
+                ok = False
+            if not ok:
+                keys[g] = -1
+                continue
+            kx = np.int64(np.int32(fx)) + X_OFFSET
+            ky = np.int64(np.int32(fy)) - COORD_MIN
+            kz = np.int64(np.int32(fz)) - COORD_MIN
+            keys[g] = (kx << 32) | (ky << YZ_BITS) | kz
+    return bad.sum(axis=0)
+
+
+# ---------------------------------------------------------------------------------- 2. hash
+@njit(cache=True)
+def _hash_slot(key, mask):
+    return np.int64((np.uint64(key) * np.uint64(0x9E3779B97F4A7C15)) >> np.uint64(20)) & mask
+
+
+@njit(cache=True, inline="always")
+def _owner(key, parts):
+    """Which of `parts` hash partitions a key belongs to (multiply-shift, no division; a
+    different multiplier from _hash_slot, so a partition still spreads over its whole table)."""
+    h = (np.uint64(key) * np.uint64(0xC2B2AE3D27D4EB4F)) >> np.uint64(32)
+    return np.int64((h * np.uint64(parts)) >> np.uint64(32))
+
+
+@njit(cache=True)
+def _assign_part(keys, gw, capacity, part, parts, bits, slot, ukeys, count):
+    """The voxels of one hash partition: for each valid pixel whose key it owns, slot[g] =
+    (local voxel id << bits) | part; ukeys / count [G] receive the partition's unique keys in
+    first-seen order and their pixel counts. Returns the partition's number of voxels.
+    capacity: initial power-of-2 table size (grown x2 when half full). A pixel usually shares
+    its voxel with the pixel before it or the one above it: both are checked before the table."""
+    table_k = np.full(capacity, -1, np.int64)
+    table_v = np.empty(capacity, np.int32)
+    mask = capacity - 1
+    v = 0
+    prev_key = np.int64(-1)
+    prev_slot = np.int32(-1)
+    for g in range(keys.size):
+        k = keys[g]
+        if k < 0:
+            if part == 0:
+                slot[g] = -1
+            continue
+        if k == prev_key:
+            slot[g] = prev_slot
+            count[prev_slot >> bits] += 1
+            continue
+        if parts > 1 and _owner(k, parts) != part:   # another thread's key
+            continue
+        if g >= gw and keys[g - gw] == k:      # same key above: this partition set its slot
+            s = slot[g - gw]
+        else:
+            i = _hash_slot(k, mask)
+            while True:
+                tk = table_k[i]
+                if tk == k:
+                    s = table_v[i]
+                    break
+                if tk < 0:
+                    s = np.int32((v << bits) | part)
+                    table_k[i] = k
+                    table_v[i] = s
+                    ukeys[v] = k
+                    count[v] = 0
+                    v += 1
+                    if 2 * v > capacity:         # rehash into a table twice the size
+                        capacity *= 2
+                        mask = capacity - 1
+                        table_k = np.full(capacity, -1, np.int64)
+                        table_v = np.empty(capacity, np.int32)
+                        for u in range(v):
+                            j = _hash_slot(ukeys[u], mask)
+                            while table_k[j] >= 0:
+                                j = (j + 1) & mask
+                            table_k[j] = ukeys[u]
+                            table_v[j] = np.int32((u << bits) | part)
+                    break
+                i = (i + 1) & mask
+        slot[g] = s
+        count[s >> bits] += 1
+        prev_key = k
+        prev_slot = s
+    return v
+
+
+@njit(cache=True, parallel=True)
+def _assign_voxels(keys, gw, capacity, parts):
+    """keys int64 [G] (-1 invalid; grid rows of gw pixels) -> (slot int32 [G]: (local id <<
+    bits) | partition, -1 invalid; unique keys int64 [V] (partition by partition, each in
+    first-seen order); pixels per voxel int32 [V]; first voxel id of each partition int64
+    [parts+1]). The keys are split into `parts` hash partitions, one thread each: every
+    thread reads all keys and keeps its own, so no table is shared."""
+    g_total = keys.size
+    bits = 0
+    while (1 << bits) < parts:
+        bits += 1
+    slot = np.empty(g_total, np.int32)
+    uk = np.empty((parts, g_total), np.int64)
+    cnt = np.empty((parts, g_total), np.int32)
+    nv = np.zeros(parts, np.int64)
+    for t in prange(parts):
+        nv[t] = _assign_part(keys, gw, capacity, t, parts, bits, slot, uk[t], cnt[t])
+    off = np.zeros(parts + 1, np.int64)
+    for t in range(parts):
+        off[t + 1] = off[t] + nv[t]
+    ukeys = np.empty(off[parts], np.int64)
+    count = np.empty(off[parts], np.int32)
+    for t in range(parts):
+        ukeys[off[t]:off[t + 1]] = uk[t, :nv[t]]
+        count[off[t]:off[t + 1]] = cnt[t, :nv[t]]
+    return slot, ukeys, count, off
+
+
+# ---------------------------------------------------------------------------------- 3. group
+@njit(cache=True, parallel=True)
+def _voxel_pixels(slot, h, w, stride, row_map, col_map, pw, count, off, with_color):
+    """CSR of each voxel's pixels in pixel order (a counting sort of the slots from
+    _assign_voxels, one thread per hash partition): (start int64 [V+1], probs index int32 [N]
+    (nearest probs pixel), colour pixel index int32 [N] (empty when not with_color))."""
+    nv = count.size
+    parts = off.size - 1
+    bits = 0
+    while (1 << bits) < parts:
+        bits += 1
+    pmask = (1 << bits) - 1
+    start = np.empty(nv + 1, np.int64)
+    start[0] = 0
+    for v in range(nv):
+        start[v + 1] = start[v] + count[v]
+    cursor = start[:-1].copy()
+    n = start[nv]
+    pix = np.empty(n, np.int32)
+    cix = np.empty(n if with_color else 0, np.int32)
+    gw = (w + stride - 1) // stride
+    gh = (h + stride - 1) // stride
+    for t in prange(parts):
+        base = off[t]
+        for gr in range(gh):
+            r = gr * stride
+            prow = row_map[r] * pw
+            for gc in range(gw):
+                s = slot[gr * gw + gc]
+                if s < 0 or (s & pmask) != t:
+                    continue
+                v = base + (s >> bits)
+                q = cursor[v]
+                cursor[v] = q + 1
+                col = gc * stride
+                pix[q] = prow + col_map[col]
+                if with_color:
+                    cix[q] = r * w + col
+    return start, pix, cix
+
+
+# ---------------------------------------------------------------------------------- 4. measure
+@njit(cache=True, inline="always")
+def _log_measurement(total, n, mix, confidence, offset, floor):
+    """log(max(confidence * total / n + offset, floor)) in float32, as
+    measurement_log_likelihood_cm computes it (np.maximum keeps NaN)."""
+    p = total / n
+    if mix:
+        p = p * confidence
+        p = p + offset
+    if not (p >= floor) and p == p:
+        p = floor
+    return np.log(p)
+
+
+@njit(cache=True, parallel=True)
+def _voxel_measurements(rank, start, pix, cix, planes, color, mix, confidence, offset, floor):
+    """One fused measurement per voxel of the CSR from _voxel_pixels, written to row rank[v]
+    (the voxel's place in sorted-key order, int64 [V]): (log measurement float32 [V,C], mean
+    colour uint8 [V,3] (128 when color is empty), number of voxels with a non-finite
+    measurement). Voxels are visited in id order (per hash partition, first-seen = image
+    order), so the gathers from the planes walk a few image rows at a time (sorted-key order
+    jumps around the image: 10x slower).
+
+    Each voxel sums its pixels in pixel order from 0 (what scipy's CSR x vector product does
+    in the reference, so the sums are bit-identical), 8 classes at a time: 8 independent add
+    chains and 8 plane streams per pass (more streams would thrash L1: the planes lie a
+    multiple of 4 KiB apart)."""
+    nv = rank.size
+    c = planes.shape[0]
+    meas = np.empty((nv, c), np.float32)
+    colors = np.empty((nv, 3), np.uint8)
+    with_color = color.size > 0
+    bad = 0
+    for v in prange(nv):
+        j = rank[v]
+        a, b = start[v], start[v + 1]
+        n = np.float32(b - a)
+        row = meas[j]
+        for k0 in range(0, c, 8):
+            # lanes past the last class repeat class c-1 (the same sum; stored twice)
+            i1, i2, i3 = min(k0 + 1, c - 1), min(k0 + 2, c - 1), min(k0 + 3, c - 1)
+            i4, i5, i6, i7 = min(k0 + 4, c - 1), min(k0 + 5, c - 1), min(k0 + 6, c - 1), min(k0 + 7, c - 1)
+            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
+            for q in range(a, b):
+                pi = pix[q]
+                s0 += planes[k0, pi]
+                s1 += planes[i1, pi]
+                s2 += planes[i2, pi]
+                s3 += planes[i3, pi]
+                s4 += planes[i4, pi]
+                s5 += planes[i5, pi]
+                s6 += planes[i6, pi]
+                s7 += planes[i7, pi]
+            row[i7] = s7
+            row[i6] = s6
+            row[i5] = s5
+            row[i4] = s4
+            row[i3] = s3
+            row[i2] = s2
+            row[i1] = s1
+            row[k0] = s0
+        finite = True
+        for k in range(c):
+            m = _log_measurement(row[k], n, mix, confidence, offset, floor)
+            row[k] = m
+            if not np.isfinite(m):
+                finite = False
+        if not finite:
+            bad += 1
+        if with_color:
+            r0 = g0 = b0 = np.float32(0.0)
+            for q in range(a, b):
+                ci = cix[q] * 3
+                r0 += np.float32(color[ci])
+                g0 += np.float32(color[ci + 1])
+                b0 += np.float32(color[ci + 2])
+            colors[j, 0] = np.uint8(min(max(np.rint(r0 / n), np.float32(0.0)), np.float32(255.0)))
+            colors[j, 1] = np.uint8(min(max(np.rint(g0 / n), np.float32(0.0)), np.float32(255.0)))
+            colors[j, 2] = np.uint8(min(max(np.rint(b0 / n), np.float32(0.0)), np.float32(255.0)))
+        else:
+            colors[j, 0] = colors[j, 1] = colors[j, 2] = 128
+    return meas, colors, bad
+
+
+# ---------------------------------------------------------------------------------- 5. apply
+@njit(cache=True)
+def _find_one(key, slab_x, slab_start, yz):
+    """(index or -1, insert position) of sort key `key` in the store (VoxelStore.find)."""
+    x = np.int32((key >> 32) - X_OFFSET)
+    q = np.uint32(key & 0xFFFFFFFF)
+    s = np.searchsorted(slab_x, x)
+    if s >= slab_x.size or slab_x[s] != x:
+        return -1, slab_start[s]
+    a, b = slab_start[s], slab_start[s + 1]
+    p = a + np.searchsorted(yz[a:b], q)
+    if p < b and yz[p] == q:
+        return p, p
+    return -1, p
+
+
+@njit(cache=True, inline="always")
+def _update_color_count(i, mean_color, j, color, count):
+    n_old = np.int32(count[i])
+    w_old = np.float32(min(n_old, 255))
+    for k in range(3):
+        val = (np.float32(color[i, k]) * w_old + np.float32(mean_color[j, k])) / (w_old + np.float32(1.0))
+        color[i, k] = np.uint8(np.rint(val))
+    count[i] = np.uint8(min(n_old + 1, COUNT_MAX))
+
+
+@njit(cache=True, inline="always")
+def _encode_uint8_row(lrow, out, inv_range, enc_lut):
+    """LogCodec.encode_cm for one voxel: max - l, / log_range, clip 1, sqrt, table."""
+    m = lrow[0]
+    for k in range(1, lrow.size):
+        if lrow[k] > m:
+            m = lrow[k]
+    for k in range(lrow.size):
+        rel = (m - lrow[k]) * inv_range
+        rel = min(rel, np.float32(1.0))
+        rel = np.sqrt(rel)
+        rel = rel * np.float32(16383.0)
+        rel = rel + np.float32(0.5)
+        out[k] = enc_lut[np.int32(rel)]
+
+
+@njit(cache=True, parallel=True)
+def _apply_uint8(ukeys, meas, mean_color, slab_x, slab_start, yz, logp, color, count,
+                 dec_lut, enc_lut, inv_range):
+    """Find the sorted voxels; update existing ones in place (decode, add, encode; colour,
+    count); encode the new ones into rows. Returns (index [V] (-1 = new), insert pos [V],
+    encoded rows uint8 [V,C] (valid where new))."""
+    nv, c = meas.shape
+    index = np.empty(nv, np.int64)
+    pos = np.empty(nv, np.int64)
+    rows = np.empty((nv, c), np.uint8)
+    for j in prange(nv):
+        if slab_x.size > 0:
+            i, p = _find_one(ukeys[j], slab_x, slab_start, yz)
+        else:
+            i, p = -1, 0
+        index[j] = i
+        pos[j] = p
+        lrow = meas[j]                      # scratch: meas[j] is not needed afterwards
+        if i >= 0:
+            for k in range(c):
+                lrow[k] = dec_lut[logp[i, k]] + lrow[k]
+            _encode_uint8_row(lrow, logp[i], inv_range, enc_lut)
+            _update_color_count(i, mean_color, j, color, count)
+        else:
+            _encode_uint8_row(lrow, rows[j], inv_range, enc_lut)
+    return index, pos, rows
+
+
+@njit(cache=True, inline="always")
+def _normalise_row(lrow, out):
+    """LogCodec float32 encode (_log_normalise_cm) for one voxel: l - max - log(sum exp)."""
+    m = lrow[0]
+    for k in range(1, lrow.size):
+        if lrow[k] > m:
+            m = lrow[k]
+    total = np.float32(0.0)
+    for k in range(lrow.size):
+        lrow[k] = lrow[k] - m
+        total += np.exp(lrow[k])
+    lz = np.log(total)
+    for k in range(lrow.size):
+        out[k] = lrow[k] - lz
+
+
+@njit(cache=True, parallel=True)
+def _apply_float32(ukeys, meas, mean_color, slab_x, slab_start, yz, logp, color, count):
+    """_apply_uint8 for the float32 (normalised log-probability) store."""
+    nv, c = meas.shape
+    index = np.empty(nv, np.int64)
+    pos = np.empty(nv, np.int64)
+    rows = np.empty((nv, c), np.float32)
+    for j in prange(nv):
+        if slab_x.size > 0:
+            i, p = _find_one(ukeys[j], slab_x, slab_start, yz)
+        else:
+            i, p = -1, 0
+        index[j] = i
+        pos[j] = p
+        lrow = meas[j]                      # scratch (overwritten)
+        if i >= 0:
+            for k in range(c):
+                lrow[k] = logp[i, k] + lrow[k]
+            _normalise_row(lrow, logp[i])
+            _update_color_count(i, mean_color, j, color, count)
+        else:
+            _normalise_row(lrow, rows[j])
+    return index, pos, rows
+
+
+# ---------------------------------------------------------------------------------- store merge
+@njit(cache=True)
+def _merge_rows(old, pos, new):
+    """np.insert(old, pos, new, axis=0) for byte rows (uint8 [M,B], [n,B]) and nondecreasing
+    positions int64 [n], as block copies: one specialisation serves every store array (they
+    are viewed as bytes), and a 1 M-voxel store takes a few ms instead of np.insert's ~30."""
+    m, b = old.shape
+    n = new.shape[0]
+    out = np.empty((m + n, b), np.uint8)
+    i = 0
+    for j in range(n):
+        p = pos[j]
+        if p > i:
+            out[i + j:p + j] = old[i:p]
+            i = p
+        out[p + j] = new[j]
+    out[i + n:] = old[i:]
+    return out
+
+
+def insert_rows(old: np.ndarray, pos: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """np.insert(old, pos, new, axis=0) for sorted positions (VoxelStore.insert), any dtype."""
+    new = np.ascontiguousarray(new, dtype=old.dtype)
+    if new.shape[0] == 0:
+        return old
+    if old.shape[0] == 0:
+        return new.copy()
+    row_bytes = old.dtype.itemsize * int(np.prod(old.shape[1:], dtype=np.int64))
+    merged = _merge_rows(np.ascontiguousarray(old).view(np.uint8).reshape(old.shape[0], row_bytes),
+                         np.ascontiguousarray(pos, dtype=np.int64),
+                         new.view(np.uint8).reshape(new.shape[0], row_bytes))
+    return merged.view(old.dtype).reshape((old.shape[0] + new.shape[0],) + old.shape[1:])
+
+
+# ---------------------------------------------------------------------------------- drivers
+@lru_cache(maxsize=16)
+def nearest_maps(h: int, w: int, ph: int, pw: int) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest probs row of each depth row int64 [h], column of each depth column [w]
+    (centre-aligned; the reference's row_map / col_map)."""
+    row_map = np.minimum(((np.arange(h) + 0.5) * (ph / h)).astype(np.int64), ph - 1)
+    col_map = np.minimum(((np.arange(w) + 0.5) * (pw / w)).astype(np.int64), pw - 1)
+    return row_map, col_map
+
+
+def pose_coefficients(pose: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """float32 [12]: rows of [R | t] / voxel size, rounded to float32 exactly as
+    voxel_map._world_voxel_keys rounds them."""
+    inv = np.float32(1.0 / voxel_size_m)
+    coef = np.empty(12, np.float32)
+    for i in range(3):
+        r = pose[i, :3] * inv
+        coef[4 * i:4 * i + 3] = r.astype(np.float32)
+        coef[4 * i + 3] = np.float32(pose[i, 3] * inv)
+    return coef
+
+
+def frame_measurements(depth_m, planes, ph, pw, x_n, y_n, pose, voxel_size_m, *, color_flat,
+                       min_depth, max_depth, stride, confidence, floor, threads):
+    """Valid pixels -> one measurement per voxel. Returns (points, sorted unique keys int64
+    [V], log measurement float32 [V,C], mean colour uint8 [V,3], non-finite voxel count)."""
+    h, w = depth_m.shape
+    gh, gw = -(-h // stride), -(-w // stride)
+    keys = np.empty(gh * gw, np.int64)
+    dt = depth_m.dtype.type
+    c = planes.shape[0]
+    row_map, col_map = nearest_maps(h, w, ph, pw)
+    with _LOCK:
+        numba.set_num_threads(threads)
+        bad = _pixel_keys(depth_m, x_n, y_n, stride, dt(min_depth), dt(max_depth),
+                          pose_coefficients(pose, voxel_size_m), keys)
+        limits = {0: (-X_OFFSET, X_OFFSET - 1), 1: (COORD_MIN, COORD_MAX), 2: (COORD_MIN, COORD_MAX)}
+        for i in range(3):
+            if bad[i]:
+                raise ValueError(f"voxel {'xyz'[i]} coordinates must lie in [{limits[i][0]}, {limits[i][1]}] "
+                                 f"voxels from the origin; a point is too far away")
+        capacity = 1 << max(10, (gh * gw // (4 * threads)).bit_length())   # per partition
+        slot, ukeys_seen, count, off = _assign_voxels(keys, gw, capacity, threads)
+        points = int(count.sum())
+        if points == 0:
+            return 0, ukeys_seen, np.zeros((0, c), np.float32), np.zeros((0, 3), np.uint8), 0
+        start, pix, cix = _voxel_pixels(slot, h, w, stride, row_map, col_map, pw, count, off, color_flat.size > 0)
+        order = np.argsort(ukeys_seen)
+        rank = np.empty_like(order)
+        rank[order] = np.arange(order.size)
+        meas, mean_color, nonfinite = _voxel_measurements(
+            rank, start, pix, cix, planes, color_flat, confidence != 1.0, np.float32(confidence),
+            np.float32((1.0 - confidence) / c), np.float32(floor))
+    return points, ukeys_seen[order], meas, mean_color, int(nonfinite)
+
+
+def apply_measurements(store, codec, ukeys, meas, mean_color, threads):
+    """meas is overwritten (scratch). Update the store's existing voxels in place; returns (index [V] (-1 = new), insert
+    positions [V], encoded rows of the new voxels [V,C] (store dtype; valid where index < 0))."""
+    with _LOCK:
+        numba.set_num_threads(threads)
+        if codec.kind == "uint8":
+            from mapper.fusion import _ENC_LUT, _decode_lut
+            return _apply_uint8(ukeys, meas, mean_color, store.slab_x, store.slab_start, store.yz,
+                                store.logp, store.color, store.count, _decode_lut(codec.log_range),
+                                _ENC_LUT, np.float32(1.0 / codec.log_range))
+        return _apply_float32(ukeys, meas, mean_color, store.slab_x, store.slab_start, store.yz,
+                              store.logp, store.color, store.count)
+
+
+def warm_up() -> float:
+    """Compile (or load from the cache) every kernel on a tiny frame: uint8 and float32
+    stores, colour and none, probs smaller than depth, float32 and float64 depth, new and
+    existing voxels. Returns the seconds it took. Call before serving the first frame."""
+    import time
+    from mapper.geometry import Intrinsics
+    from mapper.voxel_map import SemanticVoxelMap
+    t0 = time.perf_counter()
+    k = Intrinsics(8, 6, 8.0, 8.0, 3.5, 2.5)
+    depth = np.full((6, 8), 1.0, np.float32)
+    probs = np.full((3, 3, 4), 1.0 / 3.0, np.float32)
+    rgb = np.zeros((6, 8, 3), np.uint8)
+    for storage in ("uint8", "float32"):
+        m = SemanticVoxelMap(("a", "b", "c"), 0.05, log_storage=storage, measurement_confidence=0.9)
+        for d, col in ((depth, rgb), (depth.astype(np.float64), None)):
+            m.integrate_frame(d, probs, k, np.eye(4), color=col)
+    insert_rows(np.zeros((2, 3), np.uint8), np.array([1]), np.ones((1, 3), np.uint8))
+    return time.perf_counter() - t0
