@@ -91,7 +91,16 @@ def quantize_model(fp32_path: str | Path, int8_path: str | Path, images: list[np
     int8_path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         pre = Path(tmp) / "pre.onnx"
-        quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=False)
+        try:
+            quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=False)
+        except Exception as exc:  # ORT's symbolic shape inference gives up on some dynamic-H/W graphs
+            # ("Incomplete symbolic shape inference", e.g. the stride-4 CRF grid); onnx's own shape
+            # inference is enough for static QDQ of Conv/MatMul
+            print(f"quant_pre_process: symbolic shape inference failed ({exc}); using onnx shape inference",
+                  file=sys.stderr)
+            for leftover in Path.cwd().glob("sym_shape_infer_temp.onnx*"):  # the failed pass's scratch file
+                leftover.unlink(missing_ok=True)
+            quant_pre_process(str(fp32_path), str(pre), skip_symbolic_shape=True)
         graph = onnx.load(str(pre)).graph
         # the CRF's convolutions filter probabilities in [0, 1]: keep them (and the rest of the CRF) fp32
         exclude = [n.name for n in graph.node if any(key in n.name for key in exclude_scopes)]

@@ -35,7 +35,8 @@ def _quick_overrides(quick: bool):
     sched = {s: StageSchedule(1, 2, 1e-3) for s in ("fcn32s", "fcn16s", "fcn8s", "crf")}
     return ({"size": 64, "batch_size": 4, "epochs": 1, "iters_per_epoch": 2, "max_trashnet": 24,
              "smdra_points_per_class": 1, "texture_entries": 6},
-            {"crop": 64, "batch_size": 2, "trashnet_per_class": 3, "max_smdra": 6}, sched)
+            {"crop": 64, "batch_size": 2, "trashnet_per_class": 3, "max_smdra": 6, "crf_working_size": 96,
+             "crf_crop": 64, "crf_heaps": 2, "crf_heap_size": 64}, sched)
 
 
 @train_app.command("classify")
@@ -82,18 +83,36 @@ def fcn_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
 
 @train_app.command("crf")
 def crf_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = typer.Option(..., help=OUT_HELP),
-                crf_iterations: int = typer.Option(5, min=1), seed: int = typer.Option(0),
-                threads: int = typer.Option(2, min=1), quick: bool = typer.Option(False, "--quick")):
-    """Stage 3: FCN-8s + CRF-RNN end to end (needs fcn8s.pt in --out); writes final.ckpt."""
+                crf_iterations: Optional[int] = typer.Option(None, min=1, help="Mean-field steps T (default 3; "
+                                                             "joint mode 5)."),
+                seed: int = typer.Option(0),
+                threads: int = typer.Option(2, min=1), quick: bool = typer.Option(False, "--quick"),
+                mode: str = typer.Option("frozen", help="frozen: fit the CRF on the fixed FCN-8s (the recipe); "
+                                         "joint: the v2 end-to-end stage."),
+                grid_stride: Optional[int] = typer.Option(None, min=1, help="Frozen mode: CRF grid in px (default 4)."),
+                window: Optional[int] = typer.Option(None, min=1, help="Frozen mode: bilateral window in grid "
+                                                     "cells, odd (default 3)."),
+                validation_every: int = typer.Option(0, min=0, help="Frozen mode: keep every k-th training photo "
+                                                     "out of the fit and log its mIoU with/without the CRF.")):
+    """Stage 3: CRF-RNN on the FCN-8s (needs fcn8s.pt and classifier.pt in --out); writes final.ckpt."""
     _check_data(data)
     from export.models.checkpoint import save_checkpoint
     from export.train.classify import load_classifier
     from export.train.pipeline import TRAINING_LINE
-    from export.train.segment import SegmenterConfig, default_schedules, load_segmenter, train_stage
+    from export.train.segment import (SegmenterConfig, default_schedules, joint_crf_schedule, load_segmenter,
+                                      train_stage)
 
+    if mode not in ("frozen", "joint"):
+        raise typer.BadParameter("must be frozen or joint", param_hint="--mode")
     _, seg_over, sched = _quick_overrides(quick)
-    cfg = SegmenterConfig(data_root=data, out_dir=out, seed=seed, threads=threads, crf_iterations=crf_iterations,
-                          schedules=sched or default_schedules(), **seg_over)
+    sched = sched or default_schedules()
+    if mode == "joint" and not quick:
+        sched["crf"] = joint_crf_schedule()
+    shape = {k: v for k, v in (("crf_grid_stride", grid_stride), ("crf_window", window)) if v is not None}
+    if crf_iterations is not None or mode == "joint":
+        shape["crf_iterations"] = crf_iterations or 5
+    cfg = SegmenterConfig(data_root=data, out_dir=out, seed=seed, threads=threads, schedules=sched, crf_mode=mode,
+                          crf_validation_every=validation_every, **(seg_over | shape))
     model, _, _ = train_stage("crf", cfg, load_segmenter(out / "fcn8s.pt"))
     save_checkpoint(out / "final.ckpt", segmenter=model, classifier=load_classifier(out / "classifier.pt"),
                     training=TRAINING_LINE.format(t=model.crf_iterations))
@@ -108,6 +127,9 @@ def all_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
                 final_classifier_epochs: Optional[int] = typer.Option(
                     None, min=0, help="Epochs of the shipped classifier (it continues after the FCN took its "
                     "backbone); default 10, --quick 2; <= the first stage's 4: no continuation."),
+                polish_classifier_epochs: Optional[int] = typer.Option(
+                    None, min=0, help="Then a second warm restart (lr 4e-4, 90% TrashNet) up to this epoch; "
+                    "default 18, --quick 3; <= the continuation's epochs: no polish."),
                 seed: int = typer.Option(0), threads: int = typer.Option(2, min=1),
                 quick: bool = typer.Option(False, "--quick", help="Tiny smoke run (seconds).")):
     """The whole recipe: classify -> fcn32s -> fcn16s -> fcn8s -> crf -> final.ckpt [-> ONNX]."""
@@ -115,14 +137,17 @@ def all_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
     from export.train.pipeline import RecipeConfig, calibration_folder, export_recipe, run_all
     from export.train.segment import default_schedules
 
-    from export.train.pipeline import FINAL_CLASSIFIER_EPOCHS
+    from export.train.pipeline import FINAL_CLASSIFIER_EPOCHS, POLISH_CLASSIFIER_EPOCHS
 
     clf_over, seg_over, sched = _quick_overrides(quick)
     if final_classifier_epochs is None:
         final_classifier_epochs = 2 if quick else FINAL_CLASSIFIER_EPOCHS
+    if polish_classifier_epochs is None:
+        polish_classifier_epochs = 3 if quick else POLISH_CLASSIFIER_EPOCHS
     final = run_all(RecipeConfig(data_root=data, out_dir=out, seed=seed, threads=threads, classifier=clf_over,
                                  segmenter=seg_over, schedules=sched or default_schedules(),
-                                 final_classifier_epochs=final_classifier_epochs))
+                                 final_classifier_epochs=final_classifier_epochs,
+                                 polish_classifier_epochs=polish_classifier_epochs))
     typer.echo(str(final))
     if export_dir is not None:
         calib = calibration_folder(data, out) if int8 else None

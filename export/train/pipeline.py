@@ -1,5 +1,8 @@
 """The whole recipe in one call: classify -> fcn32s -> fcn16s -> fcn8s -> crf -> final checkpoint.
 
+The crf stage fits the CRF-RNN on the frozen FCN-8s (export/train/segment.py, crf_mode), so the
+segmenter's FCN is the FCN-8s trained alone and `fcn.onnx` is its exact no-CRF baseline.
+
 `run_all` writes into out_dir: one resumable checkpoint per stage (classifier.pt, fcn32s.pt,
 ..., crf.pt), history.json + loss_curves.png, train_log.txt, stage_times.json, and
 `final.ckpt`, the matmap checkpoint (export/models/checkpoint.py) that `matmap export
@@ -18,12 +21,17 @@ from export.train.segment import FCN_STAGES, SegmenterConfig, StageSchedule, def
 
 TRAINING_LINE = ("matmap staged recipe on ../shared/data: ImageNet EfficientNet-Lite0 -> patch classifier "
                  "(TrashNet train + SMDRA train patches + skimage brick/grass/gravel) -> FCN-32s/16s/8s -> "
-                 "FCN-8s + CRF-RNN T={t} end to end on SMDRA train photos + composite heaps; held out: "
-                 "SMDRA every 5th image by id, TrashNet val")
+                 "CRF-RNN T={t} fitted on the frozen FCN-8s (SMDRA train photos at 500 px); "
+                 "held out: SMDRA every 5th image by id, TrashNet val")
 
 
 FINAL_CLASSIFIER_EPOCHS = 10
 FINAL_CLASSIFIER_SHARES = {"trashnet": 0.8, "smdra": 0.15, "texture": 0.05}
+# then a second warm restart at a lower rate, more TrashNet per batch (epochs 11-18):
+# out_dir/classifier_polish/classifier.pt is the shipped classifier
+POLISH_CLASSIFIER_EPOCHS = 18
+POLISH_CLASSIFIER_LR = 4e-4
+POLISH_CLASSIFIER_SHARES = {"trashnet": 0.9, "smdra": 0.075, "texture": 0.025}
 
 
 @dataclass
@@ -39,6 +47,9 @@ class RecipeConfig:
     # cosine schedule, more TrashNet per batch): out_dir/classifier_final/classifier.pt.
     final_classifier_epochs: int = FINAL_CLASSIFIER_EPOCHS
     final_classifier_shares: dict = field(default_factory=lambda: dict(FINAL_CLASSIFIER_SHARES))
+    polish_classifier_epochs: int = POLISH_CLASSIFIER_EPOCHS   # <= final_classifier_epochs: no polish
+    polish_classifier_lr: float = POLISH_CLASSIFIER_LR
+    polish_classifier_shares: dict = field(default_factory=lambda: dict(POLISH_CLASSIFIER_SHARES))
 
 
 def run_all(cfg: RecipeConfig) -> Path:
@@ -72,6 +83,12 @@ def run_all(cfg: RecipeConfig) -> Path:
                                    "epochs": cfg.final_classifier_epochs, "init_from": out / "classifier.pt",
                                    "source_shares": cfg.final_classifier_shares})
         classifier, _ = timed("classify_final", lambda: train_classifier(fcfg))
+        if cfg.polish_classifier_epochs > cfg.final_classifier_epochs:
+            pcfg = ClassifierConfig(**{**fcfg.__dict__, "out_dir": out / "classifier_polish",
+                                       "epochs": cfg.polish_classifier_epochs, "lr": cfg.polish_classifier_lr,
+                                       "seed": cfg.seed + 1, "init_from": out / "classifier_final" / "classifier.pt",
+                                       "source_shares": cfg.polish_classifier_shares})
+            classifier, _ = timed("classify_polish", lambda: train_classifier(pcfg))
     final = out / "final.ckpt"
     save_checkpoint(final, segmenter=prev, classifier=classifier,
                     training=TRAINING_LINE.format(t=prev.crf_iterations),
@@ -109,12 +126,15 @@ def calibration_folder(data_root: Path, run_dir: Path, per_source: int = 24) -> 
 
 
 def export_recipe(run_dir: Path, export_dir: Path, *, int8_calib_dir: Path | None = None) -> list[Path]:
-    """ONNX of final.ckpt into export_dir (segmenter T=5, fcn, classifier; int8 if calib dir given),
-    and the FCN-8s trained alone (before the CRF stage) into run_dir/fcn8s_alone/fcn.onnx."""
+    """ONNX of final.ckpt into export_dir (segmenter with the T it was trained with, fcn, classifier;
+    int8 if calib dir given), and the FCN-8s trained alone (before the CRF stage) into
+    run_dir/fcn8s_alone/fcn.onnx."""
+    from export.models import load_checkpoint
     from export.onnx_export import export_all
 
     run_dir, export_dir = Path(run_dir), Path(export_dir)
-    written = export_all(export_dir, checkpoint=run_dir / "final.ckpt", crf_iterations=5,
+    trained_t = load_checkpoint(run_dir / "final.ckpt").segmenter.crf_iterations
+    written = export_all(export_dir, checkpoint=run_dir / "final.ckpt", crf_iterations=trained_t,
                          int8=int8_calib_dir is not None, calib_dir=int8_calib_dir)
     alone = stage_checkpoint_to_matmap(run_dir / "fcn8s.pt", run_dir / "fcn8s_alone.ckpt",
                                        training="FCN-8s stage alone (before CRF-RNN end-to-end training)")

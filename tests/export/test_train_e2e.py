@@ -50,7 +50,7 @@ def test_rerun_resumes_and_skips_finished_stages(run):
 
 def test_eval_segmenter_json_and_confusion_png(run, tmp_path):
     app, data, _, onnx_dir = run
-    for model, t in (("segmenter.onnx", "5"), ("fcn.onnx", "0")):
+    for model, t in (("segmenter.onnx", "3"), ("fcn.onnx", "0")):  # the recipe's CRF runs T=3 (stride-4 grid)
         res = CliRunner().invoke(app, ["eval", "--model", str(onnx_dir / model), "--dataset", "smdra", "--root",
                                        str(data / "smdra"), "--size", "96", "--json", "--out", str(tmp_path / model)])
         assert res.exit_code == 0, res.output
@@ -88,3 +88,41 @@ def test_eval_errors_are_clear(run, tmp_path):
     res = CliRunner().invoke(app, ["eval", "--model", str(onnx_dir / "segmenter.onnx"), "--dataset", "coco",
                                    "--root", str(data)])
     assert res.exit_code != 0
+
+
+def test_recipe_crf_stage_keeps_the_fcn_trained_alone(run):
+    """final.ckpt's segmenter = fcn8s.pt's FCN weights exactly + the fitted stride-4 CRF (T=3)."""
+    import torch
+
+    from export.models import load_checkpoint
+    from export.train.segment import load_segmenter
+
+    _, _, out, _ = run
+    final = load_checkpoint(out / "final.ckpt").segmenter
+    alone = load_segmenter(out / "fcn8s.pt")
+    assert (final.crf.grid_stride, final.crf.window, final.crf_iterations) == (4, 3, 3)
+    fcn = {k: v for k, v in alone.state_dict().items() if not k.startswith("crf.")}
+    assert fcn and all(torch.equal(v, final.state_dict()[k]) for k, v in fcn.items())
+
+
+def test_train_crf_rejects_an_unknown_mode(run):
+    app, data, out, _ = run
+    res = CliRunner().invoke(app, ["train", "crf", "--data", str(data), "--out", str(out), "--mode", "both"])
+    assert res.exit_code == 2 and "frozen or joint" in res.output
+
+
+def test_recipe_ships_the_polished_classifier(run):
+    """final.ckpt's classifier = classifier_polish/classifier.pt (epochs after the continuation),
+    which differs from the continuation it started from."""
+    import torch
+
+    from export.models import load_checkpoint
+    from export.train.classify import load_classifier
+
+    _, _, out, _ = run
+    final = load_checkpoint(out / "final.ckpt").classifier.state_dict()
+    polish = load_classifier(out / "classifier_polish" / "classifier.pt").state_dict()
+    before = load_classifier(out / "classifier_final" / "classifier.pt").state_dict()
+    assert all(torch.equal(v, final[k]) for k, v in polish.items())
+    assert torch.load(out / "classifier_polish" / "classifier.pt", weights_only=False)["epoch"] == 3
+    assert any(not torch.equal(v, before[k]) for k, v in polish.items() if v.is_floating_point())
