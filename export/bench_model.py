@@ -376,3 +376,54 @@ def print_table(report: dict) -> None:
         console.print(f"[bold]{size}[/bold] " + ", ".join(f"{k}={v}" for k, v in ratios.items()))
     for t in report["targets"]:
         console.print(f"{'MET ' if t['met'] else 'SHORT' if t['met'] is False else 'n/a '} {t['target']}: {t['value']}")
+
+
+# ----------------------------------------------------------------------------- A/B of two exports
+def compare_models(paths: list[Path], *, size: tuple[int, int] = TARGETS_AT, repeats: int = 30,
+                   threads: int | None = None) -> dict:
+    """Median wall/CPU ms of segmenter files run *alternately* on the bench image (one warm-up
+    each), so a before/after pair sees the same machine load; also their output differences.
+
+    `python -m export.bench_model OLD.onnx NEW.onnx [--size 500] [--repeats 30] [--threads 2]`."""
+    import cv2
+
+    from export.quantize import ort_session
+
+    h, w = size
+    image_rgb, image_name = _bench_image(_shared_data())
+    feed = {"image": cv2.resize(image_rgb, (w, h), interpolation=cv2.INTER_AREA)[None]}
+    sessions = [ort_session(p, threads=threads or _threads()) for p in paths]
+    outputs = [s.run(None, feed) for s in sessions]
+    wall: list[list[float]] = [[] for _ in paths]
+    cpu: list[list[float]] = [[] for _ in paths]
+    load_before = [round(x, 2) for x in os.getloadavg()]
+    for _ in range(max(1, repeats)):
+        for i, session in enumerate(sessions):
+            start, start_cpu = time.perf_counter(), time.process_time()
+            session.run(None, feed)
+            wall[i].append((time.perf_counter() - start) * 1000.0)
+            cpu[i].append((time.process_time() - start_cpu) * 1000.0)
+    rows = []
+    for path, t, c, out in zip(paths, wall, cpu, outputs):
+        rows.append({"model": str(path), "median_ms": round(float(np.median(t)), 2),
+                     "p90_ms": round(float(np.percentile(t, 90)), 2), "cpu_median_ms": round(float(np.median(c)), 2),
+                     "repeats": len(t), "max_abs_probs_diff_vs_first": float(np.abs(out[1] - outputs[0][1]).max()),
+                     "label_diff_fraction_vs_first": float((out[0] != outputs[0][0]).mean())})
+    first = np.array(wall[0])
+    return {"size": f"{h}x{w}", "image": image_name, "threads": threads or _threads(),
+            "load_average_before": load_before, "load_average_after": [round(x, 2) for x in os.getloadavg()],
+            "rows": rows, "median_of_paired_ratios_vs_first": [
+                round(float(np.median(np.array(t) / first)), 3) for t in wall[1:]]}
+
+
+if __name__ == "__main__":
+    import argparse
+
+    parser = argparse.ArgumentParser(description=compare_models.__doc__.splitlines()[0])
+    parser.add_argument("models", nargs="+", type=Path)
+    parser.add_argument("--size", default="500", help="N or HxW")
+    parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args()
+    print(json.dumps(compare_models(args.models, size=parse_sizes(args.size)[0], repeats=args.repeats,
+                                    threads=args.threads), indent=2))

@@ -79,6 +79,7 @@ def _export(module: nn.Module, path: Path, example: torch.Tensor, output_names: 
                           dynamic_axes=dynamic_axes, opset_version=OPSET, do_constant_folding=True,
                           dynamo=False)
     model = onnx.load(str(path))
+    merge_chained_slices(model)
     classes = json.loads(metadata["classes"])
     for output in model.graph.output:  # the tracer leaves the class axis symbolic; it is fixed
         if output.name == "probs":
@@ -90,6 +91,64 @@ def _export(module: nn.Module, path: Path, example: torch.Tensor, output_names: 
     onnx.checker.check_model(model, full_check=True)
     onnx.save(model, str(path))
     return path
+
+
+def merge_chained_slices(model) -> int:
+    """Rewrite Slice(Slice(x) on axes A) on axes B, A and B disjoint constants, as one Slice; returns
+    how many. The TorchScript exporter emits one Slice per sliced axis and ORT copies each time:
+    the final crop of `probs` [N,C,H',W'] to [N,C,H,W] would be two full-resolution copies."""
+    import numpy as np
+    import onnx
+    from onnx import helper, numpy_helper
+
+    graph = model.graph
+    consts = {i.name: numpy_helper.to_array(i) for i in graph.initializer}
+    for node in graph.node:
+        if node.op_type == "Constant" and node.attribute and node.attribute[0].name == "value":
+            consts[node.output[0]] = numpy_helper.to_array(node.attribute[0].t)
+    uses: dict[str, int] = {}
+    for node in graph.node:
+        for name in node.input:
+            uses[name] = uses.get(name, 0) + 1
+    for output in graph.output:
+        uses[output.name] = uses.get(output.name, 0) + 1
+    producer = {out: node for node in graph.node for out in node.output}
+
+    def unit_steps(node) -> bool:
+        return len(node.input) < 5 or not node.input[4] or (
+            node.input[4] in consts and bool(np.all(consts[node.input[4]] == 1)))
+
+    merged = 0
+    for outer in list(graph.node):
+        inner = producer.get(outer.input[0]) if outer.op_type == "Slice" else None
+        if inner is None or inner.op_type != "Slice" or uses.get(inner.output[0]) != 1:
+            continue
+        if len(inner.input) < 4 or len(outer.input) < 4 or not (unit_steps(inner) and unit_steps(outer)):
+            continue
+        axes_in, axes_out = consts.get(inner.input[3]), consts.get(outer.input[3])
+        if axes_in is None or axes_out is None or min(axes_in.min(), axes_out.min()) < 0 \
+                or set(axes_in.tolist()) & set(axes_out.tolist()):
+            continue
+        tag = f"{outer.output[0]}_merged"
+        axes = numpy_helper.from_array(np.concatenate([axes_in, axes_out]).astype(np.int64), f"{tag}_axes")
+        graph.initializer.append(axes)
+        nodes = [helper.make_node("Concat", [inner.input[1], outer.input[1]], [f"{tag}_starts"], axis=0),
+                 helper.make_node("Concat", [inner.input[2], outer.input[2]], [f"{tag}_ends"], axis=0),
+                 helper.make_node("Slice", [inner.input[0], f"{tag}_starts", f"{tag}_ends", axes.name],
+                                  list(outer.output), name=f"{outer.name}_merged")]
+        at = list(graph.node).index(outer)
+        graph.node.remove(outer)
+        for i, node in enumerate(nodes):
+            graph.node.insert(at + i, node)
+        graph.node.remove(inner)
+        producer.update({out: nodes[-1] for out in outer.output})
+        merged += 1
+    if merged:  # the replaced Slices' axes Constants are now unused
+        used = {name for node in graph.node for name in node.input} | {o.name for o in graph.output}
+        for node in [n for n in graph.node if n.op_type == "Constant" and n.output[0] not in used]:
+            graph.node.remove(node)
+        onnx.checker.check_model(model)
+    return merged
 
 
 def export_segmenter(model: nn.Module, path: str | Path, *, metadata: dict[str, str],

@@ -3,8 +3,8 @@
 Why this form: the reference CRF-RNN filters with a permutohedral lattice in custom C++/CUDA,
 which no ONNX runtime has. Following ConvCRF (Teichmann & Cipolla 2018) we pass messages
 exactly, but only inside a (2R+1)^2 window, on a grid `grid_stride` times coarser than the
-image, with standard ONNX ops only (Pad, Slice, Mul, Add, Exp, ReduceMax/ReduceSum, Conv,
-AveragePool, Resize). docs/crf.md lists every approximation against the fully connected CRF
+image, with standard ONNX ops only (Pad, Slice, Reshape, Mul, Add, Exp, ReduceMax/ReduceSum,
+Conv, AveragePool, Resize). docs/crf.md lists every approximation against the fully connected CRF
 and measures it against pydensecrf2 (export/crf_reference.py).
 
 Model (energy conventions of Kraehenbuehl & Koltun 2011, as in pydensecrf), all on the grid:
@@ -30,6 +30,8 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
+from export.models.crf_band import BandLayout
+
 # CRF-RNN reference defaults (Caffe / crfasrnn_pytorch / crfasrnn_keras), 0..255 RGB features.
 DEFAULT_THETA_ALPHA = 160.0   # bilateral kernel, position (pixels)
 DEFAULT_THETA_BETA = 3.0      # bilateral kernel, colour (0..255 levels)
@@ -54,13 +56,32 @@ def _shifted(padded: torch.Tensor, r: int, dy: int, dx: int) -> torch.Tensor:
     return padded[:, :, r + dy:y1, r + dx:x1]
 
 
-def upsample_probs(grid_scores: torch.Tensor, size) -> torch.Tensor:
+def _window_shifts(x: torch.Tensor, channels: int, r: int, outside: float) -> torch.Tensor:
+    """x[p + o] for every offset o of the (2r+1)^2 window (dy outer, dx inner): [N,K,h,w] -> [N,K,O,h,w].
+
+    One grouped Conv with one-hot filters over x padded with `outside` (exact: the filters are
+    0/1, so each output is one input value). `channels` (K) is static: it shapes the filters."""
+    n, k, h, w = x.shape[0], channels, x.shape[2], x.shape[3]
+    size = 2 * r + 1
+    one_hot = torch.eye(size * size, dtype=x.dtype, device=x.device).view(size * size, 1, size, size)
+    shifted = F.conv2d(F.pad(x, (r, r, r, r), value=outside), one_hot.repeat(k, 1, 1, 1), groups=k)
+    return shifted.view(n, k, size * size, h, w)
+
+
+def upsample_probs(grid_scores: torch.Tensor, size, *, stride: int | None = None) -> torch.Tensor:
     """Marginals at image size: bilinear upsampling of softmax(grid scores) [N,C,h,w] -> [N,C,H,W].
 
     Interpolating probabilities (a convex combination, so they still sum to 1) rather than
     logits keeps the full-resolution work to one Resize: the softmax runs on the small grid.
+    With `stride` (pixels per grid cell) the upsampling factor is exactly `stride` and the
+    result is cropped to `size` (cells stay aligned when H, W are not multiples of it);
+    without, the grid is stretched to `size`.
     """
-    return F.interpolate(manual_softmax(grid_scores), size=size, mode="bilinear", align_corners=False)
+    probs = manual_softmax(grid_scores)
+    if stride is None:
+        return F.interpolate(probs, size=size, mode="bilinear", align_corners=False)
+    up = F.interpolate(probs, scale_factor=float(stride), mode="bilinear", align_corners=False)
+    return up[..., :size[0], :size[1]]
 
 
 class CrfRnn(nn.Module):
@@ -124,10 +145,20 @@ class CrfRnn(nn.Module):
         return [(dy, dx) for dy in range(-r, r + 1) for dx in range(-r, r + 1)]
 
     # ----------------------------------------------------------------------------- kernels
-    def grid_features(self, image: torch.Tensor) -> torch.Tensor:
-        """RGB 0..255 [N,3,H,W] -> mean colour per grid cell [N,3,ceil(H/s),ceil(W/s)]."""
+    def grid_features(self, image: torch.Tensor, *, tiled: bool = False) -> torch.Tensor:
+        """RGB 0..255 [N,3,H,W] -> mean colour per grid cell [N,3,ceil(H/s),ceil(W/s)].
+
+        `tiled`: H and W are multiples of s, so no cell is partial and a floor-mode pool gives the
+        same values; its sizes are floor(H/s), which ORT's symbolic shape inference (int8
+        quantization's pre-processing) can order, unlike ceil(H/s) products in the band slices."""
         s = self.grid_stride
-        return F.avg_pool2d(image, s, s, ceil_mode=True, count_include_pad=False) if s > 1 else image
+        if s == 1:
+            return image
+        if tiled:
+            if not torch.jit.is_tracing() and (image.shape[-2] % s or image.shape[-1] % s):
+                raise ValueError(f"tiled grid features need H, W multiples of {s}, got {tuple(image.shape[-2:])}")
+            return F.avg_pool2d(image, s, s)
+        return F.avg_pool2d(image, s, s, ceil_mode=True, count_include_pad=False)
 
     def bilateral_kernels(self, features: torch.Tensor) -> list[torch.Tensor]:
         """Symmetrically normalised bilateral kernel n_p k_o(p) n_{p+o}, one [N,1,h,w] map per offset o.
@@ -151,6 +182,20 @@ class CrfRnn(nn.Module):
         norm_padded = F.pad(norm, (r, r, r, r))
         return [k * norm * _shifted(norm_padded, r, dy, dx)
                 for (dy, dx), k in zip(self.offsets(), raw)]
+
+    def bilateral_kernel_stack(self, features: torch.Tensor) -> torch.Tensor:
+        """`bilateral_kernels` as one [N,O,h,w] tensor (offsets in `offsets()` order), computed with
+        a few whole-window ops instead of ~10 small ops per offset (in ORT each node has a fixed cost)."""
+        r = self.window // 2
+        neighbours = _window_shifts(features, 3, r, _OUT_OF_IMAGE)             # [N,3,O,h,w]
+        colour = (features.unsqueeze(2) - neighbours).square().sum(dim=1)   # [N,O,h,w]
+        dist2 = torch.tensor([float(dy * dy + dx * dx) for dy, dx in self.offsets()],
+                             dtype=features.dtype, device=features.device).view(1, -1, 1, 1)
+        inv_two_beta2 = 0.5 / self.theta_beta ** 2
+        inv_two_alpha2 = 0.5 * self.grid_stride ** 2 / self.theta_alpha ** 2
+        raw = torch.exp(-(colour * inv_two_beta2 + dist2 * inv_two_alpha2))  # 1 for the self pair
+        norm = raw.sum(dim=1, keepdim=True).rsqrt()                          # n = (K 1)^(-1/2)
+        return raw * norm * _window_shifts(norm, 1, r, 0.0)[:, 0]
 
     def spatial_taps(self) -> torch.Tensor:
         """1-D Gaussian taps [2r+1] over grid cells, sigma = theta_gamma / grid_stride."""
@@ -185,7 +230,36 @@ class CrfRnn(nn.Module):
 
     # ----------------------------------------------------------------------------- inference
     def mean_field(self, unary: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
-        """T mean-field steps on the grid: unary logits [N,C,h,w], colours [N,3,h,w] -> logits of Q_T."""
+        """T mean-field steps on the grid: unary logits [N,C,h,w], colours [N,3,h,w] -> logits of Q_T.
+
+        Runs in the band layout (export/models/crf_band.py: one contiguous Slice per window
+        offset in ORT); `mean_field_reference` is the same mathematics on the 2-D grid."""
+        if self.iterations == 0:
+            return unary
+        band = BandLayout(unary.shape[-2], unary.shape[-1], self.window // 2)
+        taps = self.spatial_taps()
+        norm_s = band.to_band(self.spatial_norm(features, taps))       # [N,1,L], 0 in pad columns
+        stacked = band.to_band(self.bilateral_kernel_stack(features))       # [N,offsets,L]
+        kernels = [stacked.narrow(1, i, 1) for i in range(stacked.shape[1])]   # sliced once, not per step
+        w_s = self.spatial_weight.view(1, -1, 1)
+        w_b = self.bilateral_weight.view(1, -1, 1)
+        compat = self.compatibility.view(self.num_classes, self.num_classes, 1)
+        unary_band = band.to_band(unary)
+        scores = unary_band
+        for _ in range(self.iterations):
+            q = manual_softmax(scores)
+            spatial = self._spatial_filter((q * norm_s).reshape(q.shape[0], q.shape[1], band.height, band.row),
+                                           taps, self.num_classes).reshape(q.shape) * norm_s
+            padded = band.pad(q)
+            bilateral = None
+            for (dy, dx), k in zip(self.offsets(), kernels):
+                term = k * (q if dy == 0 and dx == 0 else band.shifted(padded, dy, dx))
+                bilateral = term if bilateral is None else bilateral + term
+            scores = unary_band - F.conv1d(w_s * spatial + w_b * bilateral, compat)
+        return band.from_band(scores)
+
+    def mean_field_reference(self, unary: torch.Tensor, features: torch.Tensor) -> torch.Tensor:
+        """`mean_field` on the 2-D grid with `messages` (the form gibbs_energy uses); tests compare both."""
         if self.iterations == 0:
             return unary
         kernels = self.bilateral_kernels(features)
@@ -201,10 +275,10 @@ class CrfRnn(nn.Module):
         return scores
 
     def forward(self, image: torch.Tensor, *, coarse_logits: torch.Tensor | None = None,
-                logits: torch.Tensor | None = None) -> torch.Tensor:
+                logits: torch.Tensor | None = None, tiled: bool = False) -> torch.Tensor:
         """Grid scores (logits of Q_T) [N,C,ceil(H/s),ceil(W/s)] for image [N,3,H,W] (0..255) and
         either the FCN's `coarse_logits` (any resolution; bilinearly resampled to the grid) or
-        full-size `logits` [N,C,H,W] (averaged over each grid cell)."""
+        full-size `logits` [N,C,H,W] (averaged over each grid cell). `tiled`: see grid_features."""
         if (coarse_logits is None) == (logits is None):
             raise ValueError("pass exactly one of coarse_logits and logits")
         unary_src = coarse_logits if logits is None else logits
@@ -214,9 +288,9 @@ class CrfRnn(nn.Module):
             raise ValueError(f"image must be [N,3,H,W] RGB 0..255 with N={unary_src.shape[0]}, got {tuple(image.shape)}")
         if logits is not None and logits.shape[-2:] != image.shape[-2:]:
             raise ValueError(f"logits {tuple(logits.shape)} must have the image's size {tuple(image.shape[-2:])}")
-        features = self.grid_features(image)
+        features = self.grid_features(image, tiled=tiled)
         if logits is not None:
-            unary = self.grid_features(logits)
+            unary = self.grid_features(logits, tiled=tiled)
         else:
             unary = F.interpolate(coarse_logits, size=features.shape[-2:], mode="bilinear", align_corners=False)
         return self.mean_field(unary, features)

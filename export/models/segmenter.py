@@ -16,6 +16,8 @@ upsampling 32 -> 16 -> 8 -> 1 is not exactly one 32 -> 1 bilinear step.)
 """
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 import torch.nn.functional as F
@@ -25,11 +27,20 @@ from export.models import vgg
 from export.models.crf_rnn import CrfRnn, upsample_probs
 
 FCN_VARIANTS = {"fcn32s": 32, "fcn16s": 16, "fcn8s": 8}
-# Inputs are padded (edge-replicated, right and bottom) to a multiple of the coarsest stride,
-# so the stride-8/16/32 score maps and the CRF grid tile the image exactly at any size, and
-# the output is cropped back. Without it, at e.g. 500x500 the 2x upsampled stride-32 scores
-# and the stride-8 map cover different extents, and border bands come out wrong.
+# Alignment at any input size. Coarser score maps are upsampled by exactly 2 (the stride ratio)
+# and cropped to the finer map, and the grid marginals by exactly the grid stride and cropped
+# to the image (`upsample_probs(..., stride=)`), so every score cell keeps its place in the
+# image. (Resizing to the finer map's *size* instead, e.g. 16 -> 63 cells at 500 px, stretches
+# the coarse maps and puts a wrong band along the right/bottom border: -9.4 mIoU points.)
+# Inputs are padded (edge-replicated, right and bottom) to a multiple of `pad_multiple` and
+# the output is cropped back. VGG-16's floor max-pools need PAD_MULTIPLE = 32 for the crops to
+# cover the finer maps. EfficientNet-Lite0's stride-2 convs (k//2 padding) give ceil(H/s)
+# cells at every stride, so it needs only EFFNET_PAD_MULTIPLE = 8: the inputs of its first three
+# stride-2 convs stay even-sized, as in training (held-out SMDRA mIoU at 500 px: 91.49 padded
+# to 504, 91.38 padded to 512, 90.95 unpadded, where the stride-4 map is 125 cells), for 1.6%
+# extra pixels instead of 4.9%.
 PAD_MULTIPLE = 32
+EFFNET_PAD_MULTIPLE = 8
 BACKBONES = ("effnet_lite0", "vgg16")
 ARCHS = tuple(f"{b}_{v}" for b in BACKBONES for v in FCN_VARIANTS)
 _TINY = 1e-30  # floor before log: softmax can underflow to 0 for very confident nets
@@ -63,14 +74,26 @@ class FCNHead(nn.Module):
     def forward(self, s8: torch.Tensor, s16: torch.Tensor, s32: torch.Tensor) -> torch.Tensor:
         score = self.score32(self.dropout(s32))
         if self.score16 is not None:
-            score = _resize(score, s16) + self.score16(s16)
+            score = _upsample2_to(score, s16) + self.score16(s16)
         if self.score8 is not None:
-            score = _resize(score, s8) + self.score8(s8)
+            score = _upsample2_to(score, s8) + self.score8(s8)
         return score
 
 
-def _resize(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    return F.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=False)
+def _upsample2_to(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """Bilinear x2 (the stride ratio, so cells stay aligned) cropped to `like`'s [h,w] <= 2x's."""
+    return _upsample_crop(x, 2, like.shape[-2], like.shape[-1])
+
+
+def _upsample_crop(x: torch.Tensor, factor: int, height, width) -> torch.Tensor:
+    """Bilinear upsampling of x [N,K,h,w] by exactly `factor`, cropped to [N,K,height,width].
+
+    The final reshape changes nothing but tells ORT's symbolic shape inference (int8
+    pre-processing, no dimension merging) the crop's size and batch, which it cannot prove
+    (ceil(H/8) <= 2 ceil(H/16); a Resize's batch becomes floor(1.0*N)); without it the
+    inference fails at the next Add or Mul with a tensor of the true size."""
+    up = F.interpolate(x, scale_factor=float(factor), mode="bilinear", align_corners=False)
+    return up[..., :height, :width].reshape(x.shape[0], x.shape[1], height, width)
 
 
 class Segmenter(nn.Module):
@@ -86,6 +109,9 @@ class Segmenter(nn.Module):
             channels = (vgg.STRIDE8_CHANNELS, vgg.STRIDE16_CHANNELS, vgg.STRIDE32_CHANNELS)
         self.head = FCNHead(num_classes, channels, output_stride, dropout)
         self.crf = crf
+        # see PAD_MULTIPLE; also a multiple of the CRF grid, so no grid cell is partial (`tiled`)
+        base = EFFNET_PAD_MULTIPLE if self.backbone_name == "effnet_lite0" else PAD_MULTIPLE
+        self.pad_multiple = math.lcm(base, crf.grid_stride)
 
     def config(self) -> dict:
         """Constructor arguments of build_segmenter that rebuild this net (weights aside)."""
@@ -113,32 +139,43 @@ class Segmenter(nn.Module):
     def grid_scores(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(coarse FCN logits, scores after the CRF on its grid); equal when T == 0.
 
-        `x` must be padded to a multiple of PAD_MULTIPLE (see `pad_input`)."""
+        `x` must be padded to a multiple of `self.pad_multiple` (see `pad_input`)."""
         _check_image(x)
         coarse = self.coarse_logits(x)
         if self.crf.iterations == 0:
             return coarse, coarse
-        return coarse, self.crf(x, coarse_logits=coarse)
+        # x is padded to a multiple of the grid stride: no partial grid cells
+        return coarse, self.crf(x, coarse_logits=self._coarse_on_grid(coarse, x), tiled=True)
+
+    def score_stride(self) -> int:
+        """Pixels per cell of grid_scores()[1]: the CRF grid, or the head's stride when T == 0."""
+        return self.crf.grid_stride if self.crf.iterations else self.head.output_stride
+
+    def _coarse_on_grid(self, coarse: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Coarse logits upsampled by the exact stride ratio onto the CRF grid (ceil(H/s) cells),
+        so they stay aligned at any size; the CRF itself resamples any other ratio by size."""
+        ratio, rest = divmod(self.head.output_stride, self.crf.grid_stride)
+        if ratio <= 1 or rest:
+            return coarse
+        s = self.crf.grid_stride
+        return _upsample_crop(coarse, ratio, (x.shape[-2] + s - 1) // s, (x.shape[-1] + s - 1) // s)
 
     def forward_probs(self, x: torch.Tensor) -> torch.Tensor:
         """Marginals [N,C,H,W] at input size (what the ONNX export computes)."""
-        height, width = x.shape[-2:]
-        padded = pad_input(x)
-        return upsample_probs(self.grid_scores(padded)[1], padded.shape[-2:])[..., :height, :width]
+        padded = pad_input(x, self.pad_multiple)
+        return upsample_probs(self.grid_scores(padded)[1], x.shape[-2:], stride=self.score_stride())
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         """logits/scores are log-marginals at input size (log of the bilinearly upsampled softmax
         of the coarse FCN / CRF scores), so softmax(scores) == probs and F.cross_entropy applies."""
-        height, width = x.shape[-2:]
-        padded = pad_input(x)
-        coarse, grid = self.grid_scores(padded)
-        size = padded.shape[-2:]
-        probs = upsample_probs(grid, size)[..., :height, :width]
+        size = x.shape[-2:]
+        coarse, grid = self.grid_scores(pad_input(x, self.pad_multiple))
+        probs = upsample_probs(grid, size, stride=self.score_stride())
         scores = probs.clamp_min(_TINY).log()
         if grid is coarse:
             logits = scores
         else:
-            logits = upsample_probs(coarse, size)[..., :height, :width].clamp_min(_TINY).log()
+            logits = upsample_probs(coarse, size, stride=self.head.output_stride).clamp_min(_TINY).log()
         return {"logits": logits, "scores": scores, "probs": probs}
 
     # ----------------------------------------------------------------------------- staged training
@@ -170,7 +207,9 @@ class Segmenter(nn.Module):
 def pad_input(x: torch.Tensor, multiple: int = PAD_MULTIPLE) -> torch.Tensor:
     """[N,3,H,W] -> [N,3,H',W'] with H', W' the next multiples of `multiple` (edge replicated
     on the right and bottom; a no-op when already aligned). Traces to ONNX Shape/Mod/Pad, so
-    the exported graph keeps dynamic H and W."""
+    the exported graph keeps dynamic H and W; `multiple == 1` adds no op at all."""
+    if multiple == 1:
+        return x
     height, width = x.shape[-2], x.shape[-1]
     pad_h = (multiple - height % multiple) % multiple
     pad_w = (multiple - width % multiple) % multiple

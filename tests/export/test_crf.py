@@ -133,3 +133,64 @@ def test_agreement_with_fully_connected_crf_on_real_images(shared_data, settings
     agreement, ours_miou, unary_miou = np.mean(rows, axis=0)
     assert agreement >= 0.95, rows
     assert ours_miou >= unary_miou, rows
+
+
+@pytest.mark.parametrize("size", [(63, 63), (28, 37), (5, 7), (1, 9), (2, 1)])
+@pytest.mark.parametrize("window,spatial_radius", [(5, 1), (3, 0), (7, 2), (1, 0)])
+def test_band_mean_field_equals_grid_reference(size, window, spatial_radius):
+    """The band-layout mean-field (what ONNX runs) is the 2-D grid mathematics, borders included."""
+    torch.manual_seed(sum(size) + window)
+    crf = CrfRnn(6, iterations=3, grid_stride=4, window=window, spatial_radius=spatial_radius, theta_alpha=20.0,
+                 theta_beta=25.0, theta_gamma=6.0)
+    with torch.no_grad():  # non-uniform trainable parameters, as after training
+        crf.spatial_weight.uniform_(1.0, 4.0)
+        crf.bilateral_weight.uniform_(2.0, 6.0)
+        crf.compatibility.add_(0.3 * torch.rand(6, 6))
+    unary = 3.0 * torch.randn(2, 6, *size)
+    features = torch.rand(2, 3, *size) * 255
+    with torch.no_grad():
+        fast, reference = crf.mean_field(unary, features), crf.mean_field_reference(unary, features)
+    assert fast.shape == reference.shape == unary.shape
+    assert (fast - reference).abs().max() <= 1e-4
+    assert (manual_softmax(fast) - manual_softmax(reference)).abs().max() <= 1e-5
+    assert (fast - unary).abs().max() > 0.1  # the messages did something
+
+
+def test_band_mean_field_has_the_reference_gradients():
+    torch.manual_seed(1)
+    crf = CrfRnn(5, iterations=2)
+    unary = torch.randn(1, 5, 9, 11, requires_grad=True)
+    features = torch.rand(1, 3, 9, 11) * 255
+    weights = torch.randn(1, 5, 9, 11)
+    grads = []
+    for run in (crf.mean_field, crf.mean_field_reference):
+        crf.zero_grad()
+        unary.grad = None
+        (run(unary, features) * weights).sum().backward()
+        grads.append([unary.grad.clone()] + [p.grad.clone() for p in crf.parameters()])
+    for fast, reference in zip(*grads):
+        assert torch.allclose(fast, reference, rtol=1e-4, atol=1e-5)
+
+
+def test_band_layout_round_trip_and_shifts():
+    from export.models.crf_band import BandLayout
+
+    x = torch.arange(2 * 3 * 4 * 5, dtype=torch.float32).view(2, 3, 4, 5)
+    band = BandLayout(4, 5, 2)
+    flat = band.to_band(x)
+    assert flat.shape == (2, 3, 4 * 7) and torch.equal(band.from_band(flat), x)
+    assert (flat.view(2, 3, 4, 7)[..., 5:] == 0).all()  # r zero columns after every row
+    padded = band.pad(flat)
+    reference = torch.nn.functional.pad(x, (2, 2, 2, 2))
+    for dy, dx in itertools.product(range(-2, 3), repeat=2):
+        shifted = band.from_band(band.shifted(padded, dy, dx))
+        assert torch.equal(shifted, reference[..., 2 + dy:6 + dy, 2 + dx:7 + dx]), (dy, dx)
+
+
+def test_tiled_grid_features_equal_ceil_mode_and_reject_partial_cells():
+    crf = CrfRnn(3, grid_stride=8)
+    image = torch.rand(2, 3, 24, 40) * 255
+    assert torch.equal(crf.grid_features(image, tiled=True), crf.grid_features(image))
+    assert crf.grid_features(image[..., :20, :], tiled=False).shape[-2:] == (3, 5)  # partial cells: ceil mode
+    with pytest.raises(ValueError, match="multiples of 8"):
+        crf.grid_features(image[..., :20, :], tiled=True)

@@ -146,3 +146,43 @@ def test_checkpoint_round_trip(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(Exception):
         load_checkpoint(tmp_path / "junk.pt")
+
+
+
+def test_upsampling_keeps_cells_in_place_at_unaligned_sizes():
+    """A hot grid cell i (stride 8) lands on pixels 8i..8i+7 at any output size: the upsampling
+    factor is exactly the stride and the result is cropped (no stretching to the size)."""
+    from export.models.crf_rnn import upsample_probs
+    from export.models.segmenter import _upsample2_to
+
+    grid = torch.zeros(1, 2, 5, 6)
+    grid[0, 1, 2, 3] = 8.0
+    probs = upsample_probs(grid, (37, 45), stride=8)[0, 1]
+    assert probs.shape == (37, 45)
+    rows, cols = probs.max(1).values, probs.max(0).values
+    assert set(torch.nonzero(rows == rows.max()).flatten().tolist()) <= set(range(16, 24))
+    assert set(torch.nonzero(cols == cols.max()).flatten().tolist()) <= set(range(24, 32))
+    full = upsample_probs(grid, (40, 48), stride=8)[0, 1]  # the padded size: the same pixels
+    assert torch.equal(probs, full[:37, :45])
+    coarse = torch.randn(1, 3, 4, 5)
+    like = torch.zeros(1, 1, 7, 10)  # ceil(finer) cells
+    up = _upsample2_to(coarse, like)
+    assert up.shape[-2:] == (7, 10)
+    assert torch.equal(up, torch.nn.functional.interpolate(coarse, size=(8, 10), mode="bilinear",
+                                                           align_corners=False)[..., :7, :])
+
+
+def test_pad_multiples():
+    """Lite0 (ceil(H/s) maps at every stride) pads to 8, VGG (floor max-pools) to 32; outputs keep the input size."""
+    from export.models.segmenter import pad_input
+
+    lite0 = build_segmenter(crf_iterations=1, backbone_weights=None).eval()
+    vgg = build_segmenter("vgg16_fcn8s", crf_iterations=0, backbone_weights=None).eval()
+    assert (lite0.pad_multiple, vgg.pad_multiple) == (8, 32)
+    coarse_grid = build_segmenter(crf_iterations=1, grid_stride=16, backbone_weights=None)
+    assert coarse_grid.pad_multiple == 16  # whole CRF cells
+    x = torch.rand(1, 3, 70, 93) * 255
+    assert pad_input(x, 8).shape[-2:] == (72, 96) and pad_input(x, 1) is x
+    with torch.no_grad():
+        for model in (lite0, vgg):
+            assert model.forward_probs(x).shape == (1, 23, 70, 93)

@@ -130,3 +130,82 @@ def test_export_all_writes_the_model_directory(tmp_path):
         assert labels.shape == (1, 64, 96) and probs.shape == (1, 23, 64, 96)
     with pytest.raises(ValueError, match="calib_dir"):
         export_all(tmp_path, int8=True)
+
+
+def _slice_graph(extra_consumer: bool):
+    """x [1,2,H,W] -> Slice(axis 2, end = H - 1) -> Slice(axis 3, end 3) -> y (the exporter's crop form)."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    const = lambda name, values: helper.make_node(  # noqa: E731
+        "Constant", [], [name], value=numpy_helper.from_array(np.array(values, np.int64), name))
+    nodes = [const("zero", [0]), const("one", [1]), const("two", [2]), const("three", [3]),
+             const("axis2", [2]), const("axis3", [3]),
+             helper.make_node("Shape", ["x"], ["shape"]), helper.make_node("Slice", ["shape", "two", "three"], ["h"]),
+             helper.make_node("Sub", ["h", "one"], ["h1"]),
+             helper.make_node("Slice", ["x", "zero", "h1", "axis2"], ["rows"]),
+             helper.make_node("Slice", ["rows", "zero", "three", "axis3"], ["y"])]
+    outputs = [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 2, "h", 3])]
+    if extra_consumer:
+        nodes.append(helper.make_node("Identity", ["rows"], ["rows_out"]))
+        outputs.append(helper.make_tensor_value_info("rows_out", TensorProto.FLOAT, [1, 2, "h", "W"]))
+    graph = helper.make_graph(nodes, "crop", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2, "H", "W"])],
+                              outputs)
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", OPSET)])
+
+
+def test_merge_chained_slices_gives_one_slice_with_the_same_values():
+    import onnxruntime as ort
+
+    from export.onnx_export import merge_chained_slices
+
+    model = _slice_graph(extra_consumer=False)
+    x = np.random.default_rng(0).normal(size=(1, 2, 6, 7)).astype(np.float32)
+    run = lambda m: ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(  # noqa: E731
+        None, {"x": x})[0]
+    before = run(model)
+    assert merge_chained_slices(model) == 1
+    slices = [n for n in model.graph.node if n.op_type == "Slice" and n.input[0] == "x"]
+    assert len(slices) == 1 and slices[0].output[0] == "y"
+    constants = {n.output[0] for n in model.graph.node if n.op_type == "Constant"}
+    assert "axis2" not in constants and "axis3" not in constants and "three" in constants  # only dead ones go
+    np.testing.assert_array_equal(run(model), before)
+    np.testing.assert_array_equal(before, x[:, :, :5, :3])
+    shared = _slice_graph(extra_consumer=True)  # the first Slice's output is used elsewhere: kept
+    assert merge_chained_slices(shared) == 0
+
+
+def test_exported_crop_is_one_slice(segmenter_and_file):
+    _, path = segmenter_and_file
+    graph = onnx.load(str(path)).graph
+    (crop,) = [n for n in graph.node if "probs" in n.output]
+    assert crop.op_type == "Slice"
+    producer = {out: n for n in graph.node for out in n.output}
+    assert producer[crop.input[0]].op_type == "Resize"  # cropped straight from the Resize, in one copy
+
+
+@pytest.mark.parametrize("arch,grid_stride,window", [("effnet_lite0_fcn8s", 4, 3), ("effnet_lite0_fcn8s", 16, 5),
+                                                     ("effnet_lite0_fcn32s", 8, 5)])
+def test_symbolic_shape_inference_for_int8_preprocessing(tmp_path, arch, grid_stride, window):
+    """quant_pre_process runs ORT's symbolic shape inference without dimension merging; it must
+    resolve every tensor of the graph (the crops and the band slices) for other CRF geometries too."""
+    from onnxruntime.tools.symbolic_shape_infer import SymbolicShapeInference
+
+    model = build_segmenter(arch, crf_iterations=2, grid_stride=grid_stride, window=window,
+                            backbone_weights=None).eval()
+    path = export_segmenter(model, tmp_path / "m.onnx",
+                            metadata=contract_metadata(arch=arch, crf_iterations=2, training="unit test"))
+    inferred = SymbolicShapeInference.infer_shapes(onnx.load(str(path)), auto_merge=False)
+    shapes = {v.name: v for v in inferred.graph.value_info}
+    assert all(out in shapes for node in inferred.graph.node if node.op_type == "Slice" for out in node.output)
+
+
+def test_bench_compare_models_runs_files_alternately(segmenter_and_file):
+    from export.bench_model import compare_models
+
+    _, path = segmenter_and_file
+    report = compare_models([path, path], size=(64, 96), repeats=2, threads=1)
+    assert report["size"] == "64x96" and report["threads"] == 1
+    assert [r["repeats"] for r in report["rows"]] == [2, 2]
+    assert report["rows"][1]["max_abs_probs_diff_vs_first"] == 0.0
+    assert report["rows"][1]["label_diff_fraction_vs_first"] == 0.0
+    assert len(report["median_of_paired_ratios_vs_first"]) == 1 and report["rows"][0]["median_ms"] > 0
