@@ -132,7 +132,17 @@ def _prepare(workdir: Path, *, checkpoint: Path | None, calib_images: list[np.nd
         files[f"{name}_int8"] = quantize_model(files[name], workdir / f"{name}.int8.onnx", calib_images)
     for t in (5, 10):
         files[f"crf_t{t}"] = export_crf(_crf_copy(default, t), workdir / f"crf_t{t}.onnx")
-    return {"files": files, "default": default, "vgg": vgg, "notes": notes}
+    return {"files": files, "default": default, "vgg": vgg, "notes": notes, "shipped": _shipped_model()}
+
+
+def _shipped_model() -> dict | None:
+    """deploy/models/default/segmenter.onnx and its CRF iterations, when the checkout has it."""
+    from export.onnx_export import read_metadata
+
+    path = Path(__file__).resolve().parents[1] / "deploy" / "models" / "default" / "segmenter.onnx"
+    if not path.is_file():
+        return None
+    return {"path": path, "crf_iterations": int(read_metadata(path).get("crf_iterations", "0") or 0)}
 
 
 def _crf_copy(segmenter, iterations: int):
@@ -186,6 +196,10 @@ def _rows_for_size(size, prepared, image_rgb, *, repeats, quick) -> list[dict]:
     logits = np.log(np.clip(fcn_probs, 1e-6, 1.0)).astype(np.float32)
     for key in ("default_t5", "default_t10", "default_t5_int8", "default_t10_int8"):
         add(f"ort_{key}", lambda s=sessions[key]: s.run(None, feed), fast)
+    shipped = prepared.get("shipped")
+    if shipped is not None:  # the trained default model as shipped (its own CRF shape and T)
+        add("ort_shipped_default", lambda s=ort_session(shipped["path"]): s.run(None, feed), fast,
+            crf_iterations=shipped["crf_iterations"], model=str(shipped["path"]))
     for t in (5, 10):
         add(f"ort_crf_t{t}", lambda s=sessions[f"crf_t{t}"]: s.run(None, {"logits": logits, "image": image[None]}), fast)
     for key in ("vgg_t5", "vgg_t5_int8", "vgg_fcn"):
@@ -224,6 +238,7 @@ def _ratios(rows: list[dict]) -> dict:
     out = {}
     pairs = {
         "default_t5_fp32_speedup_vs_paper_pipeline": ("paper_pipeline_vgg_ort_fp32_plus_pydensecrf_5", "ort_default_t5"),
+        "shipped_default_speedup_vs_paper_pipeline": ("paper_pipeline_vgg_ort_fp32_plus_pydensecrf_5", "ort_shipped_default"),
         "default_t10_fp32_speedup_vs_paper_pipeline": ("paper_pipeline_vgg_ort_fp32_plus_pydensecrf_5", "ort_default_t10"),
         "default_t5_int8_speedup_vs_paper_pipeline": ("paper_pipeline_vgg_ort_fp32_plus_pydensecrf_5", "ort_default_t5_int8"),
         "crf_t5_speedup_vs_pydensecrf_5": ("pydensecrf_5", "ort_crf_t5"),
@@ -302,6 +317,8 @@ def _targets(ratios: dict, rows: list[dict], agreement: dict) -> list[dict]:
     checks = [
         ("default T=5 fp32 >= 15x faster than paper pipeline at 500x500", r.get("default_t5_fp32_speedup_vs_paper_pipeline"), 15.0, ">="),
         ("default T=5 fp32 median <= 100 ms at 500x500", med.get("ort_default_t5"), 100.0, "<="),
+        ("shipped default model (deploy/models/default, its own T) median <= 100 ms at 500x500 (reported)",
+         med.get("ort_shipped_default"), 100.0, "<="),
         ("CRF T=5 alone >= 30x faster than pydensecrf2 5 iterations at 500x500", r.get("crf_t5_speedup_vs_pydensecrf_5"), 30.0, ">="),
         ("CRF pixel agreement with pydensecrf2 >= 95% on real images", agreement.get("mean", {}).get("agreement"), 0.95, ">="),
         ("VGG-16 FCN-8s + CRF int8 >= 2.5x faster than fp32 at 500x500", r.get("vgg_crf_int8_speedup_vs_fp32"), 2.5, ">="),

@@ -39,6 +39,8 @@ def serve(
     session_ttl_s: Optional[float] = typer.Option(None, help="idle session eviction [MATMAP_SESSION_TTL_S; 3600]"),
     default_max_voxels: Optional[int] = typer.Option(None, help="per-session voxel cap [MATMAP_DEFAULT_MAX_VOXELS]"),
     intra_op_threads: Optional[int] = typer.Option(None, help="onnxruntime threads, 0 = usable CPUs [MATMAP_INTRA_OP_THREADS]"),
+    intra_op_spinning: Optional[bool] = typer.Option(None, "--intra-op-spinning/--no-intra-op-spinning",
+                                                     help="idle onnxruntime threads spin [MATMAP_INTRA_OP_SPINNING; off]"),
     auth_token: Optional[str] = typer.Option(None, help="shared bearer token [MATMAP_AUTH_TOKEN]; per-client: MATMAP_AUTH_TOKENS JSON"),
     tls_cert: Optional[Path] = typer.Option(None, help="server certificate PEM [MATMAP_TLS_CERT_FILE]"),
     tls_key: Optional[Path] = typer.Option(None, help="server key PEM [MATMAP_TLS_KEY_FILE]"),
@@ -60,7 +62,8 @@ def serve(
             working_width=working_width, working_height=working_height, max_pixels=max_pixels,
             max_message_bytes=max_message_bytes, max_concurrent_requests=max_concurrent_requests,
             max_queue=max_queue, max_sessions=max_sessions, session_ttl_s=session_ttl_s,
-            default_max_voxels=default_max_voxels, intra_op_threads=intra_op_threads, auth_token=auth_token,
+            default_max_voxels=default_max_voxels, intra_op_threads=intra_op_threads,
+            intra_op_spinning=intra_op_spinning, auth_token=auth_token,
             tls_cert_file=tls_cert, tls_key_file=tls_key, tls_client_ca_file=tls_client_ca, log_level=log_level,
             log_json=log_json, drain_grace_s=drain_grace_s, drain_notice_s=drain_notice_s)
     except ValidationError as exc:

@@ -39,6 +39,8 @@ class Settings(BaseSettings):
     working_height: int = Field(500, gt=0, le=4096)
     max_pixels: int = Field(4096 * 4096, gt=0, description="largest accepted image, width*height")
     intra_op_threads: int = Field(0, ge=0, description="onnxruntime threads; 0 = CPUs this process may use")
+    intra_op_spinning: bool = Field(False, description="let idle onnxruntime threads spin; off: they yield "
+                                    "the CPU to the mapper and other requests (faster when they share cores)")
     warmup: bool = True
     # Limits
     max_concurrent_requests: int = Field(4, gt=0, description="inference/integration calls running at once")

@@ -70,9 +70,12 @@ def available_providers() -> list[str]:
 class _Model:
     """One ONNX file checked against the contract."""
 
-    def __init__(self, path: Path, threads: int) -> None:
+    def __init__(self, path: Path, threads: int, spinning: bool = False) -> None:
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
+        # Spinning idle threads burn the cores the mapper (and the next request's decode) need:
+        # with it off, a 540x960 stream segmenting and integrating at once ran ~2x the frames/s.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
         options.inter_op_num_threads = 1
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -100,15 +103,16 @@ class SegmenterEngine:
     """Segmenter over onnxruntime: `.segment(rgb) -> SegmentResult`; `.classes`, `.palette`,
     `.metadata`, `.crf_iterations`, `.arch`, `.training`, `.model_sha256`, `.has_fcn`."""
 
-    def __init__(self, model_dir_or_file: str | Path, *, threads: int | None = None) -> None:
+    def __init__(self, model_dir_or_file: str | Path, *, threads: int | None = None, spinning: bool = False) -> None:
         path = Path(model_dir_or_file)
         segmenter = path / "segmenter.onnx" if path.is_dir() else path
         if not segmenter.is_file():
             raise ModelError(f"no segmenter model at {segmenter}")
         self.threads = threads or usable_cpus()
-        self._crf = _Model(segmenter, self.threads)
+        self.spinning = bool(spinning)
+        self._crf = _Model(segmenter, self.threads, self.spinning)
         fcn_path = segmenter.parent / "fcn.onnx"
-        self._fcn = _Model(fcn_path, self.threads) if fcn_path.is_file() and fcn_path != segmenter else None
+        self._fcn = _Model(fcn_path, self.threads, self.spinning) if fcn_path.is_file() and fcn_path != segmenter else None
         self.metadata = self._crf.metadata
         self.classes, self.palette = self._parse_classes(self.metadata, segmenter)
         self.crf_iterations = int(self.metadata.get("crf_iterations", "0") or 0)

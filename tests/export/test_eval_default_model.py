@@ -18,7 +18,7 @@ def test_segmenter_numbers_reproduce(shared_data, default_model_dir):
     card = (default_model_dir / "MODEL_CARD.md").read_text()
     t, pixel_acc, mean_acc, mean_iou, fw_iou, images = _card_row(card, "segmenter_512")
     r = evaluate(default_model_dir / "segmenter.onnx", "smdra", shared_data / "smdra", size=512)
-    assert r["crf_iterations"] == t == "5" and r["images"] == int(images) == 31
+    assert r["crf_iterations"] == t == "3" and r["images"] == int(images) == 31
     for key, want in (("pixel_acc", pixel_acc), ("mean_acc", mean_acc), ("mean_iou", mean_iou), ("fw_iou", fw_iou)):
         assert 100 * r[key] == pytest.approx(float(want), abs=0.05), key
 

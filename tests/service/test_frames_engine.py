@@ -86,6 +86,18 @@ def test_engine_resizes_both_ways(tiny_model_dir):
     assert same.labels.shape == (48, 64)
 
 
+def test_engine_spinning_option_reaches_onnxruntime(tiny_model_dir):
+    """Idle intra-op threads yield by default (they would starve the mapper on shared cores)."""
+    entry = "session.intra_op.allow_spinning"
+    quiet = SegmenterEngine(tiny_model_dir, threads=2)
+    spinning = SegmenterEngine(tiny_model_dir, threads=2, spinning=True)
+    assert quiet._crf.session.get_session_options().get_session_config_entry(entry) == "0"
+    assert spinning._crf.session.get_session_options().get_session_config_entry(entry) == "1"
+    rgb = palette_image(3, 30, 40)
+    assert np.array_equal(quiet.segment(rgb, working_size=(32, 32)).labels,
+                          spinning.segment(rgb, working_size=(32, 32)).labels)
+
+
 def test_engine_refuses_models_off_contract(tmp_path, tiny_model_dir):
     with pytest.raises(ModelError, match="no segmenter model"):
         SegmenterEngine(tmp_path)
