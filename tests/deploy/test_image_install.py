@@ -233,6 +233,9 @@ def test_server_from_fresh_venv_serves_health_and_segment(image, tmp_path):
 
 # ------------------------------------------------------------------ shared libraries (apt)
 OPTIONAL_FRAMEWORK_LIB = re.compile(r"lib(tensorflow|torch|c10)")
+# numba's TBB threading layer (tbbpool*.so) loads only when the optional `tbb` wheel is
+# installed; without it numba uses its OpenMP layer (omppool: libgomp1, installed) or workqueue
+OPTIONAL_EXTENSION = re.compile(r"^tbbpool\.")
 
 
 def _runtime_apt_packages() -> list[str]:
@@ -281,6 +284,8 @@ def test_runtime_apt_packages_provide_every_shared_library_the_wheels_load():
             links = re.findall(r"^\s*(\S+) => (\S+)", body, re.M)
             if any(OPTIONAL_FRAMEWORK_LIB.match(lib) for lib, _ in links):
                 continue  # open3d's optional TF/PyTorch ops, loaded only by open3d.ml.*
+            if OPTIONAL_EXTENSION.match(Path(path).name):
+                continue
             for lib, resolved in links:
                 if resolved == "not" and lib in vendored:
                     continue  # auditwheel-vendored sibling, found through the loader's RPATH
