@@ -186,11 +186,12 @@ def read_metadata(path: str | Path) -> dict[str, str]:
 
 
 def export_all(out_dir: str | Path, *, checkpoint: str | Path | None = None, arch: str = "effnet_lite0_fcn8s",
-               crf_iterations: int = 5, also_iterations: list[int] | tuple[int, ...] = (), int8: bool = False,
+               crf_iterations: int | None = None, also_iterations: list[int] | tuple[int, ...] = (), int8: bool = False,
                calib_dir: str | Path | None = None, calib_count: int = 16, training: str | None = None,
                default_training: str = "untrained") -> list[Path]:
-    """What `matmap export` does: segmenter.onnx (T=crf_iterations), fcn.onnx (T=0), classifier.onnx,
-    optional segmenter_t{T}.onnx and *.int8.onnx; returns the paths written."""
+    """What `matmap export` does: segmenter.onnx (T=crf_iterations; None: the checkpoint's own T,
+    5 without a checkpoint), fcn.onnx (T=0), classifier.onnx, optional segmenter_t{T}.onnx and
+    *.int8.onnx; returns the paths written."""
     from export.models import build_classifier, build_segmenter, load_checkpoint
 
     out_dir = Path(out_dir)
@@ -208,6 +209,7 @@ def export_all(out_dir: str | Path, *, checkpoint: str | Path | None = None, arc
                 classifier.backbone.load_state_dict(segmenter.backbone.state_dict())
         training = training or ckpt.training or "trained (no recipe recorded in the checkpoint)"
     else:
+        crf_iterations = 5 if crf_iterations is None else crf_iterations
         segmenter = build_segmenter(arch, crf_iterations=crf_iterations,
                                     backbone_weights="imagenet" if arch.startswith("effnet") else None)
         classifier = build_classifier()
@@ -216,6 +218,8 @@ def export_all(out_dir: str | Path, *, checkpoint: str | Path | None = None, arc
     classifier.eval()
     written: list[Path] = []
     original_t = segmenter.crf_iterations
+    if crf_iterations is None:
+        crf_iterations = original_t
     try:
         for name, t in [("segmenter", crf_iterations), ("fcn", 0)] + [(f"segmenter_t{t}", t) for t in also_iterations]:
             segmenter.set_crf_iterations(t)

@@ -441,6 +441,8 @@ def _voxel_measurements(rank, start, pix, cix, planes, color, mix, confidence, o
 @njit(cache=True)
 def _find_one(key, slab_x, slab_start, yz):
     """(index or -1, insert position) of sort key `key` in the store (VoxelStore.find)."""
+    if slab_x.size == 0:  # empty store
+        return -1, 0
     x = np.int32((key >> 32) - X_OFFSET)
     q = np.uint32(key & 0xFFFFFFFF)
     s = np.searchsorted(slab_x, x)
@@ -490,10 +492,7 @@ def _apply_uint8(ukeys, meas, mean_color, slab_x, slab_start, yz, logp, color, c
     pos = np.empty(nv, np.int64)
     rows = np.empty((nv, c), np.uint8)
     for j in prange(nv):
-        if slab_x.size > 0:
-            i, p = _find_one(ukeys[j], slab_x, slab_start, yz)
-        else:
-            i, p = -1, 0
+        i, p = _find_one(ukeys[j], slab_x, slab_start, yz)
         index[j] = i
         pos[j] = p
         lrow = meas[j]                      # scratch: meas[j] is not needed afterwards
@@ -531,10 +530,7 @@ def _apply_float32(ukeys, meas, mean_color, slab_x, slab_start, yz, logp, color,
     pos = np.empty(nv, np.int64)
     rows = np.empty((nv, c), np.float32)
     for j in prange(nv):
-        if slab_x.size > 0:
-            i, p = _find_one(ukeys[j], slab_x, slab_start, yz)
-        else:
-            i, p = -1, 0
+        i, p = _find_one(ukeys[j], slab_x, slab_start, yz)
         index[j] = i
         pos[j] = p
         lrow = meas[j]                      # scratch (overwritten)

@@ -129,12 +129,10 @@ def export_recipe(run_dir: Path, export_dir: Path, *, int8_calib_dir: Path | Non
     """ONNX of final.ckpt into export_dir (segmenter with the T it was trained with, fcn, classifier;
     int8 if calib dir given), and the FCN-8s trained alone (before the CRF stage) into
     run_dir/fcn8s_alone/fcn.onnx."""
-    from export.models import load_checkpoint
     from export.onnx_export import export_all
 
     run_dir, export_dir = Path(run_dir), Path(export_dir)
-    trained_t = load_checkpoint(run_dir / "final.ckpt").segmenter.crf_iterations
-    written = export_all(export_dir, checkpoint=run_dir / "final.ckpt", crf_iterations=trained_t,
+    written = export_all(export_dir, checkpoint=run_dir / "final.ckpt",  # the T it was trained with
                          int8=int8_calib_dir is not None, calib_dir=int8_calib_dir)
     alone = stage_checkpoint_to_matmap(run_dir / "fcn8s.pt", run_dir / "fcn8s_alone.ckpt",
                                        training="FCN-8s stage alone (before CRF-RNN end-to-end training)")
