@@ -312,45 +312,119 @@ def _assign_voxels(keys, gw, capacity, parts):
     return slot, ukeys, count, off
 
 
-# ---------------------------------------------------------------------------------- 3. group
+# ---------------------------------------------------------------------------------- 3. sums
 @njit(cache=True, parallel=True)
-def _voxel_pixels(slot, h, w, stride, row_map, col_map, pw, count, off, with_color):
-    """CSR of each voxel's pixels in pixel order (a counting sort of the slots from
-    _assign_voxels, one thread per hash partition): (start int64 [V+1], probs index int32 [N]
-    (nearest probs pixel), colour pixel index int32 [N] (empty when not with_color))."""
-    nv = count.size
+def _voxel_sums(slot, gh, gw, stride, row_map, col_map, pw, off, planes, color, w,
+                pass_k0, pass_k1, worker_pass, color_worker):
+    """Per-voxel sums over the frame's pixels, in one raster walk per pass of <= 8 classes:
+    (acc float32 [P, V, 8]: pass p's classes pass_k0[p]..pass_k1[p]-1 in lanes 0.., the rest
+    scratch; colour sums float32 [V, 4] (channel 3 unused)). Voxel v = off[partition] + local
+    id (the slots of _assign_voxels). worker_pass int64 [T+1]: the passes of each thread (CSR);
+    thread color_worker (-1: none) also sums the colours (uint8 [H*W*3] flat).
+
+    Each voxel adds its pixels in pixel order starting from 0, what scipy's CSR x vector
+    product does in the reference (bit-identical sums). The walk is in raster order (each
+    plane read as a stream); a voxel's running sums stay in registers while consecutive pixels
+    fall into it (~3.6 on average), so only a change of voxel goes through memory. One pass
+    per 8 classes: 8 independent add chains per pixel, which is what the registers hold."""
     parts = off.size - 1
     bits = 0
     while (1 << bits) < parts:
         bits += 1
     pmask = (1 << bits) - 1
-    start = np.empty(nv + 1, np.int64)
-    start[0] = 0
-    for v in range(nv):
-        start[v + 1] = start[v] + count[v]
-    cursor = start[:-1].copy()
-    n = start[nv]
-    pix = np.empty(n, np.int32)
-    cix = np.empty(n if with_color else 0, np.int32)
-    gw = (w + stride - 1) // stride
-    gh = (h + stride - 1) // stride
-    for t in prange(parts):
-        base = off[t]
-        for gr in range(gh):
-            r = gr * stride
-            prow = row_map[r] * pw
-            for gc in range(gw):
-                s = slot[gr * gw + gc]
-                if s < 0 or (s & pmask) != t:
-                    continue
-                v = base + (s >> bits)
-                q = cursor[v]
-                cursor[v] = q + 1
-                col = gc * stride
-                pix[q] = prow + col_map[col]
-                if with_color:
-                    cix[q] = r * w + col
-    return start, pix, cix
+    nv = off[parts]
+    acc = np.zeros((pass_k0.size, nv, 8), np.float32)
+    csum = np.zeros((nv, 4), np.float32)
+    flat = planes.reshape(planes.size)
+    plane_size = np.uint64(planes.shape[1])
+    for wk in prange(worker_pass.size - 1):
+        cols = np.empty(gw, np.uint64)
+        for gc in range(gw):
+            cols[gc] = np.uint64(col_map[gc * stride])
+        for p in range(worker_pass[wk], worker_pass[wk + 1]):
+            # lanes past the pass's last class repeat it into scratch lanes (never read)
+            k0, last = pass_k0[p], pass_k1[p] - 1
+            o0 = np.uint64(k0) * plane_size
+            o1 = np.uint64(min(k0 + 1, last)) * plane_size
+            o2 = np.uint64(min(k0 + 2, last)) * plane_size
+            o3 = np.uint64(min(k0 + 3, last)) * plane_size
+            o4 = np.uint64(min(k0 + 4, last)) * plane_size
+            o5 = np.uint64(min(k0 + 5, last)) * plane_size
+            o6 = np.uint64(min(k0 + 6, last)) * plane_size
+            o7 = np.uint64(min(k0 + 7, last)) * plane_size
+            a = acc[p]
+            prev = -1
+            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
+            for gr in range(gh):
+                prow = np.uint64(row_map[gr * stride] * pw)
+                grow = gr * gw
+                for gc in range(gw):
+                    s = slot[grow + gc]
+                    if s < 0:
+                        continue
+                    v = off[s & pmask] + (s >> bits)
+                    if v != prev:
+                        if prev >= 0:
+                            a[prev, 0], a[prev, 1], a[prev, 2], a[prev, 3] = s0, s1, s2, s3
+                            a[prev, 4], a[prev, 5], a[prev, 6], a[prev, 7] = s4, s5, s6, s7
+                        s0, s1, s2, s3 = a[v, 0], a[v, 1], a[v, 2], a[v, 3]
+                        s4, s5, s6, s7 = a[v, 4], a[v, 5], a[v, 6], a[v, 7]
+                        prev = v
+                    pi = prow + cols[gc]
+                    s0 += flat[o0 + pi]
+                    s1 += flat[o1 + pi]
+                    s2 += flat[o2 + pi]
+                    s3 += flat[o3 + pi]
+                    s4 += flat[o4 + pi]
+                    s5 += flat[o5 + pi]
+                    s6 += flat[o6 + pi]
+                    s7 += flat[o7 + pi]
+            if prev >= 0:
+                a[prev, 0], a[prev, 1], a[prev, 2], a[prev, 3] = s0, s1, s2, s3
+                a[prev, 4], a[prev, 5], a[prev, 6], a[prev, 7] = s4, s5, s6, s7
+        if wk == color_worker:
+            prev = -1
+            r0 = g0 = b0 = np.float32(0.0)
+            for gr in range(gh):
+                rbase = gr * stride * w
+                grow = gr * gw
+                for gc in range(gw):
+                    s = slot[grow + gc]
+                    if s < 0:
+                        continue
+                    v = off[s & pmask] + (s >> bits)
+                    if v != prev:
+                        if prev >= 0:
+                            csum[prev, 0], csum[prev, 1], csum[prev, 2] = r0, g0, b0
+                        r0, g0, b0 = csum[v, 0], csum[v, 1], csum[v, 2]
+                        prev = v
+                    ci = (rbase + gc * stride) * 3
+                    r0 += np.float32(color[ci])
+                    g0 += np.float32(color[ci + 1])
+                    b0 += np.float32(color[ci + 2])
+            if prev >= 0:
+                csum[prev, 0], csum[prev, 1], csum[prev, 2] = r0, g0, b0
+    return acc, csum
+
+
+def sum_passes(num_classes: int, threads: int, with_color: bool):
+    """The class passes of _voxel_sums and their threads: (pass_k0, pass_k1 int64 [P],
+    worker_pass int64 [T+1], color_worker). Passes of 8 classes (the last one shorter), dealt
+    to the threads longest-first; the colour walk (~3/4 of a pass) goes to the least loaded."""
+    k0 = np.arange(0, num_classes, 8, dtype=np.int64)
+    k1 = np.minimum(k0 + 8, num_classes)
+    workers = max(1, min(int(threads), k0.size + int(with_color)))
+    load = [0.0] * workers
+    owned: list[list[int]] = [[] for _ in range(workers)]
+    for p in range(k0.size):
+        t = min(range(workers), key=lambda i: load[i])
+        owned[t].append(p)
+        load[t] += (k1[p] - k0[p]) / 8.0
+    color_worker = min(range(workers), key=lambda i: load[i]) if with_color else -1
+    order = [p for t in range(workers) for p in owned[t]]
+    worker_pass = np.zeros(workers + 1, np.int64)
+    worker_pass[1:] = np.cumsum([len(o) for o in owned])
+    return k0[order], k1[order], worker_pass, color_worker
 
 
 # ---------------------------------------------------------------------------------- 4. measure
@@ -368,70 +442,31 @@ def _log_measurement(total, n, mix, confidence, offset, floor):
 
 
 @njit(cache=True, parallel=True)
-def _voxel_measurements(rank, start, pix, cix, planes, color, mix, confidence, offset, floor):
-    """One fused measurement per voxel of the CSR from _voxel_pixels, written to row rank[v]
+def _voxel_measurements(rank, count, acc, pass_k0, pass_k1, csum, with_color, mix, confidence, offset, floor):
+    """One fused measurement per voxel from the sums of _voxel_sums, written to row rank[v]
     (the voxel's place in sorted-key order, int64 [V]): (log measurement float32 [V,C], mean
-    colour uint8 [V,3] (128 when color is empty), number of voxels with a non-finite
-    measurement). Voxels are visited in id order (per hash partition, first-seen = image
-    order), so the gathers from the planes walk a few image rows at a time (sorted-key order
-    jumps around the image: 10x slower).
-
-    Each voxel sums its pixels in pixel order from 0 (what scipy's CSR x vector product does
-    in the reference, so the sums are bit-identical), 8 classes at a time: 8 independent add
-    chains and 8 plane streams per pass (more streams would thrash L1: the planes lie a
-    multiple of 4 KiB apart)."""
+    colour uint8 [V,3] (128 without colour), number of voxels with a non-finite measurement)."""
     nv = rank.size
-    c = planes.shape[0]
+    c = pass_k1.max()
     meas = np.empty((nv, c), np.float32)
     colors = np.empty((nv, 3), np.uint8)
-    with_color = color.size > 0
     bad = 0
     for v in prange(nv):
         j = rank[v]
-        a, b = start[v], start[v + 1]
-        n = np.float32(b - a)
-        row = meas[j]
-        for k0 in range(0, c, 8):
-            # lanes past the last class repeat class c-1 (the same sum; stored twice)
-            i1, i2, i3 = min(k0 + 1, c - 1), min(k0 + 2, c - 1), min(k0 + 3, c - 1)
-            i4, i5, i6, i7 = min(k0 + 4, c - 1), min(k0 + 5, c - 1), min(k0 + 6, c - 1), min(k0 + 7, c - 1)
-            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = np.float32(0.0)
-            for q in range(a, b):
-                pi = pix[q]
-                s0 += planes[k0, pi]
-                s1 += planes[i1, pi]
-                s2 += planes[i2, pi]
-                s3 += planes[i3, pi]
-                s4 += planes[i4, pi]
-                s5 += planes[i5, pi]
-                s6 += planes[i6, pi]
-                s7 += planes[i7, pi]
-            row[i7] = s7
-            row[i6] = s6
-            row[i5] = s5
-            row[i4] = s4
-            row[i3] = s3
-            row[i2] = s2
-            row[i1] = s1
-            row[k0] = s0
+        n = np.float32(count[v])
         finite = True
-        for k in range(c):
-            m = _log_measurement(row[k], n, mix, confidence, offset, floor)
-            row[k] = m
-            if not np.isfinite(m):
-                finite = False
+        for p in range(pass_k0.size):
+            k0 = pass_k0[p]
+            for lane in range(pass_k1[p] - k0):
+                m = _log_measurement(acc[p, v, lane], n, mix, confidence, offset, floor)
+                meas[j, k0 + lane] = m
+                if not np.isfinite(m):
+                    finite = False
         if not finite:
             bad += 1
         if with_color:
-            r0 = g0 = b0 = np.float32(0.0)
-            for q in range(a, b):
-                ci = cix[q] * 3
-                r0 += np.float32(color[ci])
-                g0 += np.float32(color[ci + 1])
-                b0 += np.float32(color[ci + 2])
-            colors[j, 0] = np.uint8(min(max(np.rint(r0 / n), np.float32(0.0)), np.float32(255.0)))
-            colors[j, 1] = np.uint8(min(max(np.rint(g0 / n), np.float32(0.0)), np.float32(255.0)))
-            colors[j, 2] = np.uint8(min(max(np.rint(b0 / n), np.float32(0.0)), np.float32(255.0)))
+            for ch in range(3):
+                colors[j, ch] = np.uint8(min(max(np.rint(csum[v, ch] / n), np.float32(0.0)), np.float32(255.0)))
         else:
             colors[j, 0] = colors[j, 1] = colors[j, 2] = 128
     return meas, colors, bad
@@ -624,12 +659,15 @@ def frame_measurements(depth_m, planes, ph, pw, x_n, y_n, pose, voxel_size_m, *,
         points = int(count.sum())
         if points == 0:
             return 0, ukeys_seen, np.zeros((0, c), np.float32), np.zeros((0, 3), np.uint8), 0
-        start, pix, cix = _voxel_pixels(slot, h, w, stride, row_map, col_map, pw, count, off, color_flat.size > 0)
+        with_color = color_flat.size > 0
+        pass_k0, pass_k1, worker_pass, color_worker = sum_passes(c, threads, with_color)
+        acc, csum = _voxel_sums(slot, gh, gw, stride, row_map, col_map, pw, off, planes, color_flat, w,
+                                pass_k0, pass_k1, worker_pass, color_worker)
         order = np.argsort(ukeys_seen)
         rank = np.empty_like(order)
         rank[order] = np.arange(order.size)
         meas, mean_color, nonfinite = _voxel_measurements(
-            rank, start, pix, cix, planes, color_flat, confidence != 1.0, np.float32(confidence),
+            rank, count, acc, pass_k0, pass_k1, csum, with_color, confidence != 1.0, np.float32(confidence),
             np.float32((1.0 - confidence) / c), np.float32(floor))
     return points, ukeys_seen[order], meas, mean_color, int(nonfinite)
 

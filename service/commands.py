@@ -41,6 +41,8 @@ def serve(
     intra_op_threads: Optional[int] = typer.Option(None, help="onnxruntime threads, 0 = usable CPUs [MATMAP_INTRA_OP_THREADS]"),
     intra_op_spinning: Optional[bool] = typer.Option(None, "--intra-op-spinning/--no-intra-op-spinning",
                                                      help="idle onnxruntime threads spin [MATMAP_INTRA_OP_SPINNING; off]"),
+    stream_window: Optional[int] = typer.Option(None, help="frames of one stream segmented at once, 0 = usable CPUs "
+                                                "(at most 4) [MATMAP_STREAM_WINDOW; 0]"),
     auth_token: Optional[str] = typer.Option(None, help="shared bearer token [MATMAP_AUTH_TOKEN]; per-client: MATMAP_AUTH_TOKENS JSON"),
     tls_cert: Optional[Path] = typer.Option(None, help="server certificate PEM [MATMAP_TLS_CERT_FILE]"),
     tls_key: Optional[Path] = typer.Option(None, help="server key PEM [MATMAP_TLS_KEY_FILE]"),
@@ -63,7 +65,7 @@ def serve(
             max_message_bytes=max_message_bytes, max_concurrent_requests=max_concurrent_requests,
             max_queue=max_queue, max_sessions=max_sessions, session_ttl_s=session_ttl_s,
             default_max_voxels=default_max_voxels, intra_op_threads=intra_op_threads,
-            intra_op_spinning=intra_op_spinning, auth_token=auth_token,
+            intra_op_spinning=intra_op_spinning, stream_window=stream_window, auth_token=auth_token,
             tls_cert_file=tls_cert, tls_key_file=tls_key, tls_client_ca_file=tls_client_ca, log_level=log_level,
             log_json=log_json, drain_grace_s=drain_grace_s, drain_notice_s=drain_notice_s)
     except ValidationError as exc:

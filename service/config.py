@@ -41,6 +41,10 @@ class Settings(BaseSettings):
     intra_op_threads: int = Field(0, ge=0, description="onnxruntime threads; 0 = CPUs this process may use")
     intra_op_spinning: bool = Field(False, description="let idle onnxruntime threads spin; off: they yield "
                                     "the CPU to the mapper and other requests (faster when they share cores)")
+    stream_window: int = Field(0, ge=0, le=16,
+                               description="frames of one stream (IntegrateFrames, StreamSegment) segmented at "
+                               "once, each on its own onnxruntime thread(s); 0 = the CPUs this process may use, "
+                               "at most 4")
     warmup: bool = True
     # Limits
     max_concurrent_requests: int = Field(4, gt=0, description="inference/integration calls running at once")
@@ -111,6 +115,19 @@ class Settings(BaseSettings):
         if self.auth_token:
             table[self.auth_token] = "default"
         return table
+
+    def stream_frames_in_flight(self) -> int:
+        """Frames of one stream segmented at once (stream_window, 0 = usable CPUs, at most 4)."""
+        return self.stream_window or min(4, usable_cpus())
+
+    def stream_inference_threads(self) -> int:
+        """onnxruntime threads per stream frame: the CPUs shared by the frames in flight.
+
+        Why: one onnxruntime thread per frame, several frames at once, gets more frames through
+        than one frame at a time on all threads (500x500 on 2 cores: 2 frames in 169 ms on one
+        thread each vs 98 ms per frame on two; docs/service.md)."""
+        cpus = self.intra_op_threads or usable_cpus()
+        return max(1, cpus // self.stream_frames_in_flight())
 
     @property
     def tls_enabled(self) -> bool:

@@ -103,16 +103,24 @@ class SegmenterEngine:
     """Segmenter over onnxruntime: `.segment(rgb) -> SegmentResult`; `.classes`, `.palette`,
     `.metadata`, `.crf_iterations`, `.arch`, `.training`, `.model_sha256`, `.has_fcn`."""
 
-    def __init__(self, model_dir_or_file: str | Path, *, threads: int | None = None, spinning: bool = False) -> None:
+    def __init__(self, model_dir_or_file: str | Path, *, threads: int | None = None, spinning: bool = False,
+                 stream_threads: int | None = None) -> None:
         path = Path(model_dir_or_file)
         segmenter = path / "segmenter.onnx" if path.is_dir() else path
         if not segmenter.is_file():
             raise ModelError(f"no segmenter model at {segmenter}")
         self.threads = threads or usable_cpus()
+        self.stream_threads = min(self.threads, stream_threads or self.threads)
         self.spinning = bool(spinning)
         self._crf = _Model(segmenter, self.threads, self.spinning)
         fcn_path = segmenter.parent / "fcn.onnx"
         self._fcn = _Model(fcn_path, self.threads, self.spinning) if fcn_path.is_file() and fcn_path != segmenter else None
+        # Sessions for streams (several frames at once, stream_threads each): the same files,
+        # loaded only when the thread count differs (a session's pool size is fixed at load).
+        self._crf_stream, self._fcn_stream = self._crf, self._fcn
+        if self.stream_threads != self.threads:
+            self._crf_stream = _Model(segmenter, self.stream_threads, self.spinning)
+            self._fcn_stream = None if self._fcn is None else _Model(fcn_path, self.stream_threads, self.spinning)
         self.metadata = self._crf.metadata
         self.classes, self.palette = self._parse_classes(self.metadata, segmenter)
         self.crf_iterations = int(self.metadata.get("crf_iterations", "0") or 0)
@@ -122,6 +130,7 @@ class SegmenterEngine:
         self.providers = self._crf.providers
         self.model_path = segmenter
         log.info("model loaded", extra={"fields": {"model": str(segmenter), "threads": self.threads,
+                                                    "stream_threads": self.stream_threads,
                                                     "classes": len(self.classes), "fcn": self.has_fcn}})
 
     @staticmethod
@@ -143,16 +152,22 @@ class SegmenterEngine:
     def num_classes(self) -> int:
         return len(self.classes)
 
-    def run_working(self, rgb_working: np.ndarray, *, with_crf: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    def run_working(self, rgb_working: np.ndarray, *, with_crf: bool = True,
+                    stream: bool = False) -> tuple[np.ndarray, np.ndarray]:
         """The bare onnxruntime call on an image already at working size (the bench baseline):
-        (labels uint8 [h, w], probs float32 [C, h, w])."""
-        model = self._crf if with_crf or self._fcn is None else self._fcn
+        (labels uint8 [h, w], probs float32 [C, h, w]). stream: on the stream sessions
+        (stream_threads each; for frames of a stream segmented several at once)."""
+        if stream:
+            model = self._crf_stream if with_crf or self._fcn_stream is None else self._fcn_stream
+        else:
+            model = self._crf if with_crf or self._fcn is None else self._fcn
         labels, probs = model.run(np.ascontiguousarray(rgb_working[None], np.uint8))
         return labels[0], probs[0]
 
     def segment(self, rgb: np.ndarray, *, working_size: tuple[int, int] = (500, 500),
-                with_crf: bool = True) -> SegmentResult:
-        """Labels for an RGB uint8 [H, W, 3] image. `working_size` is (width, height)."""
+                with_crf: bool = True, stream: bool = False) -> SegmentResult:
+        """Labels for an RGB uint8 [H, W, 3] image. `working_size` is (width, height); stream:
+        run on the stream sessions (see run_working)."""
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"rgb must be uint8 [H, W, 3], got {rgb.dtype} {rgb.shape}")
         if not with_crf and self._fcn is None:
@@ -166,7 +181,7 @@ class SegmenterEngine:
         else:
             small = rgb
         t1 = time.perf_counter()
-        labels_small, probs = self.run_working(small, with_crf=with_crf)
+        labels_small, probs = self.run_working(small, with_crf=with_crf, stream=stream)
         t2 = time.perf_counter()
         if labels_small.shape != (height, width):
             labels = cv2.resize(labels_small, (width, height), interpolation=cv2.INTER_NEAREST)
@@ -180,7 +195,8 @@ class SegmenterEngine:
         """One run of each model at the working size (first runs allocate arenas); seconds."""
         t0 = time.perf_counter()
         image = np.zeros((working_size[1], working_size[0], 3), np.uint8)
-        self.run_working(image, with_crf=True)
-        if self._fcn is not None:
-            self.run_working(image, with_crf=False)
+        for stream in (False, True) if self.stream_threads != self.threads else (False,):
+            self.run_working(image, with_crf=True, stream=stream)
+            if self._fcn is not None:
+                self.run_working(image, with_crf=False, stream=stream)
         return time.perf_counter() - t0

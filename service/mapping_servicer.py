@@ -10,6 +10,7 @@ from __future__ import annotations
 import io
 import tempfile
 import time
+from collections import deque
 from concurrent import futures
 from dataclasses import dataclass
 from pathlib import Path
@@ -97,15 +98,16 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                                       f"session intrinsics {k.width}x{k.height}")
             prepared.rgb = frames.decode_color(frame.color, f"{prefix}frame.color", max_pixels)
 
-    def _segment_frame(self, prepared: _PreparedFrame, context, timings: dict[str, float]
+    def _segment_frame(self, prepared: _PreparedFrame, context, timings: dict[str, float], *, stream: bool = False
                        ) -> tuple[SegmentResult, np.ndarray]:
-        """Decode + segment (caller holds an admission slot): (result, colour at depth size)."""
+        """Decode + segment (caller holds an admission slot): (result, colour at depth size).
+        stream: on the engine's stream sessions (one of several frames segmented at once)."""
         options = prepared.request.segment_options
         self._decode(prepared, timings)
         _check_deadline(context, "inference")
         with self.state.metrics.time_stage("inference", timings):
             result = self.state.engine.segment(prepared.rgb, working_size=self.segmentation.working_size(options),
-                                               with_crf=not options.disable_crf)
+                                               with_crf=not options.disable_crf, stream=stream)
         depth_h, depth_w = prepared.depth_m.shape
         rgb_at_depth = prepared.rgb if prepared.rgb.shape[:2] == (depth_h, depth_w) else \
             cv2.resize(prepared.rgb, (depth_w, depth_h), interpolation=cv2.INTER_AREA)
@@ -129,10 +131,10 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         response.timings.CopyFrom(_timings(timings, t0))
         return response
 
-    def _segment_in_slot(self, prepared: _PreparedFrame, context, timings: dict[str, float]):
+    def _segment_in_slot(self, prepared: _PreparedFrame, context, timings: dict[str, float], stream: bool):
         _check_deadline(context, "decode")
         with self.state.limiter.slot(_time_remaining(context), wait_beyond_queue=True):
-            return self._segment_frame(prepared, context, timings)
+            return self._segment_frame(prepared, context, timings, stream=stream)
 
     def _integrate_locked(self, session: Session, prepared: _PreparedFrame, result: SegmentResult,
                           rgb_at_depth: np.ndarray, context, response: mapping_pb2.IntegrateFrameResponse) -> None:
@@ -200,13 +202,15 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
 
     @_rpc("IntegrateFrames")
     def IntegrateFrames(self, request_iterator, context):
-        """Two-stage pipeline, in order: frame k+1 is decoded and segmented (holding an
-        admission slot, on a helper thread) while frame k is fused into the map (under the
-        session lock) on this thread. At most one frame is read ahead, so flow control still
-        pushes back on a fast sender."""
+        """Pipeline, in order: up to `stream_frames_in_flight()` frames are decoded and segmented
+        at once (each holding an admission slot, on helper threads, on the engine's stream
+        sessions) while the oldest segmented frame is fused into the map (under the session
+        lock) on this thread. Frames are read only as far as the window reaches, so flow control
+        still pushes back on a fast sender."""
         summary = mapping_pb2.IntegrateFramesSummary()
         limit = self.state.settings.max_stream_frames
-        pending = None  # (index, request, prepared, timings, t0, future of _segment_in_slot)
+        window = self.state.settings.stream_frames_in_flight()
+        pending: deque = deque()  # (index, request, prepared, timings, t0, future of _segment_in_slot)
 
         def finish(item) -> None:
             index, request, prepared, timings, t0, future = item
@@ -220,7 +224,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             response.ClearField("labels")  # label maps would overflow one message; use IntegrateFrame
             summary.responses.append(response)
 
-        with futures.ThreadPoolExecutor(1, thread_name_prefix="matmap-stream") as pool:
+        with futures.ThreadPoolExecutor(window, thread_name_prefix="matmap-stream") as pool:
             try:
                 for index, request in enumerate(request_iterator):
                     if index >= limit:
@@ -230,20 +234,18 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                     try:
                         prepared = self._prepare(request, context, f"requests[{index}].")
                     except MatmapError as exc:
-                        if pending is not None:
-                            finish(pending)  # the frame before a refused one still counts
-                            pending = None
+                        while pending:  # the frames before a refused one still count
+                            finish(pending.popleft())
                         raise self._stream_error(exc, index, request, summary) from None
-                    future = pool.submit(self._segment_in_slot, prepared, context, timings)
-                    if pending is not None:
-                        finish(pending)
-                    pending = (index, request, prepared, timings, t0, future)
-                if pending is not None:
-                    finish(pending)
-                    pending = None
+                    pending.append((index, request, prepared, timings, t0,
+                                    pool.submit(self._segment_in_slot, prepared, context, timings, window > 1)))
+                    if len(pending) >= max(2, window):  # fuse the oldest while the others segment
+                        finish(pending.popleft())
+                while pending:
+                    finish(pending.popleft())
             finally:
-                if pending is not None:  # let a running segmentation end before the pool closes
-                    pending[-1].cancel()
+                for item in pending:  # let running segmentations end before the pool closes
+                    item[-1].cancel()
         self._refresh_gauges()
         return summary
 

@@ -50,7 +50,7 @@ EngineFactory = Callable[[Settings], SegmenterEngine]
 
 def default_engine_factory(settings: Settings) -> SegmenterEngine:
     return SegmenterEngine(settings.model_dir, threads=settings.intra_op_threads or None,
-                           spinning=settings.intra_op_spinning)
+                           spinning=settings.intra_op_spinning, stream_threads=settings.stream_inference_threads())
 
 
 def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:

@@ -33,7 +33,6 @@ from service.sessions import SessionManager
 
 log = logging.getLogger(__name__)
 SERVER_VERSION = "0.1.0"
-STREAM_WINDOW = 2                   # StreamSegment requests in flight per stream
 
 
 @dataclass
@@ -135,7 +134,7 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
         return (options.working_width or s.working_width, options.working_height or s.working_height)
 
     def _segment(self, request: segmentation_pb2.SegmentRequest, context, *, field_prefix: str = "",
-                 wait_beyond_queue: bool = False) -> segmentation_pb2.SegmentResponse:
+                 wait_beyond_queue: bool = False, stream: bool = False) -> segmentation_pb2.SegmentResponse:
         engine = self.state.require_engine()
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
@@ -151,7 +150,7 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
                 rgb = frames.decode_color(request.image, f"{field_prefix}image", self.state.settings.max_pixels)
             with self.state.metrics.time_stage("inference", timings):
                 result = engine.segment(rgb, working_size=self.working_size(request.options),
-                                        with_crf=not request.options.disable_crf)
+                                        with_crf=not request.options.disable_crf, stream=stream)
         with self.state.metrics.time_stage("encode", timings):
             response = segment_response(result, request.options, engine.num_classes)
         response.timestamp_ns = request.timestamp_ns
@@ -166,10 +165,11 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
 
     @_rpc("StreamSegment")
     def StreamSegment(self, request_iterator, context):
-        # In order, with a window of STREAM_WINDOW requests in flight (each holding its own
-        # admission slot): the next request is read only when fewer are pending, so HTTP/2 flow
-        # control pushes back on a fast sender, and a stream can use two cores.
+        # In order, with a window of stream_frames_in_flight() requests in flight (each holding
+        # its own admission slot, each on the engine's stream sessions): the next request is read
+        # only when fewer are pending, so HTTP/2 flow control pushes back on a fast sender.
         pending: deque = deque()
+        window = self.state.settings.stream_frames_in_flight()
 
         def result(item):
             index, request, future = item
@@ -179,12 +179,13 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
                 exc.message = f"message {index} (sequence {request.sequence}): {exc.message}"
                 raise
 
-        with futures.ThreadPoolExecutor(STREAM_WINDOW, thread_name_prefix="matmap-segstream") as pool:
+        with futures.ThreadPoolExecutor(window, thread_name_prefix="matmap-segstream") as pool:
             try:
                 for index, request in enumerate(request_iterator):
                     pending.append((index, request, pool.submit(
-                        self._segment, request, context, field_prefix=f"requests[{index}].", wait_beyond_queue=True)))
-                    if len(pending) >= STREAM_WINDOW:
+                        self._segment, request, context, field_prefix=f"requests[{index}].", wait_beyond_queue=True,
+                        stream=window > 1)))
+                    if len(pending) >= window:
                         yield result(pending.popleft())
                 while pending:
                     yield result(pending.popleft())

@@ -157,7 +157,7 @@ def test_mapper_threads_from_argument_environment_and_affinity(monkeypatch):
 def test_warm_up_compiles_every_kernel():
     seconds = kernels.warm_up()
     assert seconds >= 0
-    for fn in (kernels._merge_rows, kernels._pixel_keys, kernels._assign_voxels, kernels._voxel_pixels,
+    for fn in (kernels._merge_rows, kernels._pixel_keys, kernels._assign_voxels, kernels._voxel_sums,
                kernels._voxel_measurements, kernels._apply_uint8, kernels._apply_float32):
         assert fn.signatures, fn.__name__
 

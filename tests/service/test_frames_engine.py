@@ -98,6 +98,42 @@ def test_engine_spinning_option_reaches_onnxruntime(tiny_model_dir):
                           spinning.segment(rgb, working_size=(32, 32)).labels)
 
 
+def test_engine_stream_sessions_use_their_own_thread_count(tiny_model_dir):
+    """Streams segment several frames at once on one-thread sessions; same answers."""
+    engine = SegmenterEngine(tiny_model_dir, threads=2, stream_threads=1)
+    assert engine._crf_stream is not engine._crf and engine._fcn_stream is not engine._fcn
+    assert engine._crf.session.get_session_options().intra_op_num_threads == 2
+    assert engine._crf_stream.session.get_session_options().intra_op_num_threads == 1
+    assert engine._fcn_stream.session.get_session_options().intra_op_num_threads == 1
+    rgb = palette_image(5, 30, 40)
+    for with_crf in (True, False):
+        solo = engine.segment(rgb, working_size=(32, 32), with_crf=with_crf)
+        streamed = engine.segment(rgb, working_size=(32, 32), with_crf=with_crf, stream=True)
+        assert np.array_equal(solo.labels, streamed.labels)
+        np.testing.assert_allclose(solo.probs, streamed.probs, atol=1e-5)
+    assert engine.warmup((32, 32)) > 0
+    same = SegmenterEngine(tiny_model_dir, threads=2)          # no stream_threads: one set of sessions
+    assert same._crf_stream is same._crf and same.stream_threads == 2
+    capped = SegmenterEngine(tiny_model_dir, threads=1, stream_threads=4)
+    assert capped.stream_threads == 1 and capped._crf_stream is capped._crf
+
+
+def test_stream_window_settings(monkeypatch, tmp_path):
+    from service import config
+    monkeypatch.setattr(config, "usable_cpus", lambda: 2)
+    auto = config.Settings(snapshot_dir=tmp_path)
+    assert auto.stream_frames_in_flight() == 2 and auto.stream_inference_threads() == 1
+    monkeypatch.setenv("MATMAP_STREAM_WINDOW", "1")
+    one = config.Settings(snapshot_dir=tmp_path)
+    assert one.stream_frames_in_flight() == 1 and one.stream_inference_threads() == 2
+    monkeypatch.setattr(config, "usable_cpus", lambda: 16)
+    wide = config.Settings(snapshot_dir=tmp_path, stream_window=0)
+    assert wide.stream_frames_in_flight() == 4 and wide.stream_inference_threads() == 4
+    assert config.Settings(snapshot_dir=tmp_path, stream_window=3, intra_op_threads=8).stream_inference_threads() == 2
+    with pytest.raises(ValueError, match="stream_window"):
+        config.Settings(snapshot_dir=tmp_path, stream_window=-1)
+
+
 def test_engine_refuses_models_off_contract(tmp_path, tiny_model_dir):
     with pytest.raises(ModelError, match="no segmenter model"):
         SegmenterEngine(tmp_path)

@@ -264,3 +264,32 @@ def test_tsdf_session_exports_a_material_mesh(client, tmp_path):
     loaded = o3d.io.read_triangle_mesh(str(tmp_path / "mesh.ply"))
     assert len(loaded.triangles) == faces
     client.close_session(sid)
+
+
+def test_stream_window_keeps_frame_order_and_the_same_map(tiny_model_dir, tmp_path):
+    """IntegrateFrames segments up to stream_window frames at once but fuses them in order:
+    the map equals that of the same frames sent one by one with IntegrateFrame."""
+    from svc_helpers import make_settings, start_server
+    from service.client import MatmapClient
+    materials = [BRICK, WOOD, METAL, WOOD, BRICK, METAL, BRICK]
+    frames_in = [(*wall_frame(m, depth_m=1.0 + 0.02 * i), translation(x=0.01 * i)) for i, m in enumerate(materials)]
+    server, port = start_server(make_settings(tiny_model_dir, tmp_path, stream_window=3, intra_op_threads=3))
+    try:
+        assert server.wait_ready(30), server.state.load_error
+        assert server.state.engine.stream_threads == 1 and server.state.engine.threads == 3
+        with MatmapClient(f"127.0.0.1:{port}", timeout_s=60) as c:
+            streamed, unary = (c.create_session(INTRINSICS, voxel_size_m=0.05) for _ in range(2))
+            summary = c.integrate_frames(streamed, frames_in)
+            for rgb, depth, pose in frames_in:
+                c.integrate_frame(unary, rgb, depth, camera_to_world=pose)
+            assert summary.frames_received == summary.frames_integrated == len(materials)
+            assert [r.sequence for r in summary.responses] == list(range(len(materials)))
+            assert [np.asarray(r.camera_to_world.matrix)[3] for r in summary.responses] == \
+                [pytest.approx(0.01 * i) for i in range(len(materials))]
+            a = np.load(io.BytesIO(c.export_map(streamed, "voxels_npz")))
+            b = np.load(io.BytesIO(c.export_map(unary, "voxels_npz")))
+            assert a.files == b.files and len(a[a.files[0]]) > 0
+            for key in a.files:
+                np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    finally:
+        server.stop()
