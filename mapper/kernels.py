@@ -164,7 +164,9 @@ AUTO_THREADS = ThreadChooser()
 def _pixel_keys(depth, x_n, y_n, stride, dmin, dmax, coef, keys):
     """depth [H,W] (float32/64), rays x_n/y_n float32 [H*W], coef float32 [12] (rows of
     [R | t] / voxel size, each rounded to float32 as the reference does) -> keys int64 [gh*gw]
-    (-1 where invalid). Returns out-of-range counts per axis int64 [3] (the caller raises)."""
+    (-1 where invalid). Returns out-of-range counts per axis int64 [3] (the caller raises).
+    Branch-free per pixel (an invalid pixel computes a dummy key that is then replaced by -1),
+    so the row loop vectorises."""
     h, w = depth.shape
     gh = (h + stride - 1) // stride
     gw = (w + stride - 1) // stride
@@ -173,39 +175,38 @@ def _pixel_keys(depth, x_n, y_n, stride, dmin, dmax, coef, keys):
     x_hi = np.float32(X_OFFSET - 1)
     c_lo = np.float32(COORD_MIN)
     c_hi = np.float32(COORD_MAX)
+    c0, c1, c2, c3 = coef[0], coef[1], coef[2], coef[3]
+    c4, c5, c6, c7 = coef[4], coef[5], coef[6], coef[7]
+    c8, c9, c10, c11 = coef[8], coef[9], coef[10], coef[11]
     for gr in prange(gh):
         r = gr * stride
+        bx = by = bz = 0
         for gc in range(gw):
             c = gc * stride
-            g = gr * gw + gc
             d = depth[r, c]
-            if not (d >= dmin and d <= dmax):   # NaN compares False: invalid
-                keys[g] = -1
-                continue
-            z = np.float32(d)
+            valid = (d >= dmin) & (d <= dmax)   # NaN compares False: invalid
+            z = np.float32(d) if valid else np.float32(0.0)
             p = r * w + c
             px = x_n[p] * z
             py = y_n[p] * z
-            fx = np.floor(px * coef[0] + py * coef[1] + z * coef[2] + coef[3])
-            fy = np.floor(px * coef[4] + py * coef[5] + z * coef[6] + coef[7])
-            fz = np.floor(px * coef[8] + py * coef[9] + z * coef[10] + coef[11])
-            ok = True
-            if fx < x_lo or fx > x_hi:
-                bad[gr, 0] += 1
-                ok = False
-            if fy < c_lo or fy > c_hi:
-                bad[gr, 1] += 1
-                ok = False
-            if fz < c_lo or fz > c_hi:
-                bad[gr, 2] += 1
-                ok = False
-            if not ok:
-                keys[g] = -1
-                continue
-            kx = np.int64(np.int32(fx)) + X_OFFSET
-            ky = np.int64(np.int32(fy)) - COORD_MIN
-            kz = np.int64(np.int32(fz)) - COORD_MIN
-            keys[g] = (kx << 32) | (ky << YZ_BITS) | kz
+            fx = np.floor(px * c0 + py * c1 + z * c2 + c3)
+            fy = np.floor(px * c4 + py * c5 + z * c6 + c7)
+            fz = np.floor(px * c8 + py * c9 + z * c10 + c11)
+            out_x = (fx < x_lo) | (fx > x_hi)
+            out_y = (fy < c_lo) | (fy > c_hi)
+            out_z = (fz < c_lo) | (fz > c_hi)
+            bx += np.int64(valid & out_x)
+            by += np.int64(valid & out_y)
+            bz += np.int64(valid & out_z)
+            ok = valid & ~(out_x | out_y | out_z)
+            kx = np.int64(np.int32(fx if ok else np.float32(0.0))) + X_OFFSET
+            ky = np.int64(np.int32(fy if ok else np.float32(0.0))) - COORD_MIN
+            kz = np.int64(np.int32(fz if ok else np.float32(0.0))) - COORD_MIN
+            key = (kx << 32) | (ky << YZ_BITS) | kz
+            keys[gr * gw + gc] = key if ok else np.int64(-1)
+        bad[gr, 0] = bx
+        bad[gr, 1] = by
+        bad[gr, 2] = bz
     return bad.sum(axis=0)
 
 
@@ -286,11 +287,12 @@ def _assign_part(keys, gw, capacity, part, parts, bits, slot, ukeys, count):
 
 @njit(cache=True, parallel=True)
 def _assign_voxels(keys, gw, capacity, parts):
-    """keys int64 [G] (-1 invalid; grid rows of gw pixels) -> (slot int32 [G]: (local id <<
-    bits) | partition, -1 invalid; unique keys int64 [V] (partition by partition, each in
-    first-seen order); pixels per voxel int32 [V]; first voxel id of each partition int64
-    [parts+1]). The keys are split into `parts` hash partitions, one thread each: every
-    thread reads all keys and keeps its own, so no table is shared."""
+    """keys int64 [G] (-1 invalid; grid rows of gw pixels) -> (voxel int32 [G]: the pixel's
+    voxel id, -1 invalid; unique keys int64 [V] (partition by partition, each in first-seen
+    order); pixels per voxel int32 [V]; first voxel id of each partition int64 [parts+1]).
+    The keys are split into `parts` hash partitions, one thread each: every thread reads all
+    keys and keeps its own, so no table is shared. While they run, slot[g] holds (local id
+    << bits) | partition; one last pass turns it into the voxel id off[partition] + local id."""
     g_total = keys.size
     bits = 0
     while (1 << bits) < parts:
@@ -309,17 +311,26 @@ def _assign_voxels(keys, gw, capacity, parts):
     for t in range(parts):
         ukeys[off[t]:off[t + 1]] = uk[t, :nv[t]]
         count[off[t]:off[t + 1]] = cnt[t, :nv[t]]
+    if parts > 1:
+        pmask = (1 << bits) - 1
+        chunk = (g_total + parts - 1) // parts
+        for t in prange(parts):
+            for g in range(t * chunk, min(g_total, (t + 1) * chunk)):
+                s = slot[g]
+                if s >= 0:
+                    slot[g] = np.int32(off[s & pmask] + (s >> bits))
     return slot, ukeys, count, off
 
 
 # ---------------------------------------------------------------------------------- 3. sums
 @njit(cache=True, parallel=True)
-def _voxel_sums(slot, gh, gw, stride, row_map, col_map, pw, off, planes, color, w,
+def _voxel_sums(voxel, nv, gh, gw, stride, row_map, col_map, pw, planes, color, w,
                 pass_k0, pass_k1, worker_pass, color_worker):
     """Per-voxel sums over the frame's pixels, in one raster walk per pass of <= 8 classes:
     (acc float32 [P, V, 8]: pass p's classes pass_k0[p]..pass_k1[p]-1 in lanes 0.., the rest
-    scratch; colour sums float32 [V, 4] (channel 3 unused)). Voxel v = off[partition] + local
-    id (the slots of _assign_voxels). worker_pass int64 [T+1]: the passes of each thread (CSR);
+    scratch; colour sums float32 [V, 4] (channel 3 unused)). voxel int32 [gh*gw]: each grid
+    pixel's voxel id from _assign_voxels (-1 invalid), nv voxels. worker_pass int64 [T+1]: the
+    passes of each thread (CSR);
     thread color_worker (-1: none) also sums the colours (uint8 [H*W*3] flat).
 
     Each voxel adds its pixels in pixel order starting from 0, what scipy's CSR x vector
@@ -327,12 +338,6 @@ def _voxel_sums(slot, gh, gw, stride, row_map, col_map, pw, off, planes, color, 
     plane read as a stream); a voxel's running sums stay in registers while consecutive pixels
     fall into it (~3.6 on average), so only a change of voxel goes through memory. One pass
     per 8 classes: 8 independent add chains per pixel, which is what the registers hold."""
-    parts = off.size - 1
-    bits = 0
-    while (1 << bits) < parts:
-        bits += 1
-    pmask = (1 << bits) - 1
-    nv = off[parts]
     acc = np.zeros((pass_k0.size, nv, 8), np.float32)
     csum = np.zeros((nv, 4), np.float32)
     flat = planes.reshape(planes.size)
@@ -359,10 +364,9 @@ def _voxel_sums(slot, gh, gw, stride, row_map, col_map, pw, off, planes, color, 
                 prow = np.uint64(row_map[gr * stride] * pw)
                 grow = gr * gw
                 for gc in range(gw):
-                    s = slot[grow + gc]
-                    if s < 0:
+                    v = voxel[grow + gc]
+                    if v < 0:
                         continue
-                    v = off[s & pmask] + (s >> bits)
                     if v != prev:
                         if prev >= 0:
                             a[prev, 0], a[prev, 1], a[prev, 2], a[prev, 3] = s0, s1, s2, s3
@@ -389,10 +393,9 @@ def _voxel_sums(slot, gh, gw, stride, row_map, col_map, pw, off, planes, color, 
                 rbase = gr * stride * w
                 grow = gr * gw
                 for gc in range(gw):
-                    s = slot[grow + gc]
-                    if s < 0:
+                    v = voxel[grow + gc]
+                    if v < 0:
                         continue
-                    v = off[s & pmask] + (s >> bits)
                     if v != prev:
                         if prev >= 0:
                             csum[prev, 0], csum[prev, 1], csum[prev, 2] = r0, g0, b0
@@ -429,42 +432,52 @@ def sum_passes(num_classes: int, threads: int, with_color: bool):
 
 # ---------------------------------------------------------------------------------- 4. measure
 @njit(cache=True, inline="always")
-def _log_measurement(total, n, mix, confidence, offset, floor):
-    """log(max(confidence * total / n + offset, floor)) in float32, as
-    measurement_log_likelihood_cm computes it (np.maximum keeps NaN)."""
+def _measurement_probability(total, n, mix, confidence, offset, floor):
+    """max(confidence * total / n + offset, floor) in float32, as
+    measurement_log_likelihood_cm computes it before its log (np.maximum keeps NaN)."""
     p = total / n
     if mix:
         p = p * confidence
         p = p + offset
     if not (p >= floor) and p == p:
         p = floor
-    return np.log(p)
+    return p
 
 
 @njit(cache=True, parallel=True)
 def _voxel_measurements(rank, count, acc, pass_k0, pass_k1, csum, with_color, mix, confidence, offset, floor):
     """One fused measurement per voxel from the sums of _voxel_sums, written to row rank[v]
     (the voxel's place in sorted-key order, int64 [V]): (log measurement float32 [V,C], mean
-    colour uint8 [V,3] (128 without colour), number of voxels with a non-finite measurement)."""
+    colour uint8 [V,3] (128 without colour), number of voxels with a non-finite measurement).
+    The logs (~3/4 of the time) run as one flat loop over all V*C values, between a pass that
+    forms the probabilities and one that scatters the rows."""
     nv = rank.size
     c = pass_k1.max()
+    prob = np.empty((nv, c), np.float32)
+    for v in prange(nv):
+        n = np.float32(count[v])
+        for p in range(pass_k0.size):
+            k0 = pass_k0[p]
+            for lane in range(pass_k1[p] - k0):
+                prob[v, k0 + lane] = _measurement_probability(acc[p, v, lane], n, mix, confidence, offset, floor)
+    flat = prob.reshape(nv * c)
+    for i in prange(nv * c):
+        flat[i] = np.log(flat[i])
     meas = np.empty((nv, c), np.float32)
     colors = np.empty((nv, 3), np.uint8)
     bad = 0
     for v in prange(nv):
         j = rank[v]
-        n = np.float32(count[v])
         finite = True
-        for p in range(pass_k0.size):
-            k0 = pass_k0[p]
-            for lane in range(pass_k1[p] - k0):
-                m = _log_measurement(acc[p, v, lane], n, mix, confidence, offset, floor)
-                meas[j, k0 + lane] = m
-                if not np.isfinite(m):
-                    finite = False
+        for k in range(c):
+            m = prob[v, k]
+            meas[j, k] = m
+            if not np.isfinite(m):
+                finite = False
         if not finite:
             bad += 1
         if with_color:
+            n = np.float32(count[v])
             for ch in range(3):
                 colors[j, ch] = np.uint8(min(max(np.rint(csum[v, ch] / n), np.float32(0.0)), np.float32(255.0)))
         else:
@@ -474,20 +487,36 @@ def _voxel_measurements(rank, count, acc, pass_k0, pass_k1, csum, with_color, mi
 
 # ---------------------------------------------------------------------------------- 5. apply
 @njit(cache=True)
-def _find_one(key, slab_x, slab_start, yz):
-    """(index or -1, insert position) of sort key `key` in the store (VoxelStore.find)."""
-    if slab_x.size == 0:  # empty store
-        return -1, 0
-    x = np.int32((key >> 32) - X_OFFSET)
-    q = np.uint32(key & 0xFFFFFFFF)
-    s = np.searchsorted(slab_x, x)
-    if s >= slab_x.size or slab_x[s] != x:
-        return -1, slab_start[s]
-    a, b = slab_start[s], slab_start[s + 1]
-    p = a + np.searchsorted(yz[a:b], q)
-    if p < b and yz[p] == q:
-        return p, p
-    return -1, p
+def _find_range(ukeys, lo_j, hi_j, slab_x, slab_start, yz, index, pos):
+    """index[j] (or -1) and insert position pos[j] in the store (VoxelStore.find) of the
+    sorted keys ukeys[lo_j:hi_j]. Sorted keys walk the store forwards: the x slab is looked up
+    only when x changes, and each yz search starts after the previous key's position (often
+    the very next voxel)."""
+    cur_x = np.int64(-1) << 40            # no x slab is this far out
+    a = b = lo = np.int64(0)
+    for j in range(lo_j, hi_j):
+        key = ukeys[j]
+        x = (key >> 32) - X_OFFSET
+        q = np.uint32(key & 0xFFFFFFFF)
+        if x != cur_x:
+            cur_x = x
+            si = np.searchsorted(slab_x, np.int32(x))
+            if si < slab_x.size and slab_x[si] == x:
+                a, b = slab_start[si], slab_start[si + 1]
+            else:                           # no such slab (or an empty store): insert at its place
+                a = b = slab_start[si]
+            lo = a
+        if lo < b and yz[lo] == q:
+            p = lo
+        else:
+            p = lo + np.searchsorted(yz[lo:b], q)
+        if p < b and yz[p] == q:
+            index[j] = p
+            lo = p + 1
+        else:
+            index[j] = -1
+            lo = p
+        pos[j] = p
 
 
 @njit(cache=True, inline="always")
@@ -518,18 +547,19 @@ def _encode_uint8_row(lrow, out, inv_range, enc_lut):
 
 @njit(cache=True, parallel=True)
 def _apply_uint8(ukeys, meas, mean_color, slab_x, slab_start, yz, logp, color, count,
-                 dec_lut, enc_lut, inv_range):
-    """Find the sorted voxels; update existing ones in place (decode, add, encode; colour,
-    count); encode the new ones into rows. Returns (index [V] (-1 = new), insert pos [V],
+                 dec_lut, enc_lut, inv_range, chunks):
+    """Find the sorted voxels (`chunks` ranges, _find_range); update existing ones in place
+    (decode, add, encode; colour, count); encode the new ones into rows. Returns (index [V] (-1 = new), insert pos [V],
     encoded rows uint8 [V,C] (valid where new))."""
     nv, c = meas.shape
     index = np.empty(nv, np.int64)
     pos = np.empty(nv, np.int64)
+    step = (nv + chunks - 1) // chunks
+    for t in prange(chunks):                # one contiguous range of sorted keys per thread
+        _find_range(ukeys, t * step, min(nv, (t + 1) * step), slab_x, slab_start, yz, index, pos)
     rows = np.empty((nv, c), np.uint8)
     for j in prange(nv):
-        i, p = _find_one(ukeys[j], slab_x, slab_start, yz)
-        index[j] = i
-        pos[j] = p
+        i = index[j]
         lrow = meas[j]                      # scratch: meas[j] is not needed afterwards
         if i >= 0:
             for k in range(c):
@@ -558,16 +588,17 @@ def _normalise_row(lrow, out):
 
 
 @njit(cache=True, parallel=True)
-def _apply_float32(ukeys, meas, mean_color, slab_x, slab_start, yz, logp, color, count):
+def _apply_float32(ukeys, meas, mean_color, slab_x, slab_start, yz, logp, color, count, chunks):
     """_apply_uint8 for the float32 (normalised log-probability) store."""
     nv, c = meas.shape
     index = np.empty(nv, np.int64)
     pos = np.empty(nv, np.int64)
+    step = (nv + chunks - 1) // chunks
+    for t in prange(chunks):                # one contiguous range of sorted keys per thread
+        _find_range(ukeys, t * step, min(nv, (t + 1) * step), slab_x, slab_start, yz, index, pos)
     rows = np.empty((nv, c), np.float32)
     for j in prange(nv):
-        i, p = _find_one(ukeys[j], slab_x, slab_start, yz)
-        index[j] = i
-        pos[j] = p
+        i = index[j]
         lrow = meas[j]                      # scratch (overwritten)
         if i >= 0:
             for k in range(c):
@@ -655,13 +686,13 @@ def frame_measurements(depth_m, planes, ph, pw, x_n, y_n, pose, voxel_size_m, *,
                 raise ValueError(f"voxel {'xyz'[i]} coordinates must lie in [{limits[i][0]}, {limits[i][1]}] "
                                  f"voxels from the origin; a point is too far away")
         capacity = 1 << max(10, (gh * gw // (4 * threads)).bit_length())   # per partition
-        slot, ukeys_seen, count, off = _assign_voxels(keys, gw, capacity, threads)
+        voxel, ukeys_seen, count, _ = _assign_voxels(keys, gw, capacity, threads)
         points = int(count.sum())
         if points == 0:
             return 0, ukeys_seen, np.zeros((0, c), np.float32), np.zeros((0, 3), np.uint8), 0
         with_color = color_flat.size > 0
         pass_k0, pass_k1, worker_pass, color_worker = sum_passes(c, threads, with_color)
-        acc, csum = _voxel_sums(slot, gh, gw, stride, row_map, col_map, pw, off, planes, color_flat, w,
+        acc, csum = _voxel_sums(voxel, ukeys_seen.size, gh, gw, stride, row_map, col_map, pw, planes, color_flat, w,
                                 pass_k0, pass_k1, worker_pass, color_worker)
         order = np.argsort(ukeys_seen)
         rank = np.empty_like(order)
@@ -675,15 +706,16 @@ def frame_measurements(depth_m, planes, ph, pw, x_n, y_n, pose, voxel_size_m, *,
 def apply_measurements(store, codec, ukeys, meas, mean_color, threads):
     """meas is overwritten (scratch). Update the store's existing voxels in place; returns (index [V] (-1 = new), insert
     positions [V], encoded rows of the new voxels [V,C] (store dtype; valid where index < 0))."""
+    chunks = max(1, min(int(threads), ukeys.size // 256))   # key ranges searched in parallel
     with _LOCK:
         numba.set_num_threads(threads)
         if codec.kind == "uint8":
             from mapper.fusion import _ENC_LUT, _decode_lut
             return _apply_uint8(ukeys, meas, mean_color, store.slab_x, store.slab_start, store.yz,
                                 store.logp, store.color, store.count, _decode_lut(codec.log_range),
-                                _ENC_LUT, np.float32(1.0 / codec.log_range))
+                                _ENC_LUT, np.float32(1.0 / codec.log_range), chunks)
         return _apply_float32(ukeys, meas, mean_color, store.slab_x, store.slab_start, store.yz,
-                              store.logp, store.color, store.count)
+                              store.logp, store.color, store.count, chunks)
 
 
 def warm_up() -> float:

@@ -195,7 +195,7 @@ def test_insert_rows_equals_np_insert(dtype, row):
 @pytest.mark.parametrize("parts", [1, 2, 3])
 def test_hash_partitions_find_every_voxel_once(parts):
     """_assign_voxels with 1-3 hash partitions: the unique keys, their pixel counts and the
-    slot of every pixel agree with np.unique (runs and repeats above included)."""
+    voxel id of every pixel agree with np.unique (runs and repeats above included)."""
     rng = np.random.default_rng(71)
     gw = 40
     keys = np.repeat(rng.integers(0, 300, 2000).astype(np.int64) * 1000003, 2)  # runs of 2
@@ -207,10 +207,10 @@ def test_hash_partitions_find_every_voxel_once(parts):
     ref_keys, ref_counts = np.unique(keys[valid], return_counts=True)
     order = np.argsort(ukeys)
     assert np.array_equal(ukeys[order], ref_keys) and np.array_equal(count[order], ref_counts)
-    bits = (parts - 1).bit_length()
-    s = slot[valid].astype(np.int64)
-    voxel = off[s & ((1 << bits) - 1)] + (s >> bits)
-    assert np.array_equal(ukeys[voxel], keys[valid]) and np.all(slot[~valid] == -1)
+    assert slot.dtype == np.int32 and np.array_equal(ukeys[slot[valid]], keys[valid]) and np.all(slot[~valid] == -1)
+    first = [int(np.flatnonzero(keys == k)[0]) for k in ukeys]     # each partition in first-seen order
+    for t in range(parts):
+        assert first[off[t]:off[t + 1]] == sorted(first[off[t]:off[t + 1]])
 
 
 def test_thread_chooser_uses_the_faster_count_and_keeps_probing():
@@ -231,3 +231,30 @@ def test_thread_chooser_uses_the_faster_count_and_keeps_probing():
     assert chooser.pick(key, 2) == 2
     assert chooser.pick(key, 1) == 1         # one CPU: nothing to choose
     assert chooser.pick(((1, 1), (1, 1), 1, False), 2) == 2   # another geometry starts afresh
+
+
+@pytest.mark.parametrize("chunks", [1, 3])
+def test_sorted_key_search_agrees_with_the_store(chunks):
+    """_find_range (the apply kernels' search: slab cached, yz search from the previous key)
+    gives VoxelStore.find's index and insert position for present keys, absent keys in
+    present slabs, and keys in absent slabs before, between and after the stored ones."""
+    from mapper.voxel_store import sort_keys
+    rng = np.random.default_rng(5)
+    m = SemanticVoxelMap(("a", "b"), 0.1, backend="numpy")
+    pts = rng.integers(-40, 40, (3000, 3)).astype(np.float32) * 0.1 + 0.05
+    pts = pts[(pts[:, 0] < -1.0) | (pts[:, 0] > 1.0)]          # a gap of absent x slabs
+    m.integrate_points(pts, np.full((pts.shape[0], 2), 0.5, np.float32))
+    stored = m.store.coords()
+    queries = np.concatenate([stored[rng.random(len(stored)) < 0.5],
+                              rng.integers(-60, 60, (2000, 3))]).astype(np.int64)
+    keys = np.unique(sort_keys(queries))
+    order_xyz = queries[np.unique(sort_keys(queries), return_index=True)[1]]
+    ref_index, ref_pos = m.store.find(order_xyz)
+    index = np.empty(keys.size, np.int64)
+    pos = np.empty(keys.size, np.int64)
+    step = -(-keys.size // chunks)
+    for t in range(chunks):
+        kernels._find_range(keys, t * step, min(keys.size, (t + 1) * step), m.store.slab_x,
+                            m.store.slab_start, m.store.yz, index, pos)
+    assert (ref_index >= 0).sum() > 500 and (ref_index < 0).sum() > 500
+    assert np.array_equal(index, ref_index) and np.array_equal(pos, ref_pos)
