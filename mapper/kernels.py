@@ -5,26 +5,29 @@ pixels, 23 CSR x vector products, ~10 whole-array numpy passes, one thread) took
 two-threaded TSDF integrate of the same frame. These kernels do the same float32 operations
 in the same order, in a few passes over the pixels:
 
-1. `_pixel_keys` (parallel over image rows): valid depth pixels on the stride grid -> world
-   voxel sort keys int64 [G] (-1 = invalid pixel), the exact float32 arithmetic of
-   voxel_map._world_voxel_keys (no FMA contraction: fastmath is off everywhere here);
+1. `_pixel_keys` (parallel over image rows, branch-free so the row loop vectorises): valid
+   depth pixels on the stride grid -> world voxel sort keys int64 [G] (-1 = invalid pixel),
+   the exact float32 arithmetic of voxel_map._world_voxel_keys (no FMA contraction: fastmath
+   is off everywhere here);
 2. `_assign_voxels` (parallel over hash partitions of the keys): per-frame open-addressing
-   hash tables -> voxel slot per pixel int32 [G] and the unique keys (only the V unique keys
+   hash tables -> voxel id per pixel int32 [G] and the unique keys (only the V unique keys
    are sorted later, never the N pixels);
-3. `_voxel_pixels` (parallel over the same partitions): a counting sort of the pixels by
-   voxel (CSR, pixel order kept);
-4. `_voxel_measurements` (parallel over voxels, rows written in sorted-key order): per-voxel
-   sums of the class probabilities (nearest probs pixel) and colours, each adding its pixels in pixel
-   order from 0 as scipy's CSR product does in the reference (bit-identical sums), then the
-   mean, confidence mix, floor and log;
+3. `_voxel_sums` (parallel over passes of 8 classes, the colour walk beside them): per-voxel
+   sums of the class probabilities (nearest probs pixel) and colours in one raster walk per
+   pass, each voxel adding its pixels in pixel order from 0 as scipy's CSR product does in
+   the reference (bit-identical sums), its running sums held in registers while consecutive
+   pixels stay in it;
+4. `_voxel_measurements` (parallel over voxels): the mean, confidence mix, floor and log,
+   rows written in sorted-key order;
 5. `_apply_uint8` / `_apply_float32` (parallel over voxels): find each voxel in the store
-   (binary search on slab x, then yz), update existing voxels in place (decode, add,
+   (`_find_range`: the sorted keys walk the store forwards, one slab lookup per x, each yz
+   search from the previous key's place), update existing voxels in place (decode, add,
    re-encode with the same LogCodec arithmetic, colour running mean, count) and encode the
    new voxels' rows; new voxels go in through VoxelStore.insert (a sorted merge; its block
    copies are `_merge_rows` here).
 
 The only result differences from the numpy reference are the float32 log/exp (libm here,
-numpy's SIMD routines there): <= 1 ulp, which changes a uint8 code by at most one step on a
+numpy's SIMD routines there): up to 3 ulp apart (measured), which changes a uint8 code by at most one step on a
 tiny fraction of values (tests/mapper/test_compiled_integrate.py measures it).
 
 Threads: numba's pool, sized per call from `mapper_threads()`: the MATMAP_MAPPER_THREADS
@@ -120,7 +123,7 @@ def mapper_threads(requested: int | None = None) -> int:
 class ThreadChooser:
     """Picks 1 or `most` threads per frame geometry from measured frame times.
 
-    Why: numba schedules prange statically and every frame has five parallel passes, so when
+    Why: numba schedules prange statically and every frame has several parallel passes, so when
     another process holds the second core each pass waits for the slower thread; on this
     shared 2-core machine a frame took 15 ms with 2 threads and 23 ms with 1 when it was
     quiet, but 50 ms with 2 and 23 ms with 1 while other jobs ran (docs/mapper.md). The
