@@ -112,6 +112,9 @@ def test_engine_stream_sessions_use_their_own_thread_count(tiny_model_dir):
         assert np.array_equal(solo.labels, streamed.labels)
         np.testing.assert_allclose(solo.probs, streamed.probs, atol=1e-5)
     assert engine.warmup((32, 32)) > 0
+    entry = "session.use_env_allocators"   # all sessions draw on one shared CPU arena
+    for model in (engine._crf, engine._fcn, engine._crf_stream, engine._fcn_stream):
+        assert model.session.get_session_options().get_session_config_entry(entry) == "1"
     same = SegmenterEngine(tiny_model_dir, threads=2)          # no stream_threads: one set of sessions
     assert same._crf_stream is same._crf and same.stream_threads == 2
     capped = SegmenterEngine(tiny_model_dir, threads=1, stream_threads=4)
