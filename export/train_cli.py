@@ -93,7 +93,9 @@ def crf_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
                 window: Optional[int] = typer.Option(None, min=1, help="Frozen mode: bilateral window in grid "
                                                      "cells, odd (default 3)."),
                 validation_every: int = typer.Option(0, min=0, help="Frozen mode: keep every k-th training photo "
-                                                     "out of the fit and log its mIoU with/without the CRF.")):
+                                                     "out of the fit and log its mIoU with/without the CRF."),
+                validation_offset: int = typer.Option(-1, min=-1, help="Frozen mode: position of the first kept-out "
+                                                      "photo (-1: k//2, the recipe's fold; e.g. 4 for a second fold).")):
     """Stage 3: CRF-RNN on the FCN-8s (needs fcn8s.pt and classifier.pt in --out); writes final.ckpt."""
     _check_data(data)
     from export.models.checkpoint import save_checkpoint
@@ -112,7 +114,8 @@ def crf_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
     if crf_iterations is not None or mode == "joint":
         shape["crf_iterations"] = crf_iterations or 5
     cfg = SegmenterConfig(data_root=data, out_dir=out, seed=seed, threads=threads, schedules=sched, crf_mode=mode,
-                          crf_validation_every=validation_every, **(seg_over | shape))
+                          crf_validation_every=validation_every, crf_validation_offset=validation_offset,
+                          **(seg_over | shape))
     model, _, _ = train_stage("crf", cfg, load_segmenter(out / "fcn8s.pt"))
     save_checkpoint(out / "final.ckpt", segmenter=model, classifier=load_classifier(out / "classifier.pt"),
                     training=TRAINING_LINE.format(t=model.crf_iterations))

@@ -150,12 +150,17 @@ class SegmentationSamples:
 
     @classmethod
     def build(cls, data_root: Path, rng: np.random.Generator, *, crop: int = 224, trashnet_per_class: int = 80,
-              heap_prob: float = 0.5, max_smdra: int | None = None, focus_prob: float = 0.5):
+              heap_prob: float = 0.5, max_smdra: int | None = None, focus_prob: float = 0.5,
+              exclude: frozenset[int] = frozenset()):
+        """`exclude`: SMDRA train positions left out of both the photos and the heap bank
+        (a validation fold, kept out of every crop and every pasted sample)."""
         smdra = SmdraDataset(data_root / "smdra", "train", read_depth=False)
         photos = []
         bank = ObjectBank()
         for k in tqdm(range(len(smdra) if max_smdra is None else min(max_smdra, len(smdra))),
                       desc="load SMDRA train", leave=False):
+            if k in exclude:
+                continue
             s = smdra[k]
             photos.append((s.rgb, s.labels))
             obj = s.labels.copy()

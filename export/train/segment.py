@@ -7,9 +7,10 @@ CRF stage, `crf_mode`:
     the SMDRA training photos at the working size (export/train/crf_fit.py); `crf_heaps` adds
     composite heaps (off by default: with 48 heaps the validation-fold gain was +0.40 instead of
     +0.86). `fcn.onnx` is then the FCN-alone baseline itself. With
-    `crf_validation_every` = k the training photos at positions k//2, k//2 + k, ... are kept out
-    of the fit and the log reports their mIoU with and without the CRF (hyper-parameter choice
-    without the held-out photos).
+    `crf_validation_every` = k the training photos at positions k//2, k//2 + k, ... (from
+    `crf_validation_offset` instead: a second fold) are kept out of the fit and the log
+    reports their mIoU with and without the CRF (hyper-parameter choice without the held-out
+    photos).
   "joint" (the v2 recipe): the first `crf_warmup_epochs` train only the CRF parameters on the
     fixed FCN, then everything end to end with an auxiliary loss on the FCN scores
     (`fcn_aux_weight`). Measured: +0.04 mIoU over its own FCN at 500 px, and the joint updates
@@ -78,6 +79,7 @@ class SegmenterConfig:
     crf_heaps: int = 0               # frozen mode: composite heaps cached next to the SMDRA photos (see the docstring)
     crf_heap_size: int = 256         # side of those heaps in px
     crf_validation_every: int = 0    # frozen mode: > 0 keeps every k-th training photo out of the fit (validation)
+    crf_validation_offset: int = -1  # position of the first validation photo (-1: k//2; e.g. 4 for a second fold)
     crf_warmup_epochs: int = 1       # joint mode: first epochs train the CRF parameters only (FCN fixed)
     fcn_aux_weight: float = 0.4      # joint mode: + this x cross-entropy of the FCN scores (keeps fcn.onnx sound)
     focus_prob: float = 0.5          # SMDRA crops centred on a non-floor pixel with this probability
@@ -220,6 +222,17 @@ def _load_fcn_into(model, fcn) -> None:
         raise ValueError(f"crf stage: FCN state mismatch (missing {missing}, unexpected {unexpected})")
 
 
+def validation_positions(count: int, every: int, offset: int = -1) -> list[int]:
+    """Training-photo positions kept out of the CRF fit: offset, offset + every, ... (< count);
+    offset -1 means every // 2 (the recipe's fold); every 0: none."""
+    if every <= 0:
+        return []
+    first = every // 2 if offset < 0 else offset
+    if first >= every:
+        raise ValueError(f"crf_validation_offset must be < crf_validation_every ({every}), got {offset}")
+    return list(range(first, count, every))
+
+
 def _crf_views(cfg: SegmenterConfig, model, data: SegmentationSamples | None, rng: np.random.Generator):
     """(fit views, validation views, data): SMDRA training photos at the working size (minus the
     validation fold) plus `crf_heaps` composite heaps, each with the frozen FCN's unaries."""
@@ -229,8 +242,7 @@ def _crf_views(cfg: SegmenterConfig, model, data: SegmentationSamples | None, rn
 
     smdra = SmdraDataset(Path(cfg.data_root) / "smdra", "train", read_depth=False)
     count = len(smdra) if cfg.max_smdra is None else min(cfg.max_smdra, len(smdra))
-    k = cfg.crf_validation_every
-    held = [i for i in range(count) if k > 0 and i % k == k // 2]
+    held = validation_positions(count, cfg.crf_validation_every, cfg.crf_validation_offset)
     photos = [(smdra[i].rgb, smdra[i].labels) for i in range(count)]
     fit = cache_views(model, [p for i, p in enumerate(photos) if i not in held], cfg.crf_working_size)
     val = cache_views(model, [photos[i] for i in held], cfg.crf_working_size)

@@ -179,3 +179,14 @@ def test_boundary_error_profile_puts_a_shifted_edge_next_to_the_boundary():
     assert profile[2]["error_share"] == 0.0 and profile[2]["error_rate"] == 0.0
     assert sum(p["pixel_share"] for p in profile) == pytest.approx(1.0)
     assert profile[0]["error_rate"] > 0.3  # 2 wrong columns among the ~4 columns nearest the edge
+
+
+def test_validation_positions_pick_one_fold_of_the_training_photos():
+    from export.train.segment import validation_positions
+
+    assert validation_positions(12, 5) == [2, 7]            # the recipe's fold: from k // 2
+    assert validation_positions(12, 5, 4) == [4, 9]         # a second, disjoint fold
+    assert validation_positions(124, 5, 4)[-1] == 119 and len(validation_positions(124, 5)) == 25
+    assert validation_positions(12, 0) == []
+    with pytest.raises(ValueError, match="offset"):
+        validation_positions(12, 5, 5)

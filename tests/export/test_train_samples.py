@@ -63,3 +63,22 @@ def test_color_jitter_is_seeded():
     a = color_jitter(img, np.random.default_rng(5))
     b = color_jitter(img, np.random.default_rng(5))
     assert (a == b).all() and a.dtype == np.uint8
+
+
+def test_segmentation_samples_exclude_a_fold_from_photos_and_heap_bank(tmp_path):
+    """A validation fold (`exclude`) appears neither as a photo nor as a pasted heap sample."""
+    from export.data.fakes import write_smdra, write_trashnet
+    from export.data.smdra import SmdraDataset
+    from export.train.samples import SegmentationSamples
+
+    write_smdra(tmp_path / "smdra", n_images=10)
+    write_trashnet(tmp_path / "trashnet", per_class=2)
+    train = SmdraDataset(tmp_path / "smdra", "train", read_depth=False)
+    every = SegmentationSamples.build(tmp_path, np.random.default_rng(0), crop=64, trashnet_per_class=0)
+    fold = SegmentationSamples.build(tmp_path, np.random.default_rng(0), crop=64, trashnet_per_class=0,
+                                     exclude=frozenset({1, 3}))
+    kept = [k for k in range(len(train)) if k not in (1, 3)]
+    assert len(every.smdra) == len(train) and len(fold.smdra) == len(kept)
+    for (rgb, labels), k in zip(fold.smdra, kept):
+        assert np.array_equal(rgb, train[k].rgb) and np.array_equal(labels, train[k].labels)
+    assert len(fold.bank) == len(every.bank) - 2  # each fake photo puts one sample (its dish) in the bank
