@@ -7,7 +7,9 @@ Phases (all ratios come from this one run, on this machine):
 2. sweep: for each --concurrency level, that many closed-loop clients (one channel each) send
    Segment calls; throughput and p50/p90/p99 per level, errors by status code.
 3. stream: 540x960 RGB-D frames (mapper.synthetic views) streamed with IntegrateFrames,
-   segmented at 500x500 and integrated. Target: >= 8 frames/s.
+   segmented at 500x500 and integrated. Target: >= 8 frames/s. Own server only: the same
+   stream against a `--stream-window 1` server (the one-frame-ahead pipeline), as the
+   baseline of this run (`frames_per_s_over_window_1`).
 4. overload (own server only): a server with max_concurrent_requests = L = CPUs - 1 (min 1),
    max_queue = 0 and (CPUs - 1) / L onnxruntime threads per call; 3 interleaved rounds of
    unloaded (1 client), at the limit (L clients) and 4L clients, latencies pooled per phase.
@@ -215,6 +217,16 @@ def phase_stream(client, frames_count: int, pixel_stride: int = 1) -> dict:
             "voxels": int(voxels)}
 
 
+def phase_stream_window_1(model_dir: Path, frames_count: int) -> dict:
+    """The same stream against a server with `--stream-window 1` (one frame segmented ahead
+    on the all-thread sessions: the pipeline before stream windows), the baseline in this run."""
+    from service.client import MatmapClient
+    with server_process(model_dir, stream_window=1) as (address, _pid):
+        with MatmapClient(address, timeout_s=300) as client:
+            client.wait_ready(120)
+            return {"stream_window": 1, **phase_stream(client, frames_count)}
+
+
 def phase_overload(model_dir: Path, requests: int, rounds: int = 3, backoff_s: float = 0.05) -> dict:
     # Sizing for latency isolation: slots x onnxruntime threads <= CPUs - 1, leaving one CPU for
     # the network path (gRPC, decoding, refusing excess calls).
@@ -288,6 +300,9 @@ def run(*, levels: list[int], server: Optional[str], token: Optional[str], model
             report["stream_stride2"] = phase_stream(client, stream_frames, pixel_stride=2)
     del engine
     if not server:
+        report["stream_window_1"] = phase_stream_window_1(model_dir, stream_frames)
+        report["stream"]["frames_per_s_over_window_1"] = round(
+            report["stream"]["frames_per_s"] / report["stream_window_1"]["frames_per_s"], 3)
         report["overload"] = phase_overload(model_dir, requests_per_level)
     report["targets"] = targets(report)
     return report
@@ -339,5 +354,9 @@ def print_table(report: dict) -> None:
     console.print(f"stream 540x960 RGB-D: {stream['frames_per_s']} frames/s, stages {stream['mean_stage_ms']}")
     stream = report["stream_stride2"]
     console.print(f"stream 540x960 RGB-D, pixel_stride 2: {stream['frames_per_s']} frames/s, stages {stream['mean_stage_ms']}")
+    if "stream_window_1" in report:
+        stream = report["stream_window_1"]
+        console.print(f"stream 540x960 RGB-D, --stream-window 1 (baseline): {stream['frames_per_s']} frames/s "
+                      f"(default window: {report['stream']['frames_per_s_over_window_1']}x), stages {stream['mean_stage_ms']}")
     for name, result in report["targets"].items():
         console.print(f"{'MET ' if result['met'] else 'MISS'} {name}: {result}")
