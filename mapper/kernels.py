@@ -19,9 +19,9 @@ in the same order, in a few passes over the pixels:
    pixels stay in it;
 4. `_voxel_measurements` (parallel over voxels): the mean, confidence mix, floor and log,
    rows written in sorted-key order;
-5. `_apply_uint8` / `_apply_float32` (parallel over voxels): find each voxel in the store
-   (`_find_range`: the sorted keys walk the store forwards, one slab lookup per x, each yz
-   search from the previous key's place), update existing voxels in place (decode, add,
+5. `_find_sorted` (parallel over key ranges) finds each voxel in the store (`_find_range`:
+   the sorted keys walk the store forwards, one slab lookup per x, each yz search from the
+   previous key's place); `_apply_uint8` / `_apply_float32` (parallel over voxels) update existing voxels in place (decode, add,
    re-encode with the same LogCodec arithmetic, colour running mean, count) and encode the
    new voxels' rows; new voxels go in through VoxelStore.insert (a sorted merge; its block
    copies are `_merge_rows` here).
@@ -549,17 +549,23 @@ def _encode_uint8_row(lrow, out, inv_range, enc_lut):
 
 
 @njit(cache=True, parallel=True)
-def _apply_uint8(ukeys, meas, mean_color, slab_x, slab_start, yz, logp, color, count,
-                 dec_lut, enc_lut, inv_range, chunks):
-    """Find the sorted voxels (`chunks` ranges, _find_range); update existing ones in place
-    (decode, add, encode; colour, count); encode the new ones into rows. Returns (index [V] (-1 = new), insert pos [V],
-    encoded rows uint8 [V,C] (valid where new))."""
-    nv, c = meas.shape
+def _find_sorted(ukeys, slab_x, slab_start, yz, chunks):
+    """(index int64 [V] (-1 = not stored), insert position int64 [V]) of sorted keys in the
+    store: `chunks` contiguous key ranges searched in parallel (_find_range)."""
+    nv = ukeys.size
     index = np.empty(nv, np.int64)
     pos = np.empty(nv, np.int64)
     step = (nv + chunks - 1) // chunks
-    for t in prange(chunks):                # one contiguous range of sorted keys per thread
+    for t in prange(chunks):
         _find_range(ukeys, t * step, min(nv, (t + 1) * step), slab_x, slab_start, yz, index, pos)
+    return index, pos
+
+
+@njit(cache=True, parallel=True)
+def _apply_uint8(index, meas, mean_color, logp, color, count, dec_lut, enc_lut, inv_range):
+    """Update the existing voxels (index >= 0, from _find_sorted) in place (decode, add, encode;
+    colour, count); encode the new ones into rows: uint8 [V,C] (valid where index < 0)."""
+    nv, c = meas.shape
     rows = np.empty((nv, c), np.uint8)
     for j in prange(nv):
         i = index[j]
@@ -571,7 +577,7 @@ def _apply_uint8(ukeys, meas, mean_color, slab_x, slab_start, yz, logp, color, c
             _update_color_count(i, mean_color, j, color, count)
         else:
             _encode_uint8_row(lrow, rows[j], inv_range, enc_lut)
-    return index, pos, rows
+    return rows
 
 
 @njit(cache=True, inline="always")
@@ -591,14 +597,9 @@ def _normalise_row(lrow, out):
 
 
 @njit(cache=True, parallel=True)
-def _apply_float32(ukeys, meas, mean_color, slab_x, slab_start, yz, logp, color, count, chunks):
+def _apply_float32(index, meas, mean_color, logp, color, count):
     """_apply_uint8 for the float32 (normalised log-probability) store."""
     nv, c = meas.shape
-    index = np.empty(nv, np.int64)
-    pos = np.empty(nv, np.int64)
-    step = (nv + chunks - 1) // chunks
-    for t in prange(chunks):                # one contiguous range of sorted keys per thread
-        _find_range(ukeys, t * step, min(nv, (t + 1) * step), slab_x, slab_start, yz, index, pos)
     rows = np.empty((nv, c), np.float32)
     for j in prange(nv):
         i = index[j]
@@ -610,7 +611,7 @@ def _apply_float32(ukeys, meas, mean_color, slab_x, slab_start, yz, logp, color,
             _update_color_count(i, mean_color, j, color, count)
         else:
             _normalise_row(lrow, rows[j])
-    return index, pos, rows
+    return rows
 
 
 # ---------------------------------------------------------------------------------- store merge
@@ -712,13 +713,14 @@ def apply_measurements(store, codec, ukeys, meas, mean_color, threads):
     chunks = max(1, min(int(threads), ukeys.size // 256))   # key ranges searched in parallel
     with _LOCK:
         numba.set_num_threads(threads)
+        index, pos = _find_sorted(ukeys, store.slab_x, store.slab_start, store.yz, chunks)
         if codec.kind == "uint8":
             from mapper.fusion import _ENC_LUT, _decode_lut
-            return _apply_uint8(ukeys, meas, mean_color, store.slab_x, store.slab_start, store.yz,
-                                store.logp, store.color, store.count, _decode_lut(codec.log_range),
-                                _ENC_LUT, np.float32(1.0 / codec.log_range), chunks)
-        return _apply_float32(ukeys, meas, mean_color, store.slab_x, store.slab_start, store.yz,
-                              store.logp, store.color, store.count, chunks)
+            rows = _apply_uint8(index, meas, mean_color, store.logp, store.color, store.count,
+                                _decode_lut(codec.log_range), _ENC_LUT, np.float32(1.0 / codec.log_range))
+        else:
+            rows = _apply_float32(index, meas, mean_color, store.logp, store.color, store.count)
+    return index, pos, rows
 
 
 def warm_up() -> float:

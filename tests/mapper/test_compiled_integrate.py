@@ -158,7 +158,7 @@ def test_warm_up_compiles_every_kernel():
     seconds = kernels.warm_up()
     assert seconds >= 0
     for fn in (kernels._merge_rows, kernels._pixel_keys, kernels._assign_voxels, kernels._voxel_sums,
-               kernels._voxel_measurements, kernels._apply_uint8, kernels._apply_float32):
+               kernels._voxel_measurements, kernels._find_sorted, kernels._apply_uint8, kernels._apply_float32):
         assert fn.signatures, fn.__name__
 
 
@@ -235,7 +235,7 @@ def test_thread_chooser_uses_the_faster_count_and_keeps_probing():
 
 @pytest.mark.parametrize("chunks", [1, 3])
 def test_sorted_key_search_agrees_with_the_store(chunks):
-    """_find_range (the apply kernels' search: slab cached, yz search from the previous key)
+    """_find_sorted (chunks of _find_range: slab cached, yz search from the previous key)
     gives VoxelStore.find's index and insert position for present keys, absent keys in
     present slabs, and keys in absent slabs before, between and after the stored ones."""
     from mapper.voxel_store import sort_keys
@@ -250,11 +250,6 @@ def test_sorted_key_search_agrees_with_the_store(chunks):
     keys = np.unique(sort_keys(queries))
     order_xyz = queries[np.unique(sort_keys(queries), return_index=True)[1]]
     ref_index, ref_pos = m.store.find(order_xyz)
-    index = np.empty(keys.size, np.int64)
-    pos = np.empty(keys.size, np.int64)
-    step = -(-keys.size // chunks)
-    for t in range(chunks):
-        kernels._find_range(keys, t * step, min(keys.size, (t + 1) * step), m.store.slab_x,
-                            m.store.slab_start, m.store.yz, index, pos)
+    index, pos = kernels._find_sorted(keys, m.store.slab_x, m.store.slab_start, m.store.yz, chunks)
     assert (ref_index >= 0).sum() > 500 and (ref_index < 0).sum() > 500
     assert np.array_equal(index, ref_index) and np.array_equal(pos, ref_pos)
