@@ -82,13 +82,31 @@ def cache_views(model, photos, working_size: int | None) -> list[View]:
     return views
 
 
+def view_marginals(model, view: View) -> torch.Tensor:
+    """The segmenter's marginals float32 [C,H,W] of a cached view (its fixed FCN unaries)."""
+    with torch.no_grad(), fixed_unary(model, torch.from_numpy(view.coarse)[None].float()):
+        return model.forward_probs(_chw(view.image))[0]
+
+
+def working_labels(model, view: View) -> np.ndarray:
+    """Labels uint8 at the view's working size (argmax of the segmenter's marginals)."""
+    return view_marginals(model, view).argmax(0).to(torch.uint8).numpy()
+
+
 def predict_labels(model, view: View) -> np.ndarray:
     """Labels uint8 at the truth's size (argmax at the image size, then nearest), as `matmap eval`."""
-    with torch.no_grad(), fixed_unary(model, torch.from_numpy(view.coarse)[None].float()):
-        probs = model.forward_probs(_chw(view.image))
-    labels = probs[0].argmax(0).to(torch.uint8).numpy()
     h, w = view.truth.shape
-    return cv2.resize(labels, (w, h), interpolation=cv2.INTER_NEAREST)
+    return cv2.resize(working_labels(model, view), (w, h), interpolation=cv2.INTER_NEAREST)
+
+
+def fold_miou(views: list[View], labels: list[np.ndarray], num_classes: int) -> float:
+    """mIoU (0..1, classes present) of labels at the views' working size, scored as `matmap eval`
+    scores them: nearest to the truth's size, one confusion matrix over all views."""
+    cm = np.zeros((num_classes, num_classes), np.int64)
+    for v, lab in zip(views, labels):
+        h, w = v.truth.shape
+        cm += confusion_matrix(v.truth, cv2.resize(lab, (w, h), interpolation=cv2.INTER_NEAREST), num_classes)
+    return segmentation_metrics(cm)["mean_iou"]
 
 
 def views_miou(model, views: list[View], crf_iterations: int | None = None) -> float:
@@ -97,13 +115,9 @@ def views_miou(model, views: list[View], crf_iterations: int | None = None) -> f
     if crf_iterations is not None:
         model.set_crf_iterations(crf_iterations)
     try:
-        n = model.num_classes
-        cm = np.zeros((n, n), np.int64)
-        for v in views:
-            cm += confusion_matrix(v.truth, predict_labels(model, v), n)
+        return fold_miou(views, [working_labels(model, v) for v in views], model.num_classes)
     finally:
         model.set_crf_iterations(original)
-    return segmentation_metrics(cm)["mean_iou"]
 
 
 def draw_crop(view: View, crop: int, rng: np.random.Generator):

@@ -20,8 +20,7 @@ import numpy as np
 import torch
 
 from export.crf_reference import CrfParams, dense_crf
-from export.metrics import confusion_matrix, segmentation_metrics
-from export.train.crf_fit import View, _chw, fixed_unary
+from export.train.crf_fit import View, fold_miou, view_marginals
 
 _FLOOR = 1e-8  # marginals floored before the log: pydensecrf's unary is -log p
 
@@ -31,8 +30,7 @@ def view_probs(model, view: View, crf_iterations: int) -> np.ndarray:
     original = model.crf_iterations
     model.set_crf_iterations(crf_iterations)
     try:
-        with torch.no_grad(), fixed_unary(model, torch.from_numpy(view.coarse)[None].float()):
-            return model.forward_probs(_chw(view.image))[0].numpy()
+        return view_marginals(model, view).numpy()
     finally:
         model.set_crf_iterations(original)
 
@@ -59,15 +57,6 @@ def dense_refine(probs: np.ndarray, image: np.ndarray, params: CrfParams, iterat
     if cell > 1:
         q = np.stack([cv2.resize(p, (w, h), interpolation=cv2.INTER_LINEAR) for p in q])
     return q.argmax(0).astype(np.uint8)
-
-
-def fold_miou(views: list[View], labels: list[np.ndarray], num_classes: int) -> float:
-    """mIoU (0..1, classes present) of labels at the views' working size, scored at the truth's size."""
-    cm = np.zeros((num_classes, num_classes), np.int64)
-    for v, lab in zip(views, labels):
-        h, w = v.truth.shape
-        cm += confusion_matrix(v.truth, cv2.resize(lab, (w, h), interpolation=cv2.INTER_NEAREST), num_classes)
-    return segmentation_metrics(cm)["mean_iou"]
 
 
 def parse_config(text: str) -> CrfParams:
