@@ -13,6 +13,63 @@ from pathlib import Path
 
 import numpy as np
 
+from mapper.errors import BadGeometryError, OutOfRangeError
+
+# ONE tolerance for every rotation the service or the mapper accepts (poses, oriented boxes):
+# max |R^T R - I| entry. float32 poses from robots carry ~1e-6 noise; 1e-3 is ~0.06 deg.
+ROTATION_TOLERANCE = 1e-3
+LAST_ROW_TOLERANCE = 1e-6
+# Focal lengths in pixels, relative to the image side: fx >= 0.04 x width is a field of view
+# under ~171 deg (no pinhole sees more); fx <= 1e4 x width one above ~0.006 deg. Outside these a
+# ray table overflows the map (fx = 1e-300) or every pixel sees the same ray.
+FOCAL_MIN_RATIO = 0.04
+FOCAL_MAX_RATIO = 1e4
+
+
+def check_intrinsic_values(width, height, fx, fy, cx, cy, skew, field: str = "intrinsics") -> None:
+    """The shared intrinsics bounds (mapper.Intrinsics and the service's CreateSession):
+    positive integer size, finite focal lengths within [FOCAL_MIN_RATIO, FOCAL_MAX_RATIO] x the
+    image side, |skew| <= fx, principal point within one image size of the image. Raises
+    BadGeometryError naming `<field>.<name>`."""
+    for name, value in (("width", width), ("height", height)):
+        if int(value) != value or value <= 0:
+            raise BadGeometryError(f"must be a positive integer, got {value!r}", f"{field}.{name}")
+    for name, value, side in (("fx", fx, width), ("fy", fy, height)):
+        value = float(value)
+        if not np.isfinite(value) or value <= 0:
+            raise BadGeometryError(f"focal length must be finite and > 0 (pixels), got {value!r}", f"{field}.{name}")
+        low, high = FOCAL_MIN_RATIO * side, FOCAL_MAX_RATIO * side
+        if not low <= value <= high:
+            raise BadGeometryError(f"focal length {value!r} px outside [{low:g}, {high:g}] "
+                                   f"({FOCAL_MIN_RATIO:g}..{FOCAL_MAX_RATIO:g} x the image side {side})",
+                                   f"{field}.{name}")
+    for name, value, side in (("cx", cx, width), ("cy", cy, height), ("skew", skew, None)):
+        value = float(value)
+        if not np.isfinite(value):
+            raise BadGeometryError(f"must be finite, got {value!r}", f"{field}.{name}")
+        if side is not None and not -side <= value <= 2 * side:
+            raise BadGeometryError(f"principal point {value!r} is more than one image size ({side} px) "
+                                   f"outside the image", f"{field}.{name}")
+    if abs(float(skew)) > float(fx):
+        raise BadGeometryError(f"|skew| {float(skew)!r} exceeds fx {float(fx)!r} (axes under 45 deg apart)",
+                               f"{field}.skew")
+
+
+def check_rotation(rotation, field: str = "rotation") -> np.ndarray:
+    """A finite proper rotation 3x3 (max |R^T R - I| <= ROTATION_TOLERANCE, det > 0) as float64;
+    BadGeometryError naming `field` otherwise."""
+    r = np.asarray(rotation, dtype=np.float64)
+    if r.shape != (3, 3):
+        raise BadGeometryError(f"must be a 3x3 rotation matrix, got shape {r.shape}", field)
+    if not np.all(np.isfinite(r)):
+        raise BadGeometryError("contains NaN or infinity", field)
+    error = float(np.abs(r.T @ r - np.eye(3)).max())
+    if error > ROTATION_TOLERANCE:
+        raise BadGeometryError(f"not rigid: rotation |R^T R - I| = {error:.3g} > {ROTATION_TOLERANCE}", field)
+    if np.linalg.det(r) < 0:
+        raise BadGeometryError("rotation has det -1 (a reflection, not a rotation)", field)
+    return r
+
 
 @dataclass(frozen=True)
 class Intrinsics:
@@ -27,17 +84,7 @@ class Intrinsics:
     skew: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("width", "height"):
-            value = getattr(self, name)
-            if int(value) != value or value <= 0:
-                raise ValueError(f"intrinsics.{name} must be a positive integer, got {value!r}")
-        for name in ("fx", "fy"):
-            value = float(getattr(self, name))
-            if not np.isfinite(value) or value <= 0:
-                raise ValueError(f"intrinsics.{name} must be a positive finite focal length in pixels, got {value!r}")
-        for name in ("cx", "cy", "skew"):
-            if not np.isfinite(float(getattr(self, name))):
-                raise ValueError(f"intrinsics.{name} must be finite, got {getattr(self, name)!r}")
+        check_intrinsic_values(self.width, self.height, self.fx, self.fy, self.cx, self.cy, self.skew)
 
     def matrix(self) -> np.ndarray:
         """The 3x3 float64 camera matrix K."""
@@ -170,18 +217,43 @@ def project(points_cam: np.ndarray, intrinsics: Intrinsics) -> np.ndarray:
 
 
 def check_pose(camera_to_world, name: str = "camera_to_world") -> np.ndarray:
-    """Validate a rigid 4x4 pose; returns it as float64."""
+    """Validate a rigid 4x4 pose (finite, last row 0 0 0 1, rotation within
+    ROTATION_TOLERANCE); returns it as float64. BadGeometryError naming `name` otherwise."""
     t = np.asarray(camera_to_world, dtype=np.float64)
     if t.shape != (4, 4):
-        raise ValueError(f"{name} must be a 4x4 matrix, got shape {t.shape}")
+        raise BadGeometryError(f"must be a 4x4 matrix, got shape {t.shape}", name)
     if not np.all(np.isfinite(t)):
-        raise ValueError(f"{name} contains NaN or inf")
-    if not np.allclose(t[3], [0, 0, 0, 1], atol=1e-6):
-        raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {t[3].tolist()}")
-    r = t[:3, :3]
-    if not np.allclose(r @ r.T, np.eye(3), atol=1e-3) or np.linalg.det(r) < 0:
-        raise ValueError(f"{name} rotation block is not a proper rotation (R R^T != I or det < 0)")
+        raise BadGeometryError("contains NaN or infinity", name)
+    if not np.allclose(t[3], [0, 0, 0, 1], rtol=0, atol=LAST_ROW_TOLERANCE):
+        raise BadGeometryError(f"last row must be 0 0 0 1, got {t[3].tolist()}", name)
+    check_rotation(t[:3, :3], name)
     return t
+
+
+def max_ray_norm(k: "Intrinsics") -> float:
+    """max over pixels of |K^-1 [u, v, 1]|: a point seen at depth d is at most d x this far from
+    the camera. The norm is convex in (u, v), so the maximum is at a corner pixel (no ray table)."""
+    best = 1.0
+    for u in (0.0, k.width - 1.0):
+        for v in (0.0, k.height - 1.0):
+            y_n = (v - k.cy) / k.fy
+            x_n = (u - k.cx - k.skew * y_n) / k.fx
+            best = max(best, float(np.sqrt(1.0 + x_n * x_n + y_n * y_n)))
+    return best
+
+
+def check_reach(camera_to_world: np.ndarray, reach_m: float, extent_m, name: str = "camera_to_world") -> None:
+    """Bounded translations: every point the camera can see (within reach_m of its centre) must
+    lie inside the map's extent (+-extent_m[i] per axis, see SemanticVoxelMap.extent_m), i.e.
+    |t_i| + reach_m <= extent_m[i]. OutOfRangeError naming `name` and the axis otherwise."""
+    t = np.asarray(camera_to_world, np.float64)[:3, 3]
+    extent = np.asarray(extent_m, np.float64)
+    for i in range(3):
+        limit = float(extent[i]) - reach_m
+        if not abs(t[i]) <= limit:
+            raise OutOfRangeError(f"translation {'xyz'[i]} = {t[i]:.6g} m is beyond the map's extent: "
+                                  f"|{'xyz'[i]}| must be <= {max(limit, 0.0):.6g} m (the map spans +-{extent[i]:.6g} m "
+                                  f"on {'xyz'[i]}, minus the camera's reach {reach_m:.4g} m)", name)
 
 
 def transform_points(points: np.ndarray, camera_to_world: np.ndarray) -> np.ndarray:

@@ -51,6 +51,7 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from mapper.errors import OutOfRangeError
 from mapper.voxel_store import COORD_MIN, COORD_MAX, COUNT_MAX, X_OFFSET, YZ_BITS
 
 # libgomp's default wait policy spins, then sleeps in a way that cost 16 ms per parallel pass
@@ -687,8 +688,8 @@ def frame_measurements(depth_m, planes, ph, pw, x_n, y_n, pose, voxel_size_m, *,
         limits = {0: (-X_OFFSET, X_OFFSET - 1), 1: (COORD_MIN, COORD_MAX), 2: (COORD_MIN, COORD_MAX)}
         for i in range(3):
             if bad[i]:
-                raise ValueError(f"voxel {'xyz'[i]} coordinates must lie in [{limits[i][0]}, {limits[i][1]}] "
-                                 f"voxels from the origin; a point is too far away")
+                raise OutOfRangeError(f"voxel {'xyz'[i]} coordinates must lie in [{limits[i][0]}, {limits[i][1]}] "
+                                      f"voxels from the origin; a point is too far away")
         capacity = 1 << max(10, (gh * gw // (4 * threads)).bit_length())   # per partition
         voxel, ukeys_seen, count, _ = _assign_voxels(keys, gw, capacity, threads)
         points = int(count.sum())

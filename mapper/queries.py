@@ -13,6 +13,11 @@ Answer semantics (RegionAnswer):
   region voxels of P(dominant class) (how likely a random voxel in the region is that material).
 - mean_entropy: mean Shannon entropy of the voxel posteriors, in nats (0 = certain,
   ln C = uniform).
+
+Regions of any finite size are answered exactly: a region is clamped to the map's extent
+(SemanticVoxelMap.extent_m) in float64 before any integer voxel arithmetic, so a box of
++-1e18 m or a sphere of radius 1e300 holds every voxel it covers (no int64 overflow), and a
+region wholly outside the extent holds none.
 """
 from __future__ import annotations
 
@@ -20,6 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mapper.geometry import check_rotation
+from mapper.voxel_store import EXTENT_VOXELS
 
 
 @dataclass(frozen=True)
@@ -56,9 +63,15 @@ def _vec(value, name: str, n: int = 3) -> np.ndarray:
 def _candidates(vmap, lo_m: np.ndarray, hi_m: np.ndarray) -> np.ndarray:
     """Voxel indices whose centre lies in the metric box [lo_m, hi_m]."""
     vs = vmap.voxel_size_m
-    lo = np.ceil(lo_m / vs - 0.5 - 1e-9).astype(np.int64)
-    hi = np.floor(hi_m / vs - 0.5 + 1e-9).astype(np.int64)
-    return vmap.store.box_indices(lo, hi)
+    # clamped in float64 first: voxel indices beyond the extent name no voxel, and 1e18 m / vs
+    # would overflow int64 (it used to wrap to a negative index and answer 0 voxels)
+    limit = np.asarray(EXTENT_VOXELS, np.float64) + 1.0
+    with np.errstate(over="ignore", invalid="ignore"):
+        lo = np.clip(np.ceil(np.asarray(lo_m, np.float64) / vs - 0.5 - 1e-9), -limit, limit)
+        hi = np.clip(np.floor(np.asarray(hi_m, np.float64) / vs - 0.5 + 1e-9), -limit, limit)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):  # NaN from inf - inf: no region
+        return np.zeros(0, np.int64)
+    return vmap.store.box_indices(lo.astype(np.int64), hi.astype(np.int64))
 
 
 def _answer(vmap, idx: np.ndarray, *, min_observations: int, min_confidence: float,
@@ -120,10 +133,9 @@ def query_obb(vmap, center, extent, rotation, *, min_observations: int = 1,
     c, ext = _vec(center, "center"), _vec(extent, "extent")
     if np.any(ext < 0):
         raise ValueError(f"extent must be >= 0 side lengths in metres, got {ext.tolist()}")
-    r = np.asarray(rotation, dtype=np.float64)
-    if r.shape != (3, 3) or not np.allclose(r @ r.T, np.eye(3), atol=1e-4):
-        raise ValueError("rotation must be a 3x3 rotation matrix")
-    half = np.abs(r) @ (ext / 2)
+    r = check_rotation(rotation, "rotation")   # the service's tolerance too (one ROTATION_TOLERANCE)
+    with np.errstate(over="ignore", invalid="ignore"):
+        half = np.abs(r) @ (ext / 2)
     idx = _candidates(vmap, c - half, c + half)
     if idx.size:
         d = vmap._centers(vmap.store.coords(idx)).astype(np.float64) - c

@@ -29,8 +29,11 @@ import numpy as np
 
 from mapper.fusion import (LogCodec, aggregate_frame, aggregate_frame_planes, measurement_log_likelihood,
                            measurement_log_likelihood_cm, softmax_rows)
-from mapper.geometry import Intrinsics, check_pixel_selection, check_pose, ray_table, valid_pixels
-from mapper.voxel_store import COORD_MAX, COORD_MIN, COUNT_MAX, X_OFFSET, VoxelStore, keys_to_coords, sort_keys
+from mapper.errors import OutOfRangeError
+from mapper.geometry import (Intrinsics, check_pixel_selection, check_pose, check_reach, max_ray_norm, ray_table,
+                             valid_pixels)
+from mapper.voxel_store import (COORD_MAX, COORD_MIN, COUNT_MAX, EXTENT_VOXELS, X_OFFSET, VoxelStore, keys_to_coords,
+                                sort_keys)
 
 BACKENDS = ("numba", "numpy")
 _NO_COLOR = np.zeros(0, np.uint8)
@@ -126,7 +129,7 @@ def _world_voxel_keys(cols: list[np.ndarray], pose: np.ndarray | None, voxel_siz
             acc += np.float32(pose[i, 3] * inv)
         np.floor(acc, out=acc)
         if n and not in_range and (acc.min() < limits[i][0] or acc.max() > limits[i][1]):
-            raise ValueError(f"voxel {'xyz'[i]} coordinates must lie in [{limits[i][0]}, {limits[i][1]}] "
+            raise OutOfRangeError(f"voxel {'xyz'[i]} coordinates must lie in [{limits[i][0]}, {limits[i][1]}] "
                              f"voxels from the origin; a point is too far away")
         coords.append(acc.astype(np.int32))
     keys = coords[0].astype(np.int64)
@@ -207,6 +210,23 @@ class SemanticVoxelMap:
     def __len__(self) -> int:
         return len(self.store)
 
+    @property
+    def extent_m(self) -> np.ndarray:
+        """Half extents (m) per axis x, y, z: the map holds points with |p_i| < extent_m[i]
+        (voxel_store.EXTENT_VOXELS x voxel size: +-655 m on y and z at 2 cm)."""
+        return np.asarray(EXTENT_VOXELS, np.float64) * self.voxel_size_m
+
+    def camera_reach_m(self, intrinsics: Intrinsics, max_depth: float) -> float:
+        """The farthest a point seen at depth <= max_depth can be from the camera centre, plus
+        two voxels for the float32 voxel arithmetic."""
+        return float(max_depth) * max_ray_norm(intrinsics) + 2.0 * self.voxel_size_m
+
+    def check_camera(self, camera_to_world: np.ndarray, intrinsics: Intrinsics, max_depth: float,
+                     name: str = "camera_to_world") -> None:
+        """Bounded translations: OutOfRangeError unless everything this camera can see lies in
+        the map's extent, |t_i| + camera_reach_m <= extent_m[i] (checked before any work)."""
+        check_reach(camera_to_world, self.camera_reach_m(intrinsics, max_depth), self.extent_m, name)
+
     # ------------------------------------------------------------------ integration
     def integrate_frame(self, depth_m: np.ndarray, probs: np.ndarray, intrinsics: Intrinsics,
                         camera_to_world: np.ndarray, *, color: np.ndarray | None = None,
@@ -225,6 +245,8 @@ class SemanticVoxelMap:
                              f"{intrinsics.height}x{intrinsics.width}")
         probs = self._check_probs(probs, ndim=3)
         pose = check_pose(camera_to_world)
+        check_pixel_selection(min_depth=min_depth, max_depth=max_depth, stride=stride)
+        self.check_camera(pose, intrinsics, max_depth)
         if color is not None:
             color = np.asarray(color)
             if color.dtype != np.uint8 or color.shape != depth_m.shape + (3,):
@@ -426,10 +448,12 @@ class SemanticVoxelMap:
     def lookup(self, points_world: np.ndarray) -> np.ndarray:
         """Voxel index (int64, -1 where unmapped) of the voxel containing each point [N,3]."""
         pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
-        xyz = np.floor(pts / self.voxel_size_m).astype(np.int64)
-        inside = np.all((xyz[:, 1:] >= -32768) & (xyz[:, 1:] <= 32767), axis=1)
+        with np.errstate(invalid="ignore", over="ignore"):
+            cells = np.floor(pts / self.voxel_size_m)   # float64: no int64 overflow for 1e18 m
+            extent = np.asarray(EXTENT_VOXELS, np.float64)
+            inside = np.all((cells >= -extent) & (cells < extent), axis=1)  # NaN: outside
         out = np.full(pts.shape[0], -1, np.int64)
-        xyz = xyz[inside].astype(np.int32)
+        xyz = cells[inside].astype(np.int32)
         order = np.argsort(sort_keys(xyz), kind="stable")
         index, _ = self.store.find(xyz[order])
         res = np.empty_like(index)

@@ -18,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from mapper.errors import OutOfRangeError
+
 YZ_BITS = 16
 YZ_OFFSET = 1 << (YZ_BITS - 1)  # y, z stored as unsigned offsets
 COORD_MIN, COORD_MAX = -YZ_OFFSET, YZ_OFFSET - 1
@@ -35,6 +37,11 @@ def decode_yz(yz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 X_OFFSET = 1 << 30
+# The map's extent: voxel indices i with -EXTENT_VOXELS[a] <= i < EXTENT_VOXELS[a] on axis a
+# (x, y, z), i.e. |coordinate| < EXTENT_VOXELS[a] x voxel size. y and z are 16-bit in the
+# store (COORD_MIN..COORD_MAX); x is int32 there (+-X_OFFSET), but a point's voxel is computed
+# in float32, which still resolves half a voxel only up to 2^22 voxels (84 km at 2 cm).
+EXTENT_VOXELS = (1 << 22, COORD_MAX, COORD_MAX)
 
 
 def sort_keys(xyz: np.ndarray) -> np.ndarray:
@@ -113,7 +120,7 @@ class VoxelStore:
     @staticmethod
     def check_range(xyz: np.ndarray) -> None:
         if xyz.size and (xyz[:, 1:].min() < COORD_MIN or xyz[:, 1:].max() > COORD_MAX):
-            raise ValueError(f"voxel y/z coordinates must lie in [{COORD_MIN}, {COORD_MAX}] "
+            raise OutOfRangeError(f"voxel y/z coordinates must lie in [{COORD_MIN}, {COORD_MAX}] "
                              f"(+-{YZ_OFFSET} voxels from the origin); a point is too far away")
 
     def find(self, xyz_sorted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -109,17 +109,33 @@ def test_nan_probs_raise_before_any_change():
 
 
 def test_point_outside_the_key_range_raises_like_the_reference():
+    """A pose whose view leaves the map's extent is refused up front (the same typed
+    OutOfRangeError on both backends, nothing changed); the per-point range checks of the two
+    key paths, the last line behind it, still agree with each other."""
+    from mapper.errors import OutOfRangeError
+    from mapper.geometry import ray_table
+    from mapper.voxel_map import _world_voxel_keys
     rng = np.random.default_rng(51)
     depth, probs, color, pose = random_frame(rng)
     pose[1, 3] = 700.0   # 700 m: beyond +-655 m of y at 2 cm
     messages = []
     for backend in ("numpy", "numba"):
         m = SemanticVoxelMap(NAMES, 0.02, backend=backend)
-        with pytest.raises(ValueError, match="voxel y coordinates") as exc:
+        with pytest.raises(OutOfRangeError, match="translation y") as exc:
             m.integrate_frame(depth, probs, K, pose)
         messages.append(str(exc.value))
-        assert len(m) == 0
+        assert len(m) == 0 and m.frames == 0
     assert messages[0] == messages[1]
+    x_n, y_n = ray_table(K)
+    flat = np.flatnonzero((depth >= 0.1) & (depth <= 4.0))
+    cols = [x_n[flat] * depth.ravel()[flat], y_n[flat] * depth.ravel()[flat], depth.ravel()[flat].astype(np.float32)]
+    with pytest.raises(OutOfRangeError, match="voxel y coordinates") as ref:
+        _world_voxel_keys(cols, pose, 0.02)
+    planes = np.ascontiguousarray(probs).reshape(C, -1)
+    with pytest.raises(OutOfRangeError, match="voxel y coordinates") as fast:
+        kernels.frame_measurements(depth, planes, 48, 64, x_n, y_n, pose, 0.02, color_flat=np.zeros(0, np.uint8),
+                                   min_depth=0.1, max_depth=4.0, stride=1, confidence=1.0, floor=1e-3, threads=1)
+    assert str(ref.value) == str(fast.value)
 
 
 def test_empty_frame_and_argument_checks():
