@@ -71,3 +71,30 @@ def classification_metrics(cm: np.ndarray, class_names=MINC_CLASSES) -> dict:
                       for i in np.flatnonzero(present)},
         "samples": int(t.sum()),
     }
+
+
+def calibration_bins(confidence: np.ndarray, correct: np.ndarray, bins: int = 10) -> list[dict]:
+    """Equal-width confidence bins over [0, 1]: per bin the count, mean confidence and accuracy
+    (a confidence of exactly 1 falls in the last bin)."""
+    confidence = np.asarray(confidence, np.float64)
+    correct = np.asarray(correct, bool)
+    if confidence.shape != correct.shape:
+        raise ValueError(f"confidence {confidence.shape} and correct {correct.shape} differ in shape")
+    index = np.minimum((confidence * bins).astype(np.int64), bins - 1)
+    out = []
+    for b in range(bins):
+        m = index == b
+        n = int(m.sum())
+        out.append({"low": b / bins, "high": (b + 1) / bins, "count": n,
+                    "confidence": float(confidence[m].mean()) if n else 0.0,
+                    "accuracy": float(correct[m].mean()) if n else 0.0})
+    return out
+
+
+def expected_calibration_error(confidence: np.ndarray, correct: np.ndarray, bins: int = 10) -> float:
+    """ECE = sum over bins of (bin count / total) * |accuracy - mean confidence| (Guo et al. 2017)."""
+    table = calibration_bins(confidence, correct, bins)
+    total = sum(b["count"] for b in table)
+    if total == 0:
+        raise ValueError("expected_calibration_error: no samples")
+    return float(sum(b["count"] / total * abs(b["accuracy"] - b["confidence"]) for b in table))

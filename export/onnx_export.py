@@ -46,7 +46,7 @@ class ClassifierContract(nn.Module):
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         x = image.permute(0, 3, 1, 2).to(torch.float32)
-        return manual_softmax(self.classifier(x), dim=1)
+        return manual_softmax(self.classifier.calibration(self.classifier(x)), dim=1)
 
 
 def contract_metadata(*, arch: str, crf_iterations: int, training: str,
@@ -178,6 +178,16 @@ def export_classifier(model: nn.Module, path: str | Path, *, metadata: dict[str,
     return _export(ClassifierContract(model), Path(path), example, ["probs"], axes, metadata)
 
 
+def calibration_metadata(calibration) -> dict[str, str]:
+    """metadata_props of an OutputCalibration: `temperature` and `known_classes` (JSON names;
+    every class when the calibration names none)."""
+    from mapper.classes import MINC_CLASSES
+
+    known = calibration.known_classes
+    names = list(MINC_CLASSES) if known is None else [MINC_CLASSES[i] for i in known]
+    return {"temperature": f"{calibration.temperature:.6g}", "known_classes": json.dumps(names)}
+
+
 def read_metadata(path: str | Path) -> dict[str, str]:
     import onnx
 
@@ -220,15 +230,21 @@ def export_all(out_dir: str | Path, *, checkpoint: str | Path | None = None, arc
     original_t = segmenter.crf_iterations
     if crf_iterations is None:
         crf_iterations = original_t
+    calibration = segmenter.calibration.config()
     try:
         for name, t in [("segmenter", crf_iterations), ("fcn", 0)] + [(f"segmenter_t{t}", t) for t in also_iterations]:
             segmenter.set_crf_iterations(t)
+            own = segmenter.fcn_calibration if (t == 0 and segmenter.fcn_calibration) else calibration
+            segmenter.calibration.set(**own)
             meta = contract_metadata(arch=segmenter.arch, crf_iterations=t, training=training,
-                                     extra={"crf": json.dumps(_crf_summary(segmenter))})
+                                     extra={"crf": json.dumps(_crf_summary(segmenter)),
+                                            **calibration_metadata(segmenter.calibration)})
             written.append(export_segmenter(segmenter, out_dir / f"{name}.onnx", metadata=meta))
     finally:
         segmenter.set_crf_iterations(original_t)
-    meta = contract_metadata(arch="effnet_lite0_classifier", crf_iterations=0, training=training)
+        segmenter.calibration.set(**calibration)
+    meta = contract_metadata(arch="effnet_lite0_classifier", crf_iterations=0, training=training,
+                             extra=calibration_metadata(classifier.calibration))
     written.append(export_classifier(classifier, out_dir / "classifier.onnx", metadata=meta))
     if int8:
         from export.quantize import calibration_images, quantize_model

@@ -16,14 +16,25 @@ OUT_HELP = "Run folder: stage checkpoints, train_log.txt, loss_curves.png (resum
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    from export.eval_cli import eval_app
+
     app.add_typer(train_app, name="train")
-    app.command("eval")(eval_command)
+    app.add_typer(eval_app, name="eval")
 
 
 def _check_data(data: Path) -> None:
     for sub in ("smdra", "trashnet"):
         if not (data / sub).is_dir():
             raise typer.BadParameter(f"{data} has no {sub}/ folder", param_hint="--data")
+
+
+def _quick_real(quick: bool) -> dict:
+    """RealContextConfig overrides of --quick."""
+    if not quick:
+        return {}
+    return {"cls_size": 64, "cls_batch": 4, "cls_epochs": 1, "cls_iters": 2, "fcn_crop": 64, "fcn_batch": 2,
+            "fcn_epochs": 1, "fcn_iters": 2, "max_trashnet": 24, "max_smdra": 6, "max_real": 12,
+            "trashnet_per_class": 3, "real_backgrounds": 4}
 
 
 def _quick_overrides(quick: bool):
@@ -133,9 +144,15 @@ def all_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
                 polish_classifier_epochs: Optional[int] = typer.Option(
                     None, min=0, help="Then a second warm restart (lr 4e-4, 90% TrashNet) up to this epoch; "
                     "default 18, --quick 3; <= the continuation's epochs: no polish."),
+                warm_start: Optional[Path] = typer.Option(
+                    None, "--warm-start", help="A model folder (fcn.onnx, classifier.onnx; e.g. deploy/models/v3-lab): "
+                    "start the real-context stage from it instead of running the lab stages."),
+                real: bool = typer.Option(True, "--real/--lab-only", help="Run the real-context stage (MINC-2500, "
+                                          "KTH-TIPS) and calibration after the lab stages."),
                 seed: int = typer.Option(0), threads: int = typer.Option(2, min=1),
                 quick: bool = typer.Option(False, "--quick", help="Tiny smoke run (seconds).")):
-    """The whole recipe: classify -> fcn32s -> fcn16s -> fcn8s -> crf -> final.ckpt [-> ONNX]."""
+    """The whole recipe: classify -> fcn32s -> fcn16s -> fcn8s -> (crf) -> real context -> crf -> calibrate
+    -> final.ckpt [-> ONNX]."""
     _check_data(data)
     from export.train.pipeline import RecipeConfig, calibration_folder, export_recipe, run_all
     from export.train.segment import default_schedules
@@ -150,37 +167,11 @@ def all_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
     final = run_all(RecipeConfig(data_root=data, out_dir=out, seed=seed, threads=threads, classifier=clf_over,
                                  segmenter=seg_over, schedules=sched or default_schedules(),
                                  final_classifier_epochs=final_classifier_epochs,
-                                 polish_classifier_epochs=polish_classifier_epochs))
+                                 polish_classifier_epochs=polish_classifier_epochs, real=real,
+                                 warm_start=warm_start, real_overrides=_quick_real(quick),
+                                 calibration_limit=6 if quick else None))
     typer.echo(str(final))
     if export_dir is not None:
         calib = calibration_folder(data, out) if int8 else None
         for path in export_recipe(out, export_dir, int8_calib_dir=calib):
             typer.echo(str(path))
-
-
-def eval_command(
-    model: Path = typer.Option(..., help="ONNX file (segmenter, fcn or classifier)."),
-    dataset: str = typer.Option(..., help="smdra | trashnet | minc"),
-    root: Path = typer.Option(..., help="Dataset folder (e.g. ../shared/data/smdra)."),
-    split: Optional[str] = typer.Option(None, help="smdra: holdout (default) | train | all; trashnet: val "
-                                        "(default) | train; minc: list file name."),
-    size: Optional[int] = typer.Option(None, min=16, help="Input side in px (default 500 segmenter, 192 classifier)."),
-    json_output: bool = typer.Option(False, "--json", help="Print the JSON result."),
-    out: Optional[Path] = typer.Option(None, help="Write metrics.json and confusion.png here."),
-):
-    """Evaluate an ONNX model with onnxruntime: pixel_acc, mean_acc, mean_iou, fw_iou, per_class (accuracy)."""
-    from export.evaluate import DATASETS, evaluate, per_class_table
-
-    if dataset not in DATASETS:
-        raise typer.BadParameter(f"must be one of {', '.join(DATASETS)}", param_hint="--dataset")
-    try:
-        result = evaluate(model, dataset, root, split=split, size=size, out_dir=out)
-    except (FileNotFoundError, ValueError, KeyError) as exc:
-        typer.echo(f"error: {exc}", err=True)
-        raise typer.Exit(2)
-    if json_output:
-        typer.echo(json.dumps({k: v for k, v in result.items() if k not in ("confusion", "image_ids")}, indent=1))
-    else:
-        from rich.console import Console
-
-        Console().print(per_class_table(result))

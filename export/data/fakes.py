@@ -1,4 +1,4 @@
-"""Tiny datasets in the real on-disk formats (SMDRA, TrashNet, MINC), written for tests and
+"""Tiny datasets in the real on-disk formats (SMDRA, TrashNet, MINC, MINC-2500, KTH-TIPS), written for tests and
 smoke runs. Every file is generated: coloured shapes with known labels, so tests can check
 adapters against the truth they were drawn from.
 """
@@ -135,10 +135,53 @@ def write_minc(root: str | Path, *, photo_size=(640, 480), seed: int = 0) -> dic
     return {"brick": b, "wood": wd, "glass": g}
 
 
+MINC2500_COLOURS = {"brick": (178, 34, 34), "carpet": (128, 0, 128), "ceramic": (240, 230, 140),
+                    "fabric": (255, 105, 180)}
+KTH_COLOURS = {"aluminium_foil": (200, 200, 210), "cotton": (250, 250, 240), "cracker": (220, 180, 100),
+               "styrofoam": (245, 245, 255), "sponge": (230, 210, 60)}
+
+
+def write_minc2500(root: str | Path, *, per_class: int = 14, side: int = 64, seed: int = 0) -> Path:
+    """root/images/<class>/<class>_NNNNNN.jpg: the class colour on the central third, another
+    class's colour around it (the label is the centre material, the border is context)."""
+    rng = np.random.default_rng(seed)
+    names = list(MINC2500_COLOURS)
+    for k, name in enumerate(names):
+        folder = Path(root) / "images" / name
+        folder.mkdir(parents=True, exist_ok=True)
+        for i in range(per_class):
+            img = np.zeros((side, side, 3), np.int64)
+            img[:] = MINC2500_COLOURS[names[(k + 1 + i) % len(names)]]
+            a, b = side // 3, side - side // 3
+            img[a:b, a:b] = MINC2500_COLOURS[name]
+            img = np.clip(img + _noise(rng, img.shape), 0, 255).astype(np.uint8)
+            cv2.imwrite(str(folder / f"{name}_{1000 + 7 * i:06d}.jpg"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    return Path(root)
+
+
+def write_kth_tips(root: str | Path, *, scales=range(1, 10), images_per_scale: int = 2, side: int = 48,
+                   seed: int = 0) -> Path:
+    """root/<class>/<sample>-scale_<s>_im_<i>_col.jpg: one colour (the material) per photo,
+    brightness varying with the scale."""
+    rng = np.random.default_rng(seed)
+    for k, (name, colour) in enumerate(KTH_COLOURS.items()):
+        folder = Path(root) / name
+        folder.mkdir(parents=True, exist_ok=True)
+        for s in scales:
+            for i in range(1, images_per_scale + 1):
+                img = np.full((side, side, 3), colour, np.int64) * (0.8 + 0.03 * s)
+                img = np.clip(img + _noise(rng, img.shape), 0, 255).astype(np.uint8)
+                cv2.imwrite(str(folder / f"{10 + k}-scale_{s}_im_{i}_col.jpg"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    return Path(root)
+
+
 def write_all(root: str | Path, seed: int = 0) -> Path:
-    """root/smdra, root/trashnet, root/minc (the layout of ../shared/data plus MINC)."""
+    """root/smdra, root/trashnet, root/minc, root/minc2500, root/kth_tips (the layout of
+    ../shared/data plus MINC)."""
     root = Path(root)
     write_smdra(root / "smdra", seed=seed)
     write_trashnet(root / "trashnet", seed=seed)
     write_minc(root / "minc", seed=seed)
+    write_minc2500(root / "minc2500", seed=seed)
+    write_kth_tips(root / "kth_tips", seed=seed)
     return root

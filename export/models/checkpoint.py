@@ -37,7 +37,8 @@ def save_checkpoint(path: str | Path, *, segmenter: Segmenter | None = None, cla
         "format": FORMAT,
         "segmenter": None if segmenter is None else {"config": segmenter.config(),
                                                       "state_dict": segmenter.state_dict()},
-        "classifier": None if classifier is None else {"config": {"num_classes": classifier.num_classes},
+        "classifier": None if classifier is None else {"config": {"num_classes": classifier.num_classes,
+                                                                    "calibration": classifier.calibration.config()},
                                                         "state_dict": classifier.state_dict()},
         "training": " ".join(training.split()), "classes": classes, "extra": extra or {},
     }
@@ -60,11 +61,18 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
     segmenter = classifier = None
     if payload.get("segmenter"):
         config = dict(payload["segmenter"]["config"])
+        calibration = config.pop("calibration", None)
+        fcn_calibration = config.pop("fcn_calibration", None)
         segmenter = build_segmenter(config.pop("arch"), num_classes=config.pop("num_classes"),
                                     crf_iterations=config.pop("crf_iterations"), backbone_weights=None, **config)
         segmenter.load_state_dict(payload["segmenter"]["state_dict"], strict=True)
+        if calibration:
+            segmenter.calibration.set(**calibration)
+        segmenter.fcn_calibration = fcn_calibration
     if payload.get("classifier"):
         classifier = build_classifier(num_classes=payload["classifier"]["config"]["num_classes"], pretrained=False)
         classifier.load_state_dict(payload["classifier"]["state_dict"], strict=True)
+        if payload["classifier"]["config"].get("calibration"):
+            classifier.calibration.set(**payload["classifier"]["config"]["calibration"])
     return Checkpoint(segmenter, classifier, payload.get("training", ""), payload.get("classes"),
                       payload.get("extra", {}))

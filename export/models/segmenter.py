@@ -44,6 +44,54 @@ EFFNET_PAD_MULTIPLE = 8
 BACKBONES = ("effnet_lite0", "vgg16")
 ARCHS = tuple(f"{b}_{v}" for b in BACKBONES for v in FCN_VARIANTS)
 _TINY = 1e-30  # floor before log: softmax can underflow to 0 for very confident nets
+UNKNOWN_LOGIT = -1e4  # added to the logits of classes the model never learned: softmax gives them 0
+
+
+class OutputCalibration(nn.Module):
+    """logits / temperature + (0 for known classes, UNKNOWN_LOGIT for the others).
+
+    Fitted after training (export/train/calibrate.py) and baked into the exported graph, so
+    `probs` are calibrated and a class the model never saw gets probability 0 (never a
+    confident answer). Identity (temperature 1, every class known) until `set` is called.
+    Works on [N,C] and [N,C,h,w] logits.
+    """
+
+    def __init__(self, num_classes: int):
+        super().__init__()
+        self.num_classes = num_classes
+        self.temperature = 1.0
+        self.known_classes: tuple[int, ...] | None = None   # None: all
+        self.register_buffer("bias", torch.zeros(num_classes), persistent=False)
+
+    def set(self, temperature: float = 1.0, known_classes=None) -> None:
+        if not temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {temperature}")
+        bias = torch.zeros(self.num_classes)
+        if known_classes is not None:
+            known = sorted({int(c) for c in known_classes})
+            if not known or known[0] < 0 or known[-1] >= self.num_classes:
+                raise ValueError(f"known_classes must be indices in 0..{self.num_classes - 1}, got {known_classes}")
+            bias.fill_(UNKNOWN_LOGIT)
+            bias[known] = 0.0
+            self.known_classes = tuple(known)
+        else:
+            self.known_classes = None
+        self.temperature = float(temperature)
+        self.bias.copy_(bias)
+
+    @property
+    def active(self) -> bool:
+        return self.temperature != 1.0 or self.known_classes is not None
+
+    def config(self) -> dict:
+        return {"temperature": self.temperature,
+                "known_classes": None if self.known_classes is None else list(self.known_classes)}
+
+    def forward(self, logits: torch.Tensor) -> torch.Tensor:
+        if not self.active:
+            return logits
+        shape = (1, -1) + (1,) * (logits.dim() - 2)
+        return logits * (1.0 / self.temperature) + self.bias.view(shape)
 
 
 def parse_arch(arch: str) -> tuple[str, int]:
@@ -109,15 +157,23 @@ class Segmenter(nn.Module):
             channels = (vgg.STRIDE8_CHANNELS, vgg.STRIDE16_CHANNELS, vgg.STRIDE32_CHANNELS)
         self.head = FCNHead(num_classes, channels, output_stride, dropout)
         self.crf = crf
+        self.calibration = OutputCalibration(num_classes)
+        # the calibration of the same net run without its CRF (T=0: fcn.onnx), fitted separately
+        self.fcn_calibration: dict | None = None
         # see PAD_MULTIPLE; also a multiple of the CRF grid, so no grid cell is partial (`tiled`)
         base = EFFNET_PAD_MULTIPLE if self.backbone_name == "effnet_lite0" else PAD_MULTIPLE
         self.pad_multiple = math.lcm(base, crf.grid_stride)
 
     def config(self) -> dict:
         """Constructor arguments of build_segmenter that rebuild this net (weights aside)."""
-        return {"arch": self.arch, "num_classes": self.num_classes, "crf_iterations": self.crf.iterations,
-                "grid_stride": self.crf.grid_stride, "window": self.crf.window,
-                "spatial_radius": self.crf.spatial_radius}
+        config = {"arch": self.arch, "num_classes": self.num_classes, "crf_iterations": self.crf.iterations,
+                  "grid_stride": self.crf.grid_stride, "window": self.crf.window,
+                  "spatial_radius": self.crf.spatial_radius}
+        if self.calibration.active:
+            config["calibration"] = self.calibration.config()
+        if self.fcn_calibration:
+            config["fcn_calibration"] = dict(self.fcn_calibration)
+        return config
 
     @property
     def crf_iterations(self) -> int:
@@ -163,13 +219,16 @@ class Segmenter(nn.Module):
     def forward_probs(self, x: torch.Tensor) -> torch.Tensor:
         """Marginals [N,C,H,W] at input size (what the ONNX export computes)."""
         padded = pad_input(x, self.pad_multiple)
-        return upsample_probs(self.grid_scores(padded)[1], x.shape[-2:], stride=self.score_stride())
+        grid = self.calibration(self.grid_scores(padded)[1])
+        return upsample_probs(grid, x.shape[-2:], stride=self.score_stride())
 
     def forward(self, x: torch.Tensor) -> dict[str, torch.Tensor]:
         """logits/scores are log-marginals at input size (log of the bilinearly upsampled softmax
         of the coarse FCN / CRF scores), so softmax(scores) == probs and F.cross_entropy applies."""
         size = x.shape[-2:]
         coarse, grid = self.grid_scores(pad_input(x, self.pad_multiple))
+        if self.calibration.active:
+            grid = self.calibration(grid)
         probs = upsample_probs(grid, size, stride=self.score_stride())
         scores = probs.clamp_min(_TINY).log()
         if grid is coarse:
@@ -233,8 +292,10 @@ class Classifier(nn.Module):
         self.backbone = backbone
         self.dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
         self.fc = nn.Linear(effnet.STRIDE32_CHANNELS, num_classes)
+        self.calibration = OutputCalibration(num_classes)  # applied by the export contract, not in forward
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Raw logits [N,C] (training loss); calibrated logits: self.calibration(forward(x))."""
         _check_image(x)
         features = self.backbone.forward_features(effnet.normalize_rgb255(x))[2]
         return self.fc(self.dropout(features.mean(dim=(2, 3))))

@@ -17,8 +17,14 @@ from pathlib import Path
 
 from export.train.classify import ClassifierConfig, train_classifier
 from export.train.common import get_logger
-from export.train.segment import FCN_STAGES, SegmenterConfig, StageSchedule, default_schedules, train_stage
+from export.train.segment import (FCN_STAGES, SegmenterConfig, StageSchedule, default_schedules, load_segmenter,
+                                  train_stage)
 
+REAL_TRAINING_LINE = ("matmap real-context stage on ../shared/data, from {start}: classifier and FCN-8s "
+                      "fine-tuned on MINC-2500 + KTH-TIPS train (+ TrashNet train, SMDRA train, heaps on real "
+                      "photos) -> CRF-RNN T={t} fitted on the frozen FCN-8s (SMDRA train photos) -> temperature "
+                      "and known-class mask fitted on the calib splits; held out: MINC-2500 every 7th file per "
+                      "class, KTH-TIPS scales 3 and 7, SMDRA every 5th image by id, TrashNet val")
 TRAINING_LINE = ("matmap staged recipe on ../shared/data: ImageNet EfficientNet-Lite0 -> patch classifier "
                  "(TrashNet train + SMDRA train patches + skimage brick/grass/gravel) -> FCN-32s/16s/8s -> "
                  "CRF-RNN T={t} fitted on the frozen FCN-8s (SMDRA train photos at 500 px); "
@@ -50,14 +56,15 @@ class RecipeConfig:
     polish_classifier_epochs: int = POLISH_CLASSIFIER_EPOCHS   # <= final_classifier_epochs: no polish
     polish_classifier_lr: float = POLISH_CLASSIFIER_LR
     polish_classifier_shares: dict = field(default_factory=lambda: dict(POLISH_CLASSIFIER_SHARES))
+    # The real-context stage (export/train/real.py) after the lab stages; warm_start (a model
+    # folder with fcn.onnx + classifier.onnx, e.g. deploy/models/v3-lab) replaces the lab stages.
+    real: bool = True
+    warm_start: Path | None = None
+    real_overrides: dict = field(default_factory=dict)   # RealContextConfig overrides
+    calibration_limit: int | None = None                 # tests: calib images per source
 
 
-def run_all(cfg: RecipeConfig) -> Path:
-    """Run (or resume) every stage; returns the path of final.ckpt."""
-    from export.models.checkpoint import save_checkpoint
-
-    out = Path(cfg.out_dir)
-    log = get_logger(out)
+def _timer(out: Path):
     times_path = out / "stage_times.json"
     times = json.loads(times_path.read_text()) if times_path.is_file() else {}
 
@@ -69,6 +76,18 @@ def run_all(cfg: RecipeConfig) -> Path:
             times[name] = times.get(name, 0.0) + spent
         times_path.write_text(json.dumps(times, indent=1))
         return result
+    return timed, times
+
+
+def run_all(cfg: RecipeConfig) -> Path:
+    """Run (or resume) every stage; returns the path of final.ckpt."""
+    from export.models.checkpoint import save_checkpoint
+
+    if cfg.real and cfg.warm_start is not None:
+        return run_real(cfg)
+    out = Path(cfg.out_dir)
+    log = get_logger(out)
+    timed, times = _timer(out)
 
     ccfg = ClassifierConfig(data_root=Path(cfg.data_root), out_dir=out, seed=cfg.seed, threads=cfg.threads,
                             **cfg.classifier)
@@ -89,11 +108,45 @@ def run_all(cfg: RecipeConfig) -> Path:
                                        "seed": cfg.seed + 1, "init_from": out / "classifier_final" / "classifier.pt",
                                        "source_shares": cfg.polish_classifier_shares})
             classifier, _ = timed("classify_polish", lambda: train_classifier(pcfg))
+    if cfg.real:
+        fcn8s = load_segmenter(out / "fcn8s.pt")
+        return run_real(cfg, classifier_init=classifier, fcn_init=fcn8s, start="the lab stages above")
     final = out / "final.ckpt"
     save_checkpoint(final, segmenter=prev, classifier=classifier,
                     training=TRAINING_LINE.format(t=prev.crf_iterations),
                     extra={"stage_seconds": times, "seed": cfg.seed})
     log.info("recipe done: %s (stage seconds %s)", final, {k: round(v) for k, v in times.items()})
+    return final
+
+
+def run_real(cfg: RecipeConfig, *, classifier_init=None, fcn_init=None, start: str | None = None) -> Path:
+    """The real-context stage: fine-tune classifier and FCN-8s (export/train/real.py), fit the CRF
+    on the frozen FCN-8s (out/crf_real/crf.pt), calibrate (export/train/calibrate.py), write
+    final.ckpt and calibration.json. Inits: the given models, else cfg.warm_start's ONNX files."""
+    from export.models.checkpoint import save_checkpoint
+    from export.train.calibrate import calibrate
+    from export.train.real import RealContextConfig, finetune_classifier, finetune_fcn
+
+    out = Path(cfg.out_dir)
+    log = get_logger(out)
+    timed, times = _timer(out)
+    rcfg = RealContextConfig(data_root=Path(cfg.data_root), out_dir=out, warm_start=cfg.warm_start, seed=cfg.seed,
+                             threads=cfg.threads, **cfg.real_overrides)
+    classifier = timed("cls_real", lambda: finetune_classifier(rcfg, init=classifier_init))
+    fcn = timed("fcn_real", lambda: finetune_fcn(rcfg, init=fcn_init))
+    scfg = SegmenterConfig(data_root=Path(cfg.data_root), out_dir=out / "crf_real", seed=cfg.seed, threads=cfg.threads,
+                           schedules=cfg.schedules, **cfg.segmenter)
+    segmenter, _, _ = timed("crf_real", lambda: train_stage("crf", scfg, fcn))
+    report = timed("calibrate", lambda: calibrate(segmenter, classifier, Path(cfg.data_root),
+                                                  limit=cfg.calibration_limit, seed=cfg.seed, log=log.info))
+    (out / "calibration.json").write_text(report.to_json())
+    final = out / "final.ckpt"
+    start = start or f"the shipped model in {cfg.warm_start}"
+    save_checkpoint(final, segmenter=segmenter, classifier=classifier,
+                    training=REAL_TRAINING_LINE.format(start=start, t=segmenter.crf_iterations),
+                    extra={"stage_seconds": times, "seed": cfg.seed,
+                           "measurement_confidence": report.measurement_confidence})
+    log.info("real-context recipe done: %s (stage seconds %s)", final, {k: round(v) for k, v in times.items()})
     return final
 
 
@@ -134,7 +187,26 @@ def export_recipe(run_dir: Path, export_dir: Path, *, int8_calib_dir: Path | Non
     run_dir, export_dir = Path(run_dir), Path(export_dir)
     written = export_all(export_dir, checkpoint=run_dir / "final.ckpt",  # the T it was trained with
                          int8=int8_calib_dir is not None, calib_dir=int8_calib_dir)
-    alone = stage_checkpoint_to_matmap(run_dir / "fcn8s.pt", run_dir / "fcn8s_alone.ckpt",
-                                       training="FCN-8s stage alone (before CRF-RNN end-to-end training)")
+    real = run_dir / "fcn_real" / "fcn8s.pt"
+    stage = real if real.is_file() else run_dir / "fcn8s.pt"
+    alone = stage_checkpoint_to_matmap(stage, run_dir / "fcn8s_alone.ckpt",
+                                       training="FCN-8s stage alone (before the CRF stage)")
     written += export_all(run_dir / "fcn8s_alone", checkpoint=alone, crf_iterations=5)
+    written += export_uncalibrated(run_dir)
     return written
+
+
+def export_uncalibrated(run_dir: Path) -> list[Path]:
+    """final.ckpt without its calibration (temperature 1, every class allowed) into
+    run_dir/uncalibrated/: the "before" of `matmap eval calibration`."""
+    from export.models import load_checkpoint
+    from export.models.checkpoint import save_checkpoint
+    from export.onnx_export import export_all
+
+    ckpt = load_checkpoint(Path(run_dir) / "final.ckpt")
+    ckpt.segmenter.calibration.set(1.0, None)
+    ckpt.segmenter.fcn_calibration = None
+    ckpt.classifier.calibration.set(1.0, None)
+    raw = save_checkpoint(Path(run_dir) / "uncalibrated.ckpt", segmenter=ckpt.segmenter, classifier=ckpt.classifier,
+                          training=ckpt.training + " (uncalibrated: temperature 1, no class mask)")
+    return export_all(Path(run_dir) / "uncalibrated", checkpoint=raw)

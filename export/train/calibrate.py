@@ -1,0 +1,225 @@
+"""Calibration after training: which classes the model knows, a temperature per network, and
+the mapping session's measurement confidence.
+
+All three are fitted on the **calib** splits only (MINC-2500 position % 7 == 3, KTH-TIPS
+scale 5; export/data/image_folders.py), never on the val splits that are reported.
+
+- Known classes: the MINC classes with training examples in any source (TrashNet, SMDRA,
+  textures, MINC-2500, KTH-TIPS train). The others get logit UNKNOWN_LOGIT in the exported
+  graph (export/models/segmenter.py, OutputCalibration): probability 0, never reported.
+- Temperature: one scalar T dividing the final logits (the CRF output on its grid for the
+  segmenter, the linear layer for the classifier), chosen on a log grid to minimise the
+  negative log-likelihood (Guo et al. 2017) of the segmenter's central-third mean probability
+  / the classifier's probability, the two sources weighted equally.
+- Measurement confidence c of the voxel map (mapper/fusion.py: p' = c p + (1 - c) / C,
+  floored): each calib image is seen as `views` augmented views (rescale, shift, flip: the
+  correlated looks a robot gets of one surface in consecutive frames); their calibrated
+  central-third probabilities are fused exactly as the map fuses frames, and c is the grid
+  value minimising the NLL of the fused posterior. Frames of one surface are not independent
+  measurements, so c < 1 keeps the fused posterior from reaching 0.99 on agreeing wrong frames.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from export.data.image_folders import KthTips, Minc2500Patches
+from export.data.labels import to_minc_index
+from export.metrics import expected_calibration_error
+
+TEMPERATURES = tuple(float(t) for t in np.geomspace(0.5, 6.0, 37))
+CONFIDENCES = tuple(float(c) for c in np.round(np.linspace(0.05, 1.0, 20), 3))
+FUSION_FLOOR = 1e-3   # the map's default probability floor (mapper.voxel_map.SemanticVoxelMap)
+
+
+def known_classes(data_root: Path) -> list[int]:
+    """MINC indices with training examples in any source under data_root (sorted)."""
+    from export.data.smdra import SmdraDataset
+    from export.data.textures import TEXTURES
+    from export.data.trashnet import TrashnetDataset
+
+    root = Path(data_root)
+    known = {to_minc_index("floor")} | {to_minc_index(v) for v in TEXTURES.values()}
+    if (root / "trashnet").is_dir():
+        known |= {it.label for it in TrashnetDataset(root / "trashnet", "train").items}
+    if (root / "smdra").is_dir():
+        ds = SmdraDataset(root / "smdra", "train", read_depth=False)
+        for rec in ds.records:
+            known |= {to_minc_index(a["category"]) for a in rec.get("annotations", [])}
+    for kind, sub in ((Minc2500Patches, "minc2500"), (KthTips, "kth_tips")):
+        if (root / sub).is_dir():
+            known |= {it.label for it in kind(root / sub, "train").items}
+    return sorted(known)
+
+
+def _calib_images(data_root: Path, limit: int | None) -> dict[str, list[tuple[np.ndarray, int]]]:
+    out = {}
+    for name, kind, sub in (("minc2500", Minc2500Patches, "minc2500"), ("kth-tips", KthTips, "kth_tips")):
+        if not (Path(data_root) / sub).is_dir():
+            continue
+        ds = kind(Path(data_root) / sub, "calib")
+        idx = range(len(ds)) if limit is None else np.linspace(0, len(ds) - 1, min(limit, len(ds))).astype(int)
+        out[name] = [(ds.read(int(i)), ds.items[int(i)].label) for i in idx]
+    if not out:
+        raise FileNotFoundError(f"calibration: no minc2500/ or kth_tips/ under {data_root}")
+    return out
+
+
+def _centre_mean(probs: torch.Tensor) -> torch.Tensor:
+    """[N,C,H,W] -> [N,C] mean over the central third."""
+    h, w = probs.shape[-2:]
+    return probs[..., h // 3:h - h // 3, w // 3:w - w // 3].mean(dim=(-2, -1))
+
+
+def _nll(probs: np.ndarray, labels: np.ndarray) -> float:
+    return float(-np.mean(np.log(np.maximum(probs[np.arange(len(labels)), labels], 1e-12))))
+
+
+@dataclass
+class CalibrationReport:
+    known_classes: list[int]
+    segmenter_temperature: float
+    fcn_temperature: float          # the same FCN without its CRF (fcn.onnx)
+    classifier_temperature: float
+    measurement_confidence: float
+    details: dict = field(default_factory=dict)
+
+    def to_json(self) -> str:
+        return json.dumps(self.__dict__, indent=1)
+
+
+class _GridCache:
+    """The segmenter's final grid logits of each image, computed once (T and mask applied later)."""
+
+    def __init__(self, segmenter, images: list[np.ndarray]):
+        from export.models.segmenter import pad_input
+
+        self.segmenter = segmenter
+        self.items = []
+        with torch.no_grad():
+            for rgb in images:
+                x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float()
+                grid = segmenter.grid_scores(pad_input(x, segmenter.pad_multiple))[1]
+                self.items.append((grid, rgb.shape[:2]))
+
+    def centre_probs(self, temperature: float, bias: torch.Tensor) -> np.ndarray:
+        from export.models.crf_rnn import upsample_probs
+
+        stride = self.segmenter.score_stride()
+        with torch.no_grad():
+            rows = [_centre_mean(upsample_probs(g / temperature + bias.view(1, -1, 1, 1), size, stride=stride))[0]
+                    for g, size in self.items]
+        return torch.stack(rows).numpy()
+
+
+def _fit_temperature(prob_fn, labels_by_source: dict[str, np.ndarray]) -> tuple[float, dict]:
+    """T minimising the mean over sources of each source's NLL; returns (T, per-T table)."""
+    table = {}
+    for t in TEMPERATURES:
+        probs = prob_fn(t)
+        table[t] = {s: _nll(probs[s], y) for s, y in labels_by_source.items()}
+    best = min(table, key=lambda t: np.mean(list(table[t].values())))
+    return best, {f"{t:.3f}": v for t, v in table.items()}
+
+
+def _augmented_view(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """One more look at the same surface: rescale 0.8-1.25, shift up to 8% of the side, flip."""
+    h, w = rgb.shape[:2]
+    s = float(rng.uniform(0.8, 1.25))
+    big = cv2.resize(rgb, (int(w * s), int(h * s)), interpolation=cv2.INTER_LINEAR)
+    dy, dx = (int(rng.uniform(-0.08, 0.08) * h) for _ in range(2))
+    cy, cx = big.shape[0] // 2 + dy, big.shape[1] // 2 + dx
+    y0, x0 = int(np.clip(cy - h // 2, 0, big.shape[0] - h)) if big.shape[0] >= h else 0, \
+        int(np.clip(cx - w // 2, 0, big.shape[1] - w)) if big.shape[1] >= w else 0
+    view = big[y0:y0 + h, x0:x0 + w]
+    if view.shape[:2] != (h, w):
+        view = cv2.resize(view, (w, h), interpolation=cv2.INTER_LINEAR)
+    return np.ascontiguousarray(view[:, ::-1] if rng.random() < 0.5 else view)
+
+
+def fused_posterior(view_probs: np.ndarray, confidence: float, floor: float = FUSION_FLOOR) -> np.ndarray:
+    """[N,V,C] per-view probabilities -> [N,C] posterior of the map's fusion (uniform prior)."""
+    from mapper.fusion import measurement_log_likelihood
+
+    n, v, c = view_probs.shape
+    logs = measurement_log_likelihood(view_probs.reshape(n * v, c), confidence=confidence, floor=floor)
+    total = logs.reshape(n, v, c).sum(axis=1)
+    total -= total.max(axis=1, keepdims=True)
+    post = np.exp(total)
+    return post / post.sum(axis=1, keepdims=True)
+
+
+def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: int | None = None,
+              seed: int = 0, classifier_size: int = 192, log=print) -> CalibrationReport:
+    """Fit and set (in place) both networks' OutputCalibration; returns what was fitted."""
+    known = known_classes(data_root)
+    data = _calib_images(data_root, limit)
+    labels = {s: np.array([y for _, y in rows]) for s, rows in data.items()}
+    bias = torch.full((segmenter.num_classes,), -1e4)
+    bias[known] = 0.0
+    segmenter.eval()
+    classifier.eval()
+    segmenter.calibration.set(1.0, None)
+    classifier.calibration.set(1.0, None)
+    # segmenter
+    caches = {s: _GridCache(segmenter, [rgb for rgb, _ in rows]) for s, rows in data.items()}
+    t_seg, seg_table = _fit_temperature(lambda t: {s: c.centre_probs(t, bias) for s, c in caches.items()}, labels)
+    details = {"calib_images": {s: len(v) for s, v in data.items()}, "segmenter_nll_by_T": seg_table}
+    for s, c in caches.items():
+        for name, t in (("before", 1.0), ("after", t_seg)):
+            p = c.centre_probs(t, bias if name == "after" else torch.zeros_like(bias))
+            details.setdefault("segmenter_calib", {}).setdefault(s, {})[name] = {
+                "nll": _nll(p, labels[s]),
+                "ece": expected_calibration_error(p.max(1), p.argmax(1) == labels[s]),
+                "accuracy": float((p.argmax(1) == labels[s]).mean())}
+    log(f"calibration: segmenter T={t_seg:.3f}; calib {details['segmenter_calib']}")
+    crf_t = segmenter.crf_iterations
+    segmenter.set_crf_iterations(0)
+    try:
+        fcn_caches = {s: _GridCache(segmenter, [rgb for rgb, _ in rows]) for s, rows in data.items()}
+        t_fcn, fcn_table = _fit_temperature(lambda t: {s: c.centre_probs(t, bias) for s, c in fcn_caches.items()},
+                                            labels)
+    finally:
+        segmenter.set_crf_iterations(crf_t)
+    segmenter.fcn_calibration = {"temperature": t_fcn, "known_classes": known}
+    details["fcn_nll_by_T"] = fcn_table
+    log(f"calibration: FCN without CRF T={t_fcn:.3f}")
+    # classifier
+    with torch.no_grad():
+        logits = {s: torch.cat([classifier(torch.from_numpy(np.stack(
+            [cv2.resize(rgb, (classifier_size, classifier_size), interpolation=cv2.INTER_AREA)
+             for rgb, _ in rows[k:k + 32]])).permute(0, 3, 1, 2).float()) for k in range(0, len(rows), 32)])
+            for s, rows in data.items()}
+    t_cls, cls_table = _fit_temperature(
+        lambda t: {s: torch.softmax(z / t + bias, dim=1).numpy() for s, z in logits.items()}, labels)
+    details["classifier_nll_by_T"] = cls_table
+    log(f"calibration: classifier T={t_cls:.3f}")
+    # measurement confidence from fused augmented views
+    segmenter.calibration.set(t_seg, known)
+    rng = np.random.default_rng(seed)
+    view_probs, view_labels = [], []
+    with torch.no_grad():
+        for s, rows in data.items():
+            for rgb, y in rows:
+                looks = np.stack([rgb] + [_augmented_view(rgb, rng) for _ in range(views - 1)])
+                x = torch.from_numpy(looks).permute(0, 3, 1, 2).float()
+                view_probs.append(_centre_mean(segmenter.forward_probs(x)).numpy())
+                view_labels.append(y)
+    vp, vy = np.stack(view_probs), np.array(view_labels)
+    conf_table = {}
+    for c in CONFIDENCES:
+        post = fused_posterior(vp, c)
+        conf_table[c] = {"nll": _nll(post, vy), "ece": expected_calibration_error(post.max(1), post.argmax(1) == vy),
+                         "mean_confidence": float(post.max(1).mean())}
+    c_best = min(conf_table, key=lambda c: conf_table[c]["nll"])
+    details["fusion_views"] = views
+    details["fusion_by_confidence"] = {f"{c:.3f}": v for c, v in conf_table.items()}
+    log(f"calibration: measurement confidence {c_best:.3f} (fused {views} views: {conf_table[c_best]}; "
+        f"c=1: {conf_table[1.0]})")
+    classifier.calibration.set(t_cls, known)
+    return CalibrationReport(known, t_seg, t_fcn, t_cls, c_best, details)

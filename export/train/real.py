@@ -1,0 +1,234 @@
+"""Stage "real context": the shipped lab model learns real rooms and close-ups.
+
+Warm start: the FCN-8s and the patch classifier of a shipped model folder (`warm_start`,
+e.g. deploy/models/v3-lab: fcn.onnx, classifier.onnx), recovered exactly from the ONNX files
+(export/models/from_onnx.py; batch norms folded, so they stay in eval mode here).
+
+- Classifier: batches mixed by `cls_shares` over TrashNet train photos, SMDRA train patches,
+  texture patches, MINC-2500 train patches (crops that keep the centre) and KTH-TIPS train
+  photos, class-balanced inside each source (the paper's stage 2 on real MINC patches).
+- FCN-8s: batches mixed by `fcn_shares` over SMDRA train crops (dense polygons), composite
+  heaps on SMDRA floors, texture photos and the real photos (KTH fully labelled, MINC centre
+  third), MINC-2500 train patches (centre third supervised, the rest ignored) and KTH-TIPS
+  train photos (dense).
+
+Checkpoints `cls_real/classifier.pt` and `fcn_real/fcn8s.pt` in out_dir (each with its own log
+and loss curves, so the two can run at once in two processes), one per epoch; a rerun resumes.
+The CRF is fitted afterwards on the frozen result (export/train/segment.py, crf stage), then
+the outputs are calibrated (export/train/calibrate.py).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from export.data.augment import augment_segmentation, color_jitter, random_flip_turn
+from export.data.composites import make_heap
+from export.data.labels import IGNORE_INDEX
+from export.data.real_samples import (RealPhotos, dense_segmentation_sample, minc_classification_sample,
+                                      minc_segmentation_sample)
+from export.train.samples import TILE, ClassifierSamples, SegmentationSamples, balanced_weights
+from export.train.classify import cosine_lr, freeze_early
+from export.train.common import (History, Timer, get_logger, load_checkpoint, optimizer_step, save_checkpoint,
+                                  setup_torch, to_batch)
+
+CLS_STAGE, FCN_STAGE = "cls_real", "fcn_real"
+
+
+@dataclass
+class RealContextConfig:
+    data_root: Path
+    out_dir: Path
+    warm_start: Path | None           # a model folder with fcn.onnx and classifier.onnx (None: pass init models)
+    seed: int = 0
+    threads: int = 1
+    frozen_blocks: int = 3
+    cls_size: int = 192
+    cls_batch: int = 16
+    cls_epochs: int = 8
+    cls_iters: int = 80
+    cls_lr: float = 3e-4
+    cls_shares: dict = field(default_factory=lambda: {"trashnet": 0.4, "minc": 0.25, "kth": 0.15,
+                                                      "smdra": 0.15, "texture": 0.05})
+    fcn_crop: int = 224
+    fcn_batch: int = 8
+    fcn_epochs: int = 16
+    fcn_iters: int = 60
+    fcn_lr: float = 3e-4
+    backbone_lr_scale: float = 0.3
+    fcn_shares: dict = field(default_factory=lambda: {"smdra": 0.3, "heap": 0.2, "minc": 0.3, "kth": 0.2})
+    real_backgrounds: int = 150       # per real source, for the heaps
+    max_trashnet: int | None = None   # tests use a handful
+    max_smdra: int | None = None
+    max_real: int | None = None
+    trashnet_per_class: int = 80
+
+    def describe(self) -> dict:
+        return {k: str(v) for k, v in asdict(self).items()}
+
+
+def _batchnorm_eval(model: torch.nn.Module) -> None:
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.eval()
+
+
+def _source_weights(sources: list[str], labels: list[int], shares: dict[str, float]) -> np.ndarray:
+    """Per-entry probability: sources by `shares` (renormalised over those present), classes
+    balanced within a source."""
+    sources, labels = np.asarray(sources), np.asarray(labels)
+    present = {s: shares.get(s, 0.0) for s in np.unique(sources)}
+    total = sum(present.values())
+    if total <= 0:
+        raise ValueError(f"no share for the sources present {sorted(present)}")
+    p = np.zeros(len(labels))
+    for s, share in present.items():
+        m = sources == s
+        if share > 0:
+            p[m] = balanced_weights(labels[m]) * share / total
+    return p
+
+
+def _resume(path: Path, model, opt, rng, history: History, stage: str, iters: int, log) -> int:
+    state = load_checkpoint(path)
+    if state is None:
+        history.truncate(stage, "loss", 0)
+        return 0
+    model.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    rng.bit_generator.state = state["rng"]
+    history.truncate(stage, "loss", state["epoch"] * iters)
+    log.info("%s: resumed from %s at epoch %d", stage, path, state["epoch"])
+    return int(state["epoch"])
+
+
+def finetune_classifier(cfg: RealContextConfig, init=None):
+    """Returns the fine-tuned classifier (eval mode). init: a Classifier to start from (the staged
+    recipe's own); None: cfg.warm_start/classifier.onnx."""
+    from export.models.from_onnx import classifier_from_onnx
+
+    rng = setup_torch(cfg.threads, cfg.seed)
+    out = cfg.out_dir / CLS_STAGE
+    log = get_logger(out)
+    model = classifier_from_onnx(Path(cfg.warm_start) / "classifier.onnx") if init is None else init
+    freeze_early(model.backbone, cfg.frozen_blocks)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.cls_lr, weight_decay=1e-4)
+    history = History(out)
+    path = out / "classifier.pt"
+    start = _resume(path, model, opt, rng, history, CLS_STAGE, cfg.cls_iters, log)
+    if start >= cfg.cls_epochs:
+        log.info("%s: already trained (%d epochs), skipping", CLS_STAGE, start)
+        return model.eval()
+    lab = ClassifierSamples.build(cfg.data_root, rng, size=cfg.cls_size, max_trashnet=cfg.max_trashnet)
+    real = RealPhotos.load(cfg.data_root, max_per_source=cfg.max_real)
+    entries = [(kind, i) for i, (kind, _, _) in enumerate(lab.entries)]
+    entries += [("minc", i) for i in range(len(real.minc))] + [("kth", i) for i in range(len(real.kth))]
+    labels = [e[2] for e in lab.entries] + [r[1] for r in real.minc] + [r[1] for r in real.kth]
+    probs = _source_weights([e[0] for e in entries], labels, cfg.cls_shares)
+    log.info("%s: warm start %s; %d lab entries, %d MINC-2500, %d KTH-TIPS train; config %s", CLS_STAGE,
+             cfg.warm_start, len(lab.entries), len(real.minc), len(real.kth), cfg.describe())
+
+    def draw(k: int) -> tuple[np.ndarray, int]:
+        kind, i = entries[k]
+        if kind == "minc":
+            return minc_classification_sample(real.minc[i][0], rng, size=cfg.cls_size), real.minc[i][1]
+        if kind == "kth":
+            rgb, label = real.kth[i]
+            return dense_segmentation_sample(rgb, label, rng, crop=cfg.cls_size)[0], label
+        return lab.draw(i, rng)
+
+    total, timer = cfg.cls_epochs * cfg.cls_iters, Timer()
+    for epoch in range(start, cfg.cls_epochs):
+        model.train()
+        _batchnorm_eval(model)
+        running = []
+        bar = tqdm(range(cfg.cls_iters), desc=f"{CLS_STAGE} epoch {epoch + 1}/{cfg.cls_epochs}")
+        for it in bar:
+            for g in opt.param_groups:
+                g["lr"] = cosine_lr(cfg.cls_lr, epoch * cfg.cls_iters + it, total)
+            batch = [draw(int(k)) for k in rng.choice(len(entries), size=cfg.cls_batch, p=probs)]
+            x = to_batch([b[0] for b in batch])
+            y = torch.tensor([b[1] for b in batch])
+            loss = F.cross_entropy(model(x), y, label_smoothing=0.05)
+            optimizer_step(opt, loss, running=running, history=history, stage=CLS_STAGE, bar=bar)
+        save_checkpoint(path, model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch + 1,
+                        rng=rng.bit_generator.state, config=cfg.describe())
+        history.save()
+        log.info("%s: epoch %d/%d mean loss %.4f, %.0f s so far", CLS_STAGE, epoch + 1, cfg.cls_epochs,
+                 float(np.mean(running)), timer.seconds)
+    return model.eval()
+
+
+def finetune_fcn(cfg: RealContextConfig, init=None):
+    """Returns the fine-tuned FCN-8s (T=0, eval mode). init: an FCN-8s Segmenter to start from;
+    None: cfg.warm_start/fcn.onnx."""
+    from export.models.from_onnx import segmenter_from_onnx
+
+    rng = setup_torch(cfg.threads, cfg.seed + 1)
+    out = cfg.out_dir / FCN_STAGE
+    log = get_logger(out)
+    model = segmenter_from_onnx(Path(cfg.warm_start) / "fcn.onnx") if init is None else init
+    freeze_early(model.backbone, cfg.frozen_blocks)
+    backbone = [p for p in model.backbone.parameters() if p.requires_grad]
+    rest = [p for n, p in model.named_parameters() if not n.startswith(("backbone.", "crf.")) and p.requires_grad]
+    opt = torch.optim.AdamW([{"params": backbone, "scale": cfg.backbone_lr_scale}, {"params": rest, "scale": 1.0}],
+                            lr=cfg.fcn_lr, weight_decay=1e-4)
+    history = History(out)
+    path = out / "fcn8s.pt"
+    start = _resume(path, model, opt, rng, history, FCN_STAGE, cfg.fcn_iters, log)
+    if start >= cfg.fcn_epochs:
+        log.info("%s: already trained (%d epochs), skipping", FCN_STAGE, start)
+        return model.eval()
+    lab = SegmentationSamples.build(cfg.data_root, rng, crop=cfg.fcn_crop, trashnet_per_class=cfg.trashnet_per_class,
+                                    max_smdra=cfg.max_smdra)
+    real = RealPhotos.load(cfg.data_root, max_per_source=cfg.max_real)
+    backgrounds = lab.smdra + real.backgrounds(cfg.real_backgrounds, rng)
+    entries = [("smdra", 0, 0), ("heap", 0, 0)]  # one entry each: drawn at random inside
+    entries += [("minc", i, lab_) for i, (_, lab_) in enumerate(real.minc)]
+    entries += [("kth", i, lab_) for i, (_, lab_) in enumerate(real.kth)]
+    probs = _source_weights([e[0] for e in entries], [e[2] for e in entries], cfg.fcn_shares)
+    log.info("%s: warm start %s; %d SMDRA photos, %d heap objects, %d backgrounds, %d MINC-2500, %d KTH-TIPS; "
+             "config %s", FCN_STAGE, cfg.warm_start, len(lab.smdra), len(lab.bank), len(backgrounds),
+             len(real.minc), len(real.kth), cfg.describe())
+
+    def draw(k: int) -> tuple[np.ndarray, np.ndarray]:
+        kind, i, label = entries[k]
+        if kind == "smdra":
+            rgb, labels = lab.smdra[int(rng.integers(len(lab.smdra)))]
+            focus = labels != TILE if rng.random() < lab.focus_prob else None
+            return augment_segmentation(rgb, labels, rng, crop=cfg.fcn_crop, scale_range=lab.scale_range, focus=focus)
+        if kind == "heap":
+            rgb, labels = make_heap(lab.bank, rng, size=cfg.fcn_crop, backgrounds=backgrounds, texture_prob=0.25)
+            rgb, labels = random_flip_turn(rgb, labels, rng)
+            return color_jitter(rgb, rng), labels
+        if kind == "minc":
+            return minc_segmentation_sample(real.minc[i][0], label, rng, crop=cfg.fcn_crop)
+        return dense_segmentation_sample(real.kth[i][0], label, rng, crop=cfg.fcn_crop)
+
+    total, timer = cfg.fcn_epochs * cfg.fcn_iters, Timer()
+    for epoch in range(start, cfg.fcn_epochs):
+        model.train()
+        _batchnorm_eval(model)
+        running = []
+        bar = tqdm(range(cfg.fcn_iters), desc=f"{FCN_STAGE} epoch {epoch + 1}/{cfg.fcn_epochs}")
+        for it in bar:
+            lr = cosine_lr(cfg.fcn_lr, epoch * cfg.fcn_iters + it, total)
+            for g in opt.param_groups:
+                g["lr"] = lr * g["scale"]
+            batch = [draw(int(k)) for k in rng.choice(len(entries), size=cfg.fcn_batch, p=probs)]
+            x = to_batch([b[0] for b in batch])
+            y = torch.from_numpy(np.stack([b[1] for b in batch]).astype(np.int64))
+            loss = F.cross_entropy(model(x)["scores"], y, ignore_index=IGNORE_INDEX)
+            optimizer_step(opt, loss, running=running, history=history, stage=FCN_STAGE, bar=bar)
+        save_checkpoint(path, model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch + 1,
+                        rng=rng.bit_generator.state, arch=model.arch, crf_iterations=0,
+                        model_config=model.config(), config=cfg.describe())
+        history.save()
+        log.info("%s: epoch %d/%d mean loss %.4f, %.0f s so far", FCN_STAGE, epoch + 1, cfg.fcn_epochs,
+                 float(np.mean(running)), timer.seconds)
+    return model.eval()

@@ -1,0 +1,124 @@
+"""Output calibration (temperature + known-class mask), ECE, ONNX weight recovery, calibrated export."""
+import json
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from export.metrics import calibration_bins, expected_calibration_error  # noqa: E402
+
+
+def test_ece_of_known_values():
+    conf = np.array([0.95, 0.95, 0.95, 0.95, 0.55, 0.55])
+    correct = np.array([1, 1, 1, 0, 1, 0], bool)
+    # bin 9: conf .95, acc .75 (4 of 6); bin 5: conf .55, acc .5 (2 of 6)
+    assert expected_calibration_error(conf, correct) == pytest.approx(4 / 6 * 0.2 + 2 / 6 * 0.05)
+    bins = calibration_bins(np.array([1.0, 0.0]), np.array([True, False]))
+    assert bins[9]["count"] == 1 and bins[0]["count"] == 1
+    with pytest.raises(ValueError, match="no samples"):
+        expected_calibration_error(np.array([]), np.array([], bool))
+
+
+def test_output_calibration_scales_and_masks():
+    from export.models.segmenter import OutputCalibration
+
+    cal = OutputCalibration(4)
+    logits = torch.tensor([[2.0, 1.0, 0.0, 5.0]])
+    assert torch.equal(cal(logits), logits)  # identity until set
+    cal.set(2.0, known_classes=[0, 1, 2])
+    probs = torch.softmax(cal(logits), dim=1)
+    assert probs[0, 3] == 0.0
+    expected = torch.softmax(torch.tensor([1.0, 0.5, 0.0]), dim=0)
+    assert torch.allclose(probs[0, :3], expected)
+    assert cal(torch.zeros(1, 4, 2, 3)).shape == (1, 4, 2, 3)
+    with pytest.raises(ValueError, match="temperature"):
+        cal.set(0.0)
+    with pytest.raises(ValueError, match="known_classes"):
+        cal.set(1.0, known_classes=[9])
+
+
+def _randomise_batchnorm(model, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.copy_(torch.randn(m.num_features, generator=g) * 0.1)
+            m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+            m.weight.data.copy_(torch.rand(m.num_features, generator=g) + 0.5)
+            m.bias.data.copy_(torch.randn(m.num_features, generator=g) * 0.1)
+
+
+def test_weights_recovered_from_onnx_reproduce_the_export(tmp_path):
+    import onnxruntime as ort
+
+    from export.models import build_classifier, build_segmenter
+    from export.models.from_onnx import classifier_from_onnx, segmenter_from_onnx
+    from export.onnx_export import contract_metadata, export_classifier, export_segmenter
+
+    torch.manual_seed(0)
+    seg = build_segmenter(crf_iterations=0, backbone_weights=None)
+    for layer in (seg.head.score16, seg.head.score8):
+        torch.nn.init.normal_(layer.weight, std=0.05)
+    _randomise_batchnorm(seg)
+    seg.eval()
+    export_segmenter(seg, tmp_path / "fcn.onnx", metadata=contract_metadata(arch=seg.arch, crf_iterations=0,
+                                                                           training="test"))
+    back = segmenter_from_onnx(tmp_path / "fcn.onnx")
+    image = np.random.default_rng(0).integers(0, 256, (1, 72, 88, 3), np.uint8)
+    x = torch.from_numpy(image).permute(0, 3, 1, 2).float()
+    with torch.no_grad():
+        assert torch.allclose(back.forward_probs(x), seg.forward_probs(x), atol=1e-5)
+    clf = build_classifier(pretrained=False)
+    _randomise_batchnorm(clf, 1)
+    clf.eval()
+    export_classifier(clf, tmp_path / "classifier.onnx",
+                      metadata=contract_metadata(arch="effnet_lite0_classifier", crf_iterations=0, training="t"))
+    clf_back = classifier_from_onnx(tmp_path / "classifier.onnx")
+    session = ort.InferenceSession(str(tmp_path / "classifier.onnx"), providers=["CPUExecutionProvider"])
+    with torch.no_grad():
+        mine = torch.softmax(clf_back(x), dim=1).numpy()
+    assert np.allclose(mine, session.run(None, {"image": image})[0], atol=1e-5)
+
+
+def test_calibrated_export_masks_unknown_classes_and_writes_metadata(tmp_path):
+    import onnxruntime as ort
+
+    from export.models import build_classifier, build_segmenter, save_checkpoint
+    from export.onnx_export import export_all, read_metadata
+    from mapper.classes import MINC_CLASSES
+
+    torch.manual_seed(1)
+    seg = build_segmenter(crf_iterations=2, backbone_weights=None, grid_stride=4, window=3)
+    clf = build_classifier(pretrained=False)
+    known = [0, 1, 2, 3, 9, 22]
+    seg.calibration.set(1.7, known)
+    seg.fcn_calibration = {"temperature": 2.5, "known_classes": known}
+    clf.calibration.set(1.3, known)
+    ckpt = save_checkpoint(tmp_path / "c.ckpt", segmenter=seg, classifier=clf, training="test")
+    export_all(tmp_path / "out", checkpoint=ckpt)
+    meta = read_metadata(tmp_path / "out" / "segmenter.onnx")
+    assert meta["temperature"] == "1.7" and json.loads(meta["known_classes"]) == [MINC_CLASSES[i] for i in known]
+    assert read_metadata(tmp_path / "out" / "fcn.onnx")["temperature"] == "2.5"
+    assert read_metadata(tmp_path / "out" / "classifier.onnx")["temperature"] == "1.3"
+    image = np.random.default_rng(3).integers(0, 256, (1, 40, 48, 3), np.uint8)
+    unknown = [i for i in range(23) if i not in known]
+    for name in ("segmenter", "fcn"):
+        s = ort.InferenceSession(str(tmp_path / "out" / f"{name}.onnx"), providers=["CPUExecutionProvider"])
+        labels, probs = s.run(["labels", "probs"], {"image": image})
+        assert probs[:, unknown].max() == 0.0
+        assert np.allclose(probs.sum(axis=1), 1.0, atol=1e-4)
+        assert set(np.unique(labels)) <= set(known)
+    s = ort.InferenceSession(str(tmp_path / "out" / "classifier.onnx"), providers=["CPUExecutionProvider"])
+    assert s.run(None, {"image": image})[0][:, unknown].max() == 0.0
+
+
+def test_fused_posterior_matches_the_map_and_confidence_tempers_it():
+    from export.train.calibrate import fused_posterior
+
+    p = np.full((1, 3, 23), 0.2 / 22)
+    p[0, :, 5] = 0.8  # three agreeing views, 0.8 each
+    one = fused_posterior(p, 1.0)[0]
+    assert one.argmax() == 5 and one[5] > 0.99
+    tempered = fused_posterior(p, 0.3)[0]
+    assert tempered.argmax() == 5 and tempered[5] < one[5]
+    assert np.isclose(tempered.sum(), 1.0)
