@@ -6,11 +6,23 @@ surface. Mesh vertices take the dominant material of the semantic voxel they fal
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from mapper.geometry import Intrinsics, check_pose
+
+
+@dataclass
+class FramePlan:
+    """One frame's Open3D inputs and the blocks it touches (DenseGeometry.plan)."""
+
+    depth: object      # open3d.t.geometry.Image, uint16 millimetres
+    k: object          # open3d.core.Tensor 3x3
+    ext: object        # open3d.core.Tensor 4x4 world-to-camera
+    coords: object     # open3d.core.Tensor [B, 3] block coordinates
+    new_blocks: int    # how many of coords the grid does not hold yet
 
 
 class DenseGeometry:
@@ -31,19 +43,35 @@ class DenseGeometry:
             self.voxel_size_m, block_resolution, initial_blocks, o3c.Device("CPU:0"))
         self.frames = 0
 
-    def integrate(self, depth_m: np.ndarray, rgb: np.ndarray, intrinsics: Intrinsics, camera_to_world) -> None:
-        """depth_m float32 [H,W] metres, rgb uint8 [H,W,3], camera_to_world 4x4."""
+    @property
+    def blocks(self) -> int:
+        """Allocated blocks (each 16^3 voxels of tsdf, weight, colour: 80 KiB)."""
+        return int(self.grid.hashmap().size())
+
+    def plan(self, depth_m: np.ndarray, intrinsics: Intrinsics, camera_to_world) -> "FramePlan":
+        """The blocks a frame would touch, and how many of them are new, before anything is
+        allocated in the grid (a caller can refuse a frame that would grow the TSDF too much)."""
         o3d, o3c = self._o3d, self._o3c
         pose = check_pose(camera_to_world)
         if intrinsics.skew != 0:
             raise ValueError("DenseGeometry: Open3D's TSDF has no skew term (intrinsics.skew must be 0)")
         depth_mm = np.rint(np.nan_to_num(depth_m, nan=0.0) * 1000.0).clip(0, 65535).astype(np.uint16)
         depth = o3d.t.geometry.Image(o3c.Tensor(depth_mm))
-        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb, dtype=np.uint8)))
         k = o3c.Tensor(intrinsics.matrix())
         ext = o3c.Tensor(np.linalg.inv(pose))
-        blocks = self.grid.compute_unique_block_coordinates(depth, k, ext, 1000.0, self.max_depth, self.trunc)
-        self.grid.integrate(blocks, depth, color, k, ext, 1000.0, self.max_depth, self.trunc)
+        coords = self.grid.compute_unique_block_coordinates(depth, k, ext, 1000.0, self.max_depth, self.trunc)
+        _, found = self.grid.hashmap().find(coords)
+        new = int(coords.shape[0]) - int(found.to(o3c.int64).sum().item())
+        return FramePlan(depth, k, ext, coords, new)
+
+    def integrate(self, depth_m: np.ndarray, rgb: np.ndarray, intrinsics: Intrinsics, camera_to_world,
+                  plan: "FramePlan | None" = None) -> None:
+        """depth_m float32 [H,W] metres, rgb uint8 [H,W,3], camera_to_world 4x4; `plan` from
+        plan() of the same frame saves computing its blocks twice."""
+        o3d, o3c = self._o3d, self._o3c
+        plan = plan or self.plan(depth_m, intrinsics, camera_to_world)
+        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb, dtype=np.uint8)))
+        self.grid.integrate(plan.coords, plan.depth, color, plan.k, plan.ext, 1000.0, self.max_depth, self.trunc)
         self.frames += 1
 
     def triangle_mesh(self, semantic_map=None, palette=None):

@@ -26,11 +26,12 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="MATMAP_", extra="ignore", validate_default=True)
     _file_tokens: dict = PrivateAttr(default_factory=dict)
 
-    # Network
-    host: str = "0.0.0.0"
+    # Network (loopback by default: see allow_insecure_remote and docs/security.md)
+    host: str = Field("127.0.0.1", description="gRPC bind address; a non-loopback one needs auth or "
+                      "allow_insecure_remote")
     port: int = Field(50051, ge=0, le=65535, description="gRPC port; 0 picks a free one")
     metrics_port: int = Field(9100, ge=0, le=65535, description="Prometheus HTTP port; 0 disables")
-    metrics_host: str = "0.0.0.0"
+    metrics_host: str = Field("127.0.0.1", description="/metrics bind address (never authenticated)")
     max_message_bytes: int = Field(64 * 1024 * 1024, gt=0,
                                    description="gRPC max send/receive message size (default 4 MiB is too small)")
     # Model
@@ -65,6 +66,46 @@ class Settings(BaseSettings):
     tls_cert_file: Optional[Path] = None
     tls_key_file: Optional[Path] = None
     tls_client_ca_file: Optional[Path] = Field(None, description="set to require client certificates (mTLS)")
+    allow_insecure_remote: bool = Field(False, description="listen on non-loopback addresses without bearer "
+                                        "tokens or mTLS (any peer may then use and close any session); "
+                                        "logged as a warning")
+    # Budgets: every request is checked against these BEFORE the work (service.budgets, docs/security.md)
+    max_working_pixels: int = Field(1024 * 1024, gt=0, description="largest working_width * working_height "
+                                    "a request may ask for (segmenter memory grows with it)")
+    inference_bytes_per_pixel: int = Field(400, gt=0, description="segmenter peak memory per working pixel "
+                                           "(shipped model: 284 at 500x500, 331 at 1024x1024, ~380 at 4096x4096)")
+    max_request_bytes: int = Field(1 << 30, gt=0, description="largest memory estimate of one call (frame, "
+                                   "segmentation, query, export); larger ones get RESOURCE_EXHAUSTED")
+    memory_budget_bytes: int = Field(0, ge=0, description="memory the process may use in all (model included): "
+                                     "sessions reserve their maximum, calls their estimate; 0 = 80% of the "
+                                     "cgroup memory limit, or of the machine's memory without one")
+    max_query_voxels: int = Field(500_000, gt=0, description="QueryRegion return_voxels: most voxels one answer "
+                                  "lists (counted before any is built); ExportMap for more")
+    max_export_bytes: int = Field(1 << 30, gt=0, description="largest estimated ExportMap file")
+    max_tsdf_blocks: int = Field(2048, gt=0, description="TSDF blocks (16^3 voxels, ~80 KiB) per enable_tsdf "
+                                 "session; a frame that would exceed it is refused before any change")
+    max_concurrent_map_requests: int = Field(2, gt=0, description="map calls (query, export, save, load, "
+                                             "create, close) running at once")
+    max_map_queue: int = Field(8, ge=0, description="map calls waiting for a slot; beyond it RESOURCE_EXHAUSTED")
+    # Streams and connections (idle or slow peers must not hold threads)
+    max_open_streams: int = Field(32, gt=0, description="IntegrateFrames + StreamSegment calls open at once")
+    stream_read_timeout_s: float = Field(60.0, gt=0, description="a stream that sends no complete message "
+                                         "for this long ends with DEADLINE_EXCEEDED")
+    spare_threads: int = Field(16, gt=0, description="server threads beyond what admitted work can hold: "
+                               "health, reflection, GetModelInfo, ListSessions and refusals always get one")
+    max_connection_idle_s: float = Field(300.0, ge=0, description="close connections with no call for this "
+                                         "long (0 = never)")
+    max_connection_age_s: float = Field(7200.0, ge=0, description="ask clients to reconnect after this long "
+                                        "(GOAWAY; 0 = never)")
+    max_connection_age_grace_s: float = Field(600.0, ge=0, description="calls still open this long after "
+                                              "max_connection_age are cancelled")
+    keepalive_time_s: float = Field(60.0, gt=0, description="server pings an idle connection this often")
+    keepalive_timeout_s: float = Field(20.0, gt=0, description="... and closes it when the ping is not "
+                                       "answered within this")
+    # Per-client quotas, keyed on the client identity (service.admission.client_key)
+    max_sessions_per_client: int = Field(16, gt=0, description="open sessions of one client")
+    max_calls_per_client: int = Field(8, gt=0, description="calls of one client in flight (streams included)")
+    max_streams_per_client: int = Field(8, gt=0, description="open streams of one client")
     # Operations
     log_level: str = "INFO"
     log_json: bool = True
@@ -100,6 +141,17 @@ class Settings(BaseSettings):
             self._file_tokens = table
         if self.auth_token is not None and self.auth_token in self.auth_tokens:
             raise ValueError("auth_token is also a key of auth_tokens")
+        if self.working_width * self.working_height > self.max_working_pixels:
+            raise ValueError(f"working_width x working_height = {self.working_width * self.working_height} "
+                             f"exceeds max_working_pixels {self.max_working_pixels}")
+        if not self.authenticated and not self.allow_insecure_remote:
+            for name in ("host", "metrics_host"):
+                if not is_loopback(getattr(self, name)):
+                    raise ValueError(
+                        f"{name} {getattr(self, name)!r} is not a loopback address and no client authentication "
+                        "is configured (auth_token / auth_tokens / auth_tokens_file, or tls_client_ca_file): "
+                        "configure one, or set allow_insecure_remote (MATMAP_ALLOW_INSECURE_REMOTE=1, "
+                        "--allow-insecure-remote) to accept calls from any peer")
         return self
 
     @classmethod
@@ -132,6 +184,29 @@ class Settings(BaseSettings):
     @property
     def tls_enabled(self) -> bool:
         return self.tls_cert_file is not None
+
+    @property
+    def authenticated(self) -> bool:
+        """Callers must prove who they are: bearer tokens, or client certificates (mTLS)."""
+        return bool(self.tokens) or self.tls_client_ca_file is not None
+
+    @property
+    def insecure_remote(self) -> bool:
+        """Listening beyond loopback with no client authentication (allowed only explicitly)."""
+        return not self.authenticated and not (is_loopback(self.host) and
+                                                (is_loopback(self.metrics_host) or not self.metrics_port))
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and 'localhost' (what only this machine can reach)."""
+    import ipaddress
+    name = host.strip().strip("[]")
+    if name.lower() == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(name).is_loopback
+    except ValueError:
+        return False  # a host name or 0.0.0.0 / :: (all interfaces)
 
 
 def usable_cpus() -> int:
