@@ -10,10 +10,17 @@ Every mapping call carries the metadata header `x-matmap-session: <session id>` 
 consistent-hash balancer (deploy/) keeps one session on one replica; the client draws the
 128-bit session id itself (CreateSessionRequest.session_id) so even CreateSession is routed
 to the replica that will own the session. A bearer token goes in `authorization`.
+
+Frames carry a `Frame.sequence` drawn by `next_sequence` (increasing per session, also across
+client restarts), so resending the same request is safe: the server answers a processed
+sequence with its first answer (`duplicate`) instead of fusing the frame twice.
+`integrate_frame(..., retries=n)` resends on UNAVAILABLE / DEADLINE_EXCEEDED.
 """
 from __future__ import annotations
 
 import secrets
+import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Optional, Sequence
@@ -102,6 +109,8 @@ class MatmapClient:
             self.channel = grpc.insecure_channel(target, options=options)
         self.timeout_s = timeout_s
         self._token = token
+        self._sequences: dict[str, int] = {}
+        self._sequence_lock = threading.Lock()
         self.segmentation = segmentation_pb2_grpc.SegmentationStub(self.channel)
         self.mapping = mapping_pb2_grpc.MappingStub(self.channel)
         self.health_stub = health_pb2_grpc.HealthStub(self.channel)
@@ -209,17 +218,43 @@ class MatmapClient:
             request.segment_options.CopyFrom(segment_options)
         return request
 
+    def next_sequence(self, session_id: str) -> int:
+        """A fresh Frame.sequence for the session: microseconds since the epoch, or the last one
+        + 1, whichever is larger, so sequences increase per session and a restarted client does
+        not reuse its predecessor's numbers."""
+        with self._sequence_lock:
+            sequence = max(self._sequences.get(session_id, 0) + 1, time.time_ns() // 1000)
+            self._sequences[session_id] = sequence
+            return sequence
+
     def integrate_frame(self, session_id: str, rgb: Any, depth: Any, *, timeout_s: Optional[float] = None,
-                        **kw: Any) -> mapping_pb2.IntegrateFrameResponse:
-        return self.mapping.IntegrateFrame(self.frame_request(session_id, rgb, depth, **kw),
-                                           **self._kw(session_id, timeout_s))
+                        sequence: Optional[int] = None, retries: int = 0, **kw: Any) -> mapping_pb2.IntegrateFrameResponse:
+        """One frame. sequence None: next_sequence (0: no idempotency). retries: resend the same
+        request on UNAVAILABLE / DEADLINE_EXCEEDED (the server fuses it at most once; a resent
+        frame that was fused answers with duplicate=true)."""
+        if sequence is None:
+            sequence = self.next_sequence(session_id)
+        request = self.frame_request(session_id, rgb, depth, sequence=sequence, **kw)
+        for attempt in range(retries + 1):
+            try:
+                return self.mapping.IntegrateFrame(request, **self._kw(session_id, timeout_s))
+            except grpc.RpcError as exc:
+                retryable = exc.code() in (grpc.StatusCode.UNAVAILABLE, grpc.StatusCode.DEADLINE_EXCEEDED)
+                if attempt == retries or not retryable or not sequence:
+                    raise
+                time.sleep(min(2.0, 0.1 * 2 ** attempt))
+        raise AssertionError("unreachable")
 
     def integrate_frames(self, session_id: str, frames_iter: Iterable[tuple], *, timeout_s: Optional[float] = None,
                          **kw: Any) -> mapping_pb2.IntegrateFramesSummary:
-        """Stream (rgb, depth, camera_to_world | None) tuples of one session, in order."""
+        """Stream (rgb, depth, camera_to_world | None[, sequence]) tuples of one session, in
+        order; frames without a sequence get next_sequence(). Resending a broken stream's frames
+        with the same sequences fuses only those the server had not processed."""
         def requests():
-            for i, (rgb, depth, pose) in enumerate(frames_iter):
-                yield self.frame_request(session_id, rgb, depth, camera_to_world=pose, sequence=i, **kw)
+            for item in frames_iter:
+                rgb, depth, pose = item[:3]
+                sequence = item[3] if len(item) > 3 else self.next_sequence(session_id)
+                yield self.frame_request(session_id, rgb, depth, camera_to_world=pose, sequence=sequence, **kw)
         return self.mapping.IntegrateFrames(requests(), **self._kw(session_id, timeout_s))
 
     def query(self, session_id: str, request: mapping_pb2.QueryRegionRequest) -> mapping_pb2.QueryRegionResponse:

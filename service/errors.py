@@ -3,10 +3,18 @@
 Service code raises these (never `context.abort` directly); `service.servicers` turns them
 into statuses. `InvalidArgument` always names the offending request field (dotted path, e.g.
 `frame.depth.depth_scale`) so a robot's log says what to fix.
+
+The mapper's typed errors (mapper.errors) cross the seam here too, translated once by
+`domain_error`: OutOfRangeError -> OUT_OF_RANGE, BadGeometryError -> INVALID_ARGUMENT,
+OverBudgetError -> RESOURCE_EXHAUSTED, SnapshotError -> FAILED_PRECONDITION. Anything else
+(a plain ValueError out of the mapper included) is a bug: INTERNAL.
 """
 from __future__ import annotations
 
 import grpc
+
+from mapper import errors as mapper_errors
+
 
 
 class MatmapError(Exception):
@@ -44,6 +52,12 @@ class FailedPrecondition(MatmapError):
     code = grpc.StatusCode.FAILED_PRECONDITION
 
 
+class OutOfRange(MatmapError):
+    """A value beyond what the map can hold (a pose past its extent); the message names the field."""
+
+    code = grpc.StatusCode.OUT_OF_RANGE
+
+
 class ResourceExhausted(MatmapError):
     """Over a configured limit (concurrency, queue, sessions, voxels)."""
 
@@ -56,6 +70,12 @@ class Unauthenticated(MatmapError):
 
 class DeadlineExceeded(MatmapError):
     code = grpc.StatusCode.DEADLINE_EXCEEDED
+
+
+class Cancelled(MatmapError):
+    """The client cancelled the call (or closed its stream) before it was done; logged, not an error."""
+
+    code = grpc.StatusCode.CANCELLED
 
 
 class Unavailable(MatmapError):
@@ -72,12 +92,40 @@ class Internal(MatmapError):
     code = grpc.StatusCode.INTERNAL
 
 
+# the mapper's typed errors -> this tree (first match wins; order: most specific first)
+_MAPPER_ERRORS: tuple[tuple[type, type], ...] = (
+    (mapper_errors.SnapshotError, FailedPrecondition),
+    (mapper_errors.OutOfRangeError, OutOfRange),
+    (mapper_errors.BadGeometryError, InvalidArgument),
+    (mapper_errors.OverBudgetError, ResourceExhausted),
+)
+# what handlers may let through to the seam as a client-facing error (for `except DOMAIN_ERRORS`)
+DOMAIN_ERRORS: tuple[type, ...] = (MatmapError, mapper_errors.MapperError)
+
+
+def domain_error(exc: BaseException) -> MatmapError | None:
+    """The service error a caller sees for `exc`: itself for a MatmapError, the translation of
+    a mapper error (its message keeps the field it names), None for a bug."""
+    if isinstance(exc, MatmapError):
+        return exc
+    for mapper_type, service_type in _MAPPER_ERRORS:
+        if isinstance(exc, mapper_type):
+            if service_type is InvalidArgument:
+                error: MatmapError = InvalidArgument(exc.field or "request", exc.problem)
+            else:
+                error = service_type(str(exc))
+            error.__cause__ = exc
+            return error
+    return None
+
+
 def status_of(exc: BaseException) -> tuple[grpc.StatusCode, str]:
     """The (status code, message) a caller sees for an exception raised by a handler.
 
-    Domain errors keep their code; anything else is INTERNAL with the exception type only
-    (details go to the server log, not to the caller).
+    Domain errors keep their code, mapper errors get theirs (domain_error); anything else is
+    INTERNAL with the exception type only (details go to the server log, not to the caller).
     """
-    if isinstance(exc, MatmapError):
-        return exc.code, exc.message
+    error = domain_error(exc)
+    if error is not None:
+        return error.code, error.message
     return grpc.StatusCode.INTERNAL, f"internal error ({type(exc).__name__}); see the server log"

@@ -4,6 +4,11 @@ Shares `ServiceState` and the `_rpc` wrapper (status mapping, metrics, one log l
 with service.servicers. A frame is validated (session, fields, pose) before admission, decoded
 and segmented inside an admission slot, and fused under the session's lock after a last
 deadline check, so a refused or late request never changes a map.
+
+Cancellation and retries: right before fusing, under the session lock, a frame whose call is
+no longer active (client cancelled, deadline passed) is not fused; a frame with a non-zero
+`Frame.sequence` that this session already processed is answered with the first answer
+(`duplicate`) and not fused again (service.idempotency).
 """
 from __future__ import annotations
 
@@ -20,8 +25,9 @@ import cv2
 import numpy as np
 
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, types_pb2
-from service import auth, frames, validation
-from service.errors import FailedPrecondition, InvalidArgument, MatmapError, NotFound, ResourceExhausted
+from service import auth, frames, idempotency, validation
+from service.errors import (DOMAIN_ERRORS, Cancelled, DeadlineExceeded, FailedPrecondition, InvalidArgument,
+                            MatmapError, NotFound, ResourceExhausted, domain_error)
 from service.inference import SegmentResult
 from service.servicers import (SegmentationServicer, ServiceState, _check_deadline, _rpc, _time_remaining,
                                _timings)
@@ -41,6 +47,8 @@ class _PreparedFrame:
     prefix: str
     rgb: Optional[np.ndarray] = None      # uint8 [H, W, 3] colour as sent (after decode())
     depth_m: Optional[np.ndarray] = None  # float32 [h, w] metres at the session's intrinsics size
+    fingerprint: str = ""                 # of the request when frame.sequence != 0 (idempotency)
+    duplicate: Optional[mapping_pb2.IntegrateFrameResponse] = None  # already processed: the first answer
 
 
 class MappingServicer(mapping_pb2_grpc.MappingServicer):
@@ -84,7 +92,17 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             if not request.HasField("camera_to_world"):
                 raise InvalidArgument(f"{prefix}camera_to_world", "required: this session's pose_source is CLIENT")
             camera_to_world = validation.pose(request.camera_to_world, f"{prefix}camera_to_world")
-        return _PreparedFrame(session, camera_to_world, request, prefix)
+            # bounded translation: everything the camera can see must fit the map (OUT_OF_RANGE)
+            session.voxel_map.check_camera(camera_to_world, session.intrinsics, session.config.max_depth_m,
+                                           f"{prefix}camera_to_world.matrix")
+        prepared = _PreparedFrame(session, camera_to_world, request, prefix)
+        if request.frame.sequence:
+            # early answer for a retry of a processed frame (no slot, no inference); _fuse re-checks
+            # under the session lock, which is what makes it exact
+            prepared.fingerprint = idempotency.fingerprint(request)
+            prepared.duplicate = session.ledger.lookup(request.frame.sequence, prepared.fingerprint,
+                                                       f"{prefix}frame.sequence")
+        return prepared
 
     def _decode(self, prepared: _PreparedFrame, timings: dict[str, float]) -> None:
         """Decode and check both images (inside the admission slot; still before any change)."""
@@ -120,14 +138,20 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         response = mapping_pb2.IntegrateFrameResponse(session_id=session.session_id,
                                                       timestamp_ns=request.frame.timestamp_ns,
                                                       sequence=request.frame.sequence)
+        sequence = request.frame.sequence
         with session.lock:
             if session.closed:
                 raise NotFound(f"session_id {session.session_id}: closed while this frame was processed")
+            duplicate = session.ledger.lookup(sequence, prepared.fingerprint, f"{prepared.prefix}frame.sequence")
+            if duplicate is not None:
+                return duplicate
+            _check_active(context)  # a call that is gone is not fused (its retry will be)
             with self.state.metrics.time_stage("integration", timings):
                 self._integrate_locked(session, prepared, result, rgb_at_depth, context, response)
+            response.stats.CopyFrom(session.stats())
+            session.ledger.record(sequence, prepared.fingerprint, response)
         if request.return_labels:
             response.labels.CopyFrom(frames.encode_labels(result.labels, request.segment_options.label_encoding))
-        response.stats.CopyFrom(session.stats())
         response.timings.CopyFrom(_timings(timings, t0))
         return response
 
@@ -193,6 +217,8 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
         prepared = self._prepare(request, context, "")
+        if prepared.duplicate is not None:  # a retry of a processed frame: the first answer again
+            return prepared.duplicate
         _check_deadline(context, "decode")
         with self.state.limiter.slot(_time_remaining(context)):  # one slot: decode, inference, fusion
             result, rgb_at_depth = self._segment_frame(prepared, context, timings)
@@ -215,12 +241,18 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         def finish(item) -> None:
             index, request, prepared, timings, t0, future = item
             try:
-                result, rgb_at_depth = future.result()
-                response = self._fuse(prepared, result, rgb_at_depth, context, timings, t0)
-            except MatmapError as exc:
+                if future is None:  # a retry of a processed frame (found by _prepare)
+                    response = prepared.duplicate
+                else:
+                    result, rgb_at_depth = future.result()
+                    response = self._fuse(prepared, result, rgb_at_depth, context, timings, t0)
+            except DOMAIN_ERRORS as exc:
                 raise self._stream_error(exc, index, request, summary) from None
             summary.frames_received += 1
-            summary.frames_integrated += int(response.integrated)
+            if response.duplicate:
+                summary.frames_duplicate += 1
+            else:
+                summary.frames_integrated += int(response.integrated)
             response.ClearField("labels")  # label maps would overflow one message; use IntegrateFrame
             summary.responses.append(response)
 
@@ -233,24 +265,27 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                     timings: dict[str, float] = {}
                     try:
                         prepared = self._prepare(request, context, f"requests[{index}].")
-                    except MatmapError as exc:
+                    except DOMAIN_ERRORS as exc:
                         while pending:  # the frames before a refused one still count
                             finish(pending.popleft())
                         raise self._stream_error(exc, index, request, summary) from None
-                    pending.append((index, request, prepared, timings, t0,
-                                    pool.submit(self._segment_in_slot, prepared, context, timings, window > 1)))
+                    future = None if prepared.duplicate is not None else \
+                        pool.submit(self._segment_in_slot, prepared, context, timings, window > 1)
+                    pending.append((index, request, prepared, timings, t0, future))
                     if len(pending) >= max(2, window):  # fuse the oldest while the others segment
                         finish(pending.popleft())
                 while pending:
                     finish(pending.popleft())
             finally:
                 for item in pending:  # let running segmentations end before the pool closes
-                    item[-1].cancel()
+                    if item[-1] is not None:
+                        item[-1].cancel()
         self._refresh_gauges()
         return summary
 
     @staticmethod
-    def _stream_error(exc: MatmapError, index: int, request, summary) -> MatmapError:
+    def _stream_error(exc: BaseException, index: int, request, summary) -> MatmapError:
+        exc = domain_error(exc)  # a mapper error becomes its service error (one seam)
         exc.message = (f"frame {index} (sequence {request.frame.sequence}) refused, "
                        f"{summary.frames_integrated} earlier frames stay integrated: {exc.message}")
         return exc
@@ -312,6 +347,18 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
     def ListSessions(self, request, context):
         sessions = self.state.require_sessions()
         return mapping_pb2.ListSessionsResponse(sessions=[s.info() for s in sessions.list(self._owner(context))])
+
+
+def _check_active(context) -> None:
+    """Right before fusing (under the session lock): the call must still be wanted. A client
+    that cancelled, or whose deadline passed, gets no fusion: it cannot see the answer and
+    would retry, which would fuse the frame twice."""
+    if context.is_active():
+        return
+    remaining = _time_remaining(context)
+    if remaining is not None and remaining <= 0:
+        raise DeadlineExceeded("deadline passed before integration; the frame was not fused")
+    raise Cancelled("the client cancelled the call before integration; the frame was not fused")
 
 
 def region_response(answer: Any, with_voxels: bool) -> mapping_pb2.QueryRegionResponse:

@@ -25,7 +25,8 @@ import onnxruntime
 from matmap.v1 import segmentation_pb2, segmentation_pb2_grpc
 from service import frames, validation
 from service.config import Settings
-from service.errors import DeadlineExceeded, FailedPrecondition, InvalidArgument, MatmapError, Unavailable, status_of
+from service.errors import (DeadlineExceeded, FailedPrecondition, InvalidArgument, MatmapError, Unavailable,
+                            domain_error, status_of)
 from service.inference import SegmenterEngine, SegmentResult
 from service.limiter import Limiter
 from service.metrics import Metrics
@@ -77,7 +78,7 @@ def _rpc(name: str) -> Callable:
         def finish(self, context, t0: float, exc: BaseException | None) -> None:
             code, message = (grpc.StatusCode.OK, "") if exc is None else status_of(exc)
             if exc is not None:
-                if not isinstance(exc, MatmapError):
+                if domain_error(exc) is None:  # a bug (mapper typed errors are the client's)
                     log.error("unhandled error", exc_info=exc, extra={"fields": {"rpc": name}})
                 self.state.metrics.failures.labels(name, code.name).inc()
             elapsed = time.perf_counter() - t0

@@ -26,6 +26,7 @@ from google.protobuf import json_format
 
 from matmap.v1 import mapping_pb2
 from service.errors import AlreadyExists, FailedPrecondition, Internal, InvalidArgument, NotFound, ResourceExhausted
+from service.idempotency import FrameLedger
 from service.validation import SESSION_ID_RE
 
 log = logging.getLogger(__name__)
@@ -66,6 +67,7 @@ class Session:
     last_keyframe_pose: Optional[np.ndarray] = None
     lock: threading.Lock = field(default_factory=threading.Lock)
     closed: bool = False
+    ledger: FrameLedger = field(default_factory=FrameLedger)  # processed frame sequences (idempotency)
 
     def touch(self) -> None:
         self.last_used_ns = _now_ns()

@@ -1,6 +1,8 @@
 """Validation of request fields that are not images: intrinsics, poses, session configs,
-regions, ids. Each check raises `InvalidArgument(field, problem)`; nothing here has effects,
-so handlers validate a whole request before touching any map.
+regions, ids. Each check raises `InvalidArgument(field, problem)`, or the mapper's typed
+error naming the field where the rule is the mapper's own (mapper.geometry: ONE rotation
+tolerance, the focal-length and skew bounds, the map's extent), which service.errors maps
+once; nothing here has effects, so handlers validate a whole request before touching any map.
 """
 from __future__ import annotations
 
@@ -9,11 +11,13 @@ import re
 
 import numpy as np
 
+from mapper import geometry
+from mapper.geometry import ROTATION_TOLERANCE  # noqa: F401 (the one tolerance, shared with the mapper)
+from mapper.voxel_store import EXTENT_VOXELS
 from matmap.v1 import mapping_pb2, segmentation_pb2, types_pb2
 from service.errors import InvalidArgument
 
 SESSION_ID_RE = re.compile(r"^[0-9a-f]{32}$")
-ROTATION_TOLERANCE = 1e-3  # max |R^T R - I| entry; float32 poses from robots carry ~1e-6 noise
 
 # Defaults applied to zero-valued SessionConfig fields (proto3 cannot tell unset from 0).
 DEFAULT_VOXEL_SIZE_M = 0.02
@@ -30,8 +34,9 @@ def _finite(value: float, field: str) -> float:
 
 
 def intrinsics(msg: types_pb2.CameraIntrinsics, field: str, max_pixels: int) -> types_pb2.CameraIntrinsics:
-    """Pinhole intrinsics: positive size within max_pixels, finite positive focal lengths,
-    principal point inside the image."""
+    """Pinhole intrinsics: positive size within max_pixels, principal point inside the image,
+    and the mapper's bounds (geometry.check_intrinsic_values: focal lengths 0.04..1e4 x the
+    image side, |skew| <= fx), so a camera accepted here is one the mapper accepts."""
     if msg.width == 0 or msg.height == 0:
         raise InvalidArgument(f"{field}.width", f"width and height must be > 0, got {msg.width}x{msg.height}")
     if msg.width * msg.height > max_pixels:
@@ -45,27 +50,19 @@ def intrinsics(msg: types_pb2.CameraIntrinsics, field: str, max_pixels: int) -> 
         if not 0 <= value <= limit:
             raise InvalidArgument(f"{field}.{name}", f"principal point {value} outside [0, {limit}]")
     _finite(msg.skew, f"{field}.skew")
+    geometry.check_intrinsic_values(msg.width, msg.height, msg.fx, msg.fy, msg.cx, msg.cy, msg.skew, field)
     return msg
 
 
 def pose(msg: types_pb2.Pose, field: str) -> np.ndarray:
     """A rigid camera-to-world transform as float64 [4, 4]: 16 finite values, last row
-    0 0 0 1, R^T R = I and det R = +1 (within ROTATION_TOLERANCE)."""
+    0 0 0 1, R^T R = I and det R = +1 within ROTATION_TOLERANCE (mapper.geometry.check_pose,
+    the very check the mapper applies; its BadGeometryError names `<field>.matrix`). The
+    translation bound depends on the session (SemanticVoxelMap.check_camera)."""
     values = list(msg.matrix)
     if len(values) != 16:
         raise InvalidArgument(f"{field}.matrix", f"needs 16 values (row-major 4x4), got {len(values)}")
-    matrix = np.asarray(values, np.float64).reshape(4, 4)
-    if not np.all(np.isfinite(matrix)):
-        raise InvalidArgument(f"{field}.matrix", "contains NaN or infinity")
-    if not np.allclose(matrix[3], [0, 0, 0, 1], atol=1e-6):
-        raise InvalidArgument(f"{field}.matrix", f"last row must be 0 0 0 1, got {matrix[3].tolist()}")
-    rotation = matrix[:3, :3]
-    error = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
-    if error > ROTATION_TOLERANCE:
-        raise InvalidArgument(f"{field}.matrix", f"not rigid: |R^T R - I| = {error:.3g} > {ROTATION_TOLERANCE}")
-    if np.linalg.det(rotation) < 0:
-        raise InvalidArgument(f"{field}.matrix", "rotation has det -1 (a reflection, not a rotation)")
-    return matrix
+    return geometry.check_pose(np.asarray(values, np.float64).reshape(4, 4), f"{field}.matrix")
 
 
 def pose_message(matrix: np.ndarray) -> types_pb2.Pose:
@@ -85,6 +82,7 @@ def session_config(config: mapping_pb2.SessionConfig, *, max_pixels: int, max_vo
     out.max_depth_m = _range(config.max_depth_m or DEFAULT_MAX_DEPTH_M, "config.max_depth_m", 0.0, 100.0)
     if out.min_depth_m >= out.max_depth_m:
         raise InvalidArgument("config.max_depth_m", f"must exceed min_depth_m ({out.min_depth_m}), got {out.max_depth_m}")
+    _check_reach_fits(config.intrinsics, out.voxel_size_m, out.max_depth_m)
     if config.pose_source not in mapping_pb2.PoseSource.values():
         raise InvalidArgument("config.pose_source", f"unknown value {config.pose_source}")
     if config.pose_source == mapping_pb2.POSE_SOURCE_UNSPECIFIED:
@@ -112,6 +110,17 @@ def session_config(config: mapping_pb2.SessionConfig, *, max_pixels: int, max_vo
     if len(config.name) > 256:
         raise InvalidArgument("config.name", f"at most 256 characters, got {len(config.name)}")
     return out
+
+
+def _check_reach_fits(k: types_pb2.CameraIntrinsics, voxel_size_m: float, max_depth_m: float) -> None:
+    """A camera whose view (max_depth x its widest ray) is wider than the map's extent could
+    never place a frame: refuse the config instead of every frame."""
+    reach = max_depth_m * geometry.max_ray_norm(geometry.Intrinsics(k.width, k.height, k.fx, k.fy, k.cx, k.cy, k.skew))
+    extent = min(EXTENT_VOXELS) * voxel_size_m
+    if reach + 2 * voxel_size_m >= extent:
+        raise InvalidArgument("config.max_depth_m", f"the camera sees up to {reach:.4g} m away (max_depth_m x its "
+                                                    f"widest ray), beyond the map's extent +-{extent:.4g} m at "
+                                                    f"voxel_size_m {voxel_size_m}; lower max_depth_m or raise voxel_size_m")
 
 
 def _range(value: float, field: str, low: float, high: float) -> float:
@@ -160,10 +169,7 @@ def region(request: mapping_pb2.QueryRegionRequest) -> tuple[str, dict]:
             raise InvalidArgument("oriented_box.extent", f"must be >= 0, got {extent.tolist()}")
         if len(box.rotation) != 9:
             raise InvalidArgument("oriented_box.rotation", f"needs 9 values (row-major 3x3), got {len(box.rotation)}")
-        rotation = np.asarray(box.rotation, np.float64).reshape(3, 3)
-        if not np.all(np.isfinite(rotation)) or np.abs(rotation.T @ rotation - np.eye(3)).max() > ROTATION_TOLERANCE \
-                or np.linalg.det(rotation) < 0:
-            raise InvalidArgument("oriented_box.rotation", "must be a finite proper rotation (R^T R = I, det +1)")
+        rotation = geometry.check_rotation(np.asarray(box.rotation, np.float64).reshape(3, 3), "oriented_box.rotation")
         return "oriented_box", {"center": center, "extent": extent, "rotation": rotation}
     if kind == "sphere":
         center = vector3(request.sphere.center, "sphere.center")

@@ -26,7 +26,7 @@ from matmap.v1 import types_pb2 as matmap_dot_v1_dot_types__pb2
 from matmap.v1 import segmentation_pb2 as matmap_dot_v1_dot_segmentation__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17matmap/v1/mapping.proto\x12\tmatmap.v1\x1a\x15matmap/v1/types.proto\x1a\x1cmatmap/v1/segmentation.proto\"\xe7\x02\n\rSessionConfig\x12/\n\nintrinsics\x18\x01 \x01(\x0b\x32\x1b.matmap.v1.CameraIntrinsics\x12\x14\n\x0cvoxel_size_m\x18\x02 \x01(\x01\x12\x13\n\x0bmin_depth_m\x18\x03 \x01(\x01\x12\x13\n\x0bmax_depth_m\x18\x04 \x01(\x01\x12*\n\x0bpose_source\x18\x05 \x01(\x0e\x32\x15.matmap.v1.PoseSource\x12\x12\n\nmax_voxels\x18\x06 \x01(\x04\x12\x1e\n\x16measurement_confidence\x18\x07 \x01(\x01\x12\x19\n\x11probability_floor\x18\x08 \x01(\x01\x12\x14\n\x0cpixel_stride\x18\t \x01(\r\x12\x19\n\x11\x63learing_radius_m\x18\n \x01(\x01\x12\x13\n\x0b\x65nable_tsdf\x18\x0b \x01(\x08\x12\x0c\n\x04name\x18\x0c \x01(\t\x12\x16\n\x0ekeyframes_only\x18\r \x01(\x08\"T\n\x14\x43reateSessionRequest\x12(\n\x06\x63onfig\x18\x01 \x01(\x0b\x32\x18.matmap.v1.SessionConfig\x12\x12\n\nsession_id\x18\x02 \x01(\t\"r\n\rMapStatistics\x12\x0e\n\x06voxels\x18\x01 \x01(\x04\x12\x0e\n\x06\x62locks\x18\x02 \x01(\x04\x12\r\n\x05\x62ytes\x18\x03 \x01(\x04\x12\x19\n\x11\x66rames_integrated\x18\x04 \x01(\x04\x12\x17\n\x0f\x66rames_received\x18\x05 \x01(\x04\"\xa8\x01\n\x0bSessionInfo\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12(\n\x06\x63onfig\x18\x02 \x01(\x0b\x32\x18.matmap.v1.SessionConfig\x12\'\n\x05stats\x18\x03 \x01(\x0b\x32\x18.matmap.v1.MapStatistics\x12\x17\n\x0f\x63reated_unix_ns\x18\x04 \x01(\x03\x12\x19\n\x11last_used_unix_ns\x18\x05 \x01(\x03\"\xc1\x01\n\x15IntegrateFrameRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x1f\n\x05\x66rame\x18\x02 \x01(\x0b\x32\x10.matmap.v1.Frame\x12(\n\x0f\x63\x61mera_to_world\x18\x03 \x01(\x0b\x32\x0f.matmap.v1.Pose\x12\x15\n\rreturn_labels\x18\x04 \x01(\x08\x12\x32\n\x0fsegment_options\x18\x05 \x01(\x0b\x32\x19.matmap.v1.SegmentOptions\"\xe6\x02\n\x16IntegrateFrameResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12(\n\x0f\x63\x61mera_to_world\x18\x02 \x01(\x0b\x32\x0f.matmap.v1.Pose\x12*\n\x08tracking\x18\x03 \x01(\x0e\x32\x18.matmap.v1.TrackingState\x12\x12\n\nintegrated\x18\x04 \x01(\x08\x12\x19\n\x11points_integrated\x18\x05 \x01(\x04\x12\x16\n\x0evoxels_updated\x18\x06 \x01(\x04\x12\'\n\x05stats\x18\x07 \x01(\x0b\x32\x18.matmap.v1.MapStatistics\x12(\n\x07timings\x18\x08 \x01(\x0b\x32\x17.matmap.v1.StageTimings\x12 \n\x06labels\x18\t \x01(\x0b\x32\x10.matmap.v1.Image\x12\x14\n\x0ctimestamp_ns\x18\n \x01(\x03\x12\x10\n\x08sequence\x18\x0b \x01(\x04\"\x82\x01\n\x16IntegrateFramesSummary\x12\x17\n\x0f\x66rames_received\x18\x01 \x01(\x04\x12\x19\n\x11\x66rames_integrated\x18\x02 \x01(\x04\x12\x34\n\tresponses\x18\x03 \x03(\x0b\x32!.matmap.v1.IntegrateFrameResponse\"R\n\x0e\x41xisAlignedBox\x12\x1f\n\x03min\x18\x01 \x01(\x0b\x32\x12.matmap.v1.Vector3\x12\x1f\n\x03max\x18\x02 \x01(\x0b\x32\x12.matmap.v1.Vector3\"g\n\x0bOrientedBox\x12\"\n\x06\x63\x65nter\x18\x01 \x01(\x0b\x32\x12.matmap.v1.Vector3\x12\"\n\x06\x65xtent\x18\x02 \x01(\x0b\x32\x12.matmap.v1.Vector3\x12\x10\n\x08rotation\x18\x03 \x03(\x01\"<\n\x06Sphere\x12\"\n\x06\x63\x65nter\x18\x01 \x01(\x0b\x32\x12.matmap.v1.Vector3\x12\x0e\n\x06radius\x18\x02 \x01(\x01\"\x9f\x02\n\x12QueryRegionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12(\n\x03\x62ox\x18\x02 \x01(\x0b\x32\x19.matmap.v1.AxisAlignedBoxH\x00\x12.\n\x0coriented_box\x18\x03 \x01(\x0b\x32\x16.matmap.v1.OrientedBoxH\x00\x12#\n\x06sphere\x18\x04 \x01(\x0b\x32\x11.matmap.v1.SphereH\x00\x12#\n\x05point\x18\x05 \x01(\x0b\x32\x12.matmap.v1.Vector3H\x00\x12\x18\n\x10min_observations\x18\x06 \x01(\r\x12\x16\n\x0emin_confidence\x18\x07 \x01(\x01\x12\x15\n\rreturn_voxels\x18\x08 \x01(\x08\x42\x08\n\x06region\"w\n\x0c\x43lassSummary\x12\x13\n\x0b\x63lass_index\x18\x01 \x01(\r\x12\x12\n\nclass_name\x18\x02 \x01(\t\x12\x13\n\x0bvoxel_count\x18\x03 \x01(\x04\x12\x11\n\tvolume_m3\x18\x04 \x01(\x01\x12\x16\n\x0emean_posterior\x18\x05 \x01(\x01\"d\n\x05Voxel\x12\"\n\x06\x63\x65nter\x18\x01 \x01(\x0b\x32\x12.matmap.v1.Vector3\x12\r\n\x05label\x18\x02 \x01(\r\x12\x12\n\nconfidence\x18\x03 \x01(\x02\x12\x14\n\x0cobservations\x18\x04 \x01(\r\"\xde\x01\n\x13QueryRegionResponse\x12\x13\n\x0bvoxel_count\x18\x01 \x01(\x04\x12(\n\x07\x63lasses\x18\x02 \x03(\x0b\x32\x17.matmap.v1.ClassSummary\x12\x16\n\x0e\x64ominant_class\x18\x03 \x01(\r\x12\x1b\n\x13\x64ominant_class_name\x18\x04 \x01(\t\x12\x1b\n\x13\x64ominant_confidence\x18\x05 \x01(\x01\x12\x14\n\x0cmean_entropy\x18\x06 \x01(\x01\x12 \n\x06voxels\x18\x07 \x03(\x0b\x32\x10.matmap.v1.Voxel\"d\n\x10\x45xportMapRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\'\n\x06\x66ormat\x18\x02 \x01(\x0e\x32\x17.matmap.v1.ExportFormat\x12\x13\n\x0b\x63hunk_bytes\x18\x03 \x01(\r\"N\n\x0b\x45xportChunk\x12\x0c\n\x04\x64\x61ta\x18\x01 \x01(\x0c\x12\x0e\n\x06offset\x18\x02 \x01(\x04\x12\x13\n\x0btotal_bytes\x18\x03 \x01(\x04\x12\x0c\n\x04last\x18\x04 \x01(\x08\"(\n\x12SaveSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\"I\n\x13SaveSessionResponse\x12\x13\n\x0bsnapshot_id\x18\x01 \x01(\t\x12\r\n\x05\x62ytes\x18\x02 \x01(\x04\x12\x0e\n\x06sha256\x18\x03 \x01(\t\"=\n\x12LoadSessionRequest\x12\x13\n\x0bsnapshot_id\x18\x01 \x01(\t\x12\x12\n\nsession_id\x18\x02 \x01(\t\"7\n\x13\x43loseSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0c\n\x04save\x18\x02 \x01(\x08\"+\n\x14\x43loseSessionResponse\x12\x13\n\x0bsnapshot_id\x18\x01 \x01(\t\"\x15\n\x13ListSessionsRequest\"@\n\x14ListSessionsResponse\x12(\n\x08sessions\x18\x01 \x03(\x0b\x32\x16.matmap.v1.SessionInfo*C\n\nPoseSource\x12\x1b\n\x17POSE_SOURCE_UNSPECIFIED\x10\x00\x12\n\n\x06\x43LIENT\x10\x01\x12\x0c\n\x08ODOMETRY\x10\x02*g\n\rTrackingState\x12\x18\n\x14TRACKING_UNSPECIFIED\x10\x00\x12\x0f\n\x0bTRACKING_OK\x10\x01\x12\x11\n\rTRACKING_LOST\x10\x02\x12\x18\n\x14TRACKING_CLIENT_POSE\x10\x03*[\n\x0c\x45xportFormat\x12\x1d\n\x19\x45XPORT_FORMAT_UNSPECIFIED\x10\x00\x12\x0e\n\nPOINTS_PLY\x10\x01\x12\x0c\n\x08MESH_PLY\x10\x02\x12\x0e\n\nVOXELS_NPZ\x10\x03\x32\xcc\x05\n\x07Mapping\x12H\n\rCreateSession\x12\x1f.matmap.v1.CreateSessionRequest\x1a\x16.matmap.v1.SessionInfo\x12U\n\x0eIntegrateFrame\x12 .matmap.v1.IntegrateFrameRequest\x1a!.matmap.v1.IntegrateFrameResponse\x12X\n\x0fIntegrateFrames\x12 .matmap.v1.IntegrateFrameRequest\x1a!.matmap.v1.IntegrateFramesSummary(\x01\x12L\n\x0bQueryRegion\x12\x1d.matmap.v1.QueryRegionRequest\x1a\x1e.matmap.v1.QueryRegionResponse\x12\x42\n\tExportMap\x12\x1b.matmap.v1.ExportMapRequest\x1a\x16.matmap.v1.ExportChunk0\x01\x12L\n\x0bSaveSession\x12\x1d.matmap.v1.SaveSessionRequest\x1a\x1e.matmap.v1.SaveSessionResponse\x12\x44\n\x0bLoadSession\x12\x1d.matmap.v1.LoadSessionRequest\x1a\x16.matmap.v1.SessionInfo\x12O\n\x0c\x43loseSession\x12\x1e.matmap.v1.CloseSessionRequest\x1a\x1f.matmap.v1.CloseSessionResponse\x12O\n\x0cListSessions\x12\x1e.matmap.v1.ListSessionsRequest\x1a\x1f.matmap.v1.ListSessionsResponseB%\n\rdev.matmap.v1P\x01Z\x12matmap/v1;matmapv1b\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x17matmap/v1/mapping.proto\x12\tmatmap.v1\x1a\x15matmap/v1/types.proto\x1a\x1cmatmap/v1/segmentation.proto\"\xe7\x02\n\rSessionConfig\x12/\n\nintrinsics\x18\x01 \x01(\x0b\x32\x1b.matmap.v1.CameraIntrinsics\x12\x14\n\x0cvoxel_size_m\x18\x02 \x01(\x01\x12\x13\n\x0bmin_depth_m\x18\x03 \x01(\x01\x12\x13\n\x0bmax_depth_m\x18\x04 \x01(\x01\x12*\n\x0bpose_source\x18\x05 \x01(\x0e\x32\x15.matmap.v1.PoseSource\x12\x12\n\nmax_voxels\x18\x06 \x01(\x04\x12\x1e\n\x16measurement_confidence\x18\x07 \x01(\x01\x12\x19\n\x11probability_floor\x18\x08 \x01(\x01\x12\x14\n\x0cpixel_stride\x18\t \x01(\r\x12\x19\n\x11\x63learing_radius_m\x18\n \x01(\x01\x12\x13\n\x0b\x65nable_tsdf\x18\x0b \x01(\x08\x12\x0c\n\x04name\x18\x0c \x01(\t\x12\x16\n\x0ekeyframes_only\x18\r \x01(\x08\"T\n\x14\x43reateSessionRequest\x12(\n\x06\x63onfig\x18\x01 \x01(\x0b\x32\x18.matmap.v1.SessionConfig\x12\x12\n\nsession_id\x18\x02 \x01(\t\"r\n\rMapStatistics\x12\x0e\n\x06voxels\x18\x01 \x01(\x04\x12\x0e\n\x06\x62locks\x18\x02 \x01(\x04\x12\r\n\x05\x62ytes\x18\x03 \x01(\x04\x12\x19\n\x11\x66rames_integrated\x18\x04 \x01(\x04\x12\x17\n\x0f\x66rames_received\x18\x05 \x01(\x04\"\xa8\x01\n\x0bSessionInfo\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12(\n\x06\x63onfig\x18\x02 \x01(\x0b\x32\x18.matmap.v1.SessionConfig\x12\'\n\x05stats\x18\x03 \x01(\x0b\x32\x18.matmap.v1.MapStatistics\x12\x17\n\x0f\x63reated_unix_ns\x18\x04 \x01(\x03\x12\x19\n\x11last_used_unix_ns\x18\x05 \x01(\x03\"\xc1\x01\n\x15IntegrateFrameRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x1f\n\x05\x66rame\x18\x02 \x01(\x0b\x32\x10.matmap.v1.Frame\x12(\n\x0f\x63\x61mera_to_world\x18\x03 \x01(\x0b\x32\x0f.matmap.v1.Pose\x12\x15\n\rreturn_labels\x18\x04 \x01(\x08\x12\x32\n\x0fsegment_options\x18\x05 \x01(\x0b\x32\x19.matmap.v1.SegmentOptions\"\xf9\x02\n\x16IntegrateFrameResponse\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12(\n\x0f\x63\x61mera_to_world\x18\x02 \x01(\x0b\x32\x0f.matmap.v1.Pose\x12*\n\x08tracking\x18\x03 \x01(\x0e\x32\x18.matmap.v1.TrackingState\x12\x12\n\nintegrated\x18\x04 \x01(\x08\x12\x19\n\x11points_integrated\x18\x05 \x01(\x04\x12\x16\n\x0evoxels_updated\x18\x06 \x01(\x04\x12\'\n\x05stats\x18\x07 \x01(\x0b\x32\x18.matmap.v1.MapStatistics\x12(\n\x07timings\x18\x08 \x01(\x0b\x32\x17.matmap.v1.StageTimings\x12 \n\x06labels\x18\t \x01(\x0b\x32\x10.matmap.v1.Image\x12\x14\n\x0ctimestamp_ns\x18\n \x01(\x03\x12\x10\n\x08sequence\x18\x0b \x01(\x04\x12\x11\n\tduplicate\x18\x0c \x01(\x08\"\x9c\x01\n\x16IntegrateFramesSummary\x12\x17\n\x0f\x66rames_received\x18\x01 \x01(\x04\x12\x19\n\x11\x66rames_integrated\x18\x02 \x01(\x04\x12\x34\n\tresponses\x18\x03 \x03(\x0b\x32!.matmap.v1.IntegrateFrameResponse\x12\x18\n\x10\x66rames_duplicate\x18\x04 \x01(\x04\"R\n\x0e\x41xisAlignedBox\x12\x1f\n\x03min\x18\x01 \x01(\x0b\x32\x12.matmap.v1.Vector3\x12\x1f\n\x03max\x18\x02 \x01(\x0b\x32\x12.matmap.v1.Vector3\"g\n\x0bOrientedBox\x12\"\n\x06\x63\x65nter\x18\x01 \x01(\x0b\x32\x12.matmap.v1.Vector3\x12\"\n\x06\x65xtent\x18\x02 \x01(\x0b\x32\x12.matmap.v1.Vector3\x12\x10\n\x08rotation\x18\x03 \x03(\x01\"<\n\x06Sphere\x12\"\n\x06\x63\x65nter\x18\x01 \x01(\x0b\x32\x12.matmap.v1.Vector3\x12\x0e\n\x06radius\x18\x02 \x01(\x01\"\x9f\x02\n\x12QueryRegionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12(\n\x03\x62ox\x18\x02 \x01(\x0b\x32\x19.matmap.v1.AxisAlignedBoxH\x00\x12.\n\x0coriented_box\x18\x03 \x01(\x0b\x32\x16.matmap.v1.OrientedBoxH\x00\x12#\n\x06sphere\x18\x04 \x01(\x0b\x32\x11.matmap.v1.SphereH\x00\x12#\n\x05point\x18\x05 \x01(\x0b\x32\x12.matmap.v1.Vector3H\x00\x12\x18\n\x10min_observations\x18\x06 \x01(\r\x12\x16\n\x0emin_confidence\x18\x07 \x01(\x01\x12\x15\n\rreturn_voxels\x18\x08 \x01(\x08\x42\x08\n\x06region\"w\n\x0c\x43lassSummary\x12\x13\n\x0b\x63lass_index\x18\x01 \x01(\r\x12\x12\n\nclass_name\x18\x02 \x01(\t\x12\x13\n\x0bvoxel_count\x18\x03 \x01(\x04\x12\x11\n\tvolume_m3\x18\x04 \x01(\x01\x12\x16\n\x0emean_posterior\x18\x05 \x01(\x01\"d\n\x05Voxel\x12\"\n\x06\x63\x65nter\x18\x01 \x01(\x0b\x32\x12.matmap.v1.Vector3\x12\r\n\x05label\x18\x02 \x01(\r\x12\x12\n\nconfidence\x18\x03 \x01(\x02\x12\x14\n\x0cobservations\x18\x04 \x01(\r\"\xde\x01\n\x13QueryRegionResponse\x12\x13\n\x0bvoxel_count\x18\x01 \x01(\x04\x12(\n\x07\x63lasses\x18\x02 \x03(\x0b\x32\x17.matmap.v1.ClassSummary\x12\x16\n\x0e\x64ominant_class\x18\x03 \x01(\r\x12\x1b\n\x13\x64ominant_class_name\x18\x04 \x01(\t\x12\x1b\n\x13\x64ominant_confidence\x18\x05 \x01(\x01\x12\x14\n\x0cmean_entropy\x18\x06 \x01(\x01\x12 \n\x06voxels\x18\x07 \x03(\x0b\x32\x10.matmap.v1.Voxel\"d\n\x10\x45xportMapRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\'\n\x06\x66ormat\x18\x02 \x01(\x0e\x32\x17.matmap.v1.ExportFormat\x12\x13\n\x0b\x63hunk_bytes\x18\x03 \x01(\r\"N\n\x0b\x45xportChunk\x12\x0c\n\x04\x64\x61ta\x18\x01 \x01(\x0c\x12\x0e\n\x06offset\x18\x02 \x01(\x04\x12\x13\n\x0btotal_bytes\x18\x03 \x01(\x04\x12\x0c\n\x04last\x18\x04 \x01(\x08\"(\n\x12SaveSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\"I\n\x13SaveSessionResponse\x12\x13\n\x0bsnapshot_id\x18\x01 \x01(\t\x12\r\n\x05\x62ytes\x18\x02 \x01(\x04\x12\x0e\n\x06sha256\x18\x03 \x01(\t\"=\n\x12LoadSessionRequest\x12\x13\n\x0bsnapshot_id\x18\x01 \x01(\t\x12\x12\n\nsession_id\x18\x02 \x01(\t\"7\n\x13\x43loseSessionRequest\x12\x12\n\nsession_id\x18\x01 \x01(\t\x12\x0c\n\x04save\x18\x02 \x01(\x08\"+\n\x14\x43loseSessionResponse\x12\x13\n\x0bsnapshot_id\x18\x01 \x01(\t\"\x15\n\x13ListSessionsRequest\"@\n\x14ListSessionsResponse\x12(\n\x08sessions\x18\x01 \x03(\x0b\x32\x16.matmap.v1.SessionInfo*C\n\nPoseSource\x12\x1b\n\x17POSE_SOURCE_UNSPECIFIED\x10\x00\x12\n\n\x06\x43LIENT\x10\x01\x12\x0c\n\x08ODOMETRY\x10\x02*g\n\rTrackingState\x12\x18\n\x14TRACKING_UNSPECIFIED\x10\x00\x12\x0f\n\x0bTRACKING_OK\x10\x01\x12\x11\n\rTRACKING_LOST\x10\x02\x12\x18\n\x14TRACKING_CLIENT_POSE\x10\x03*[\n\x0c\x45xportFormat\x12\x1d\n\x19\x45XPORT_FORMAT_UNSPECIFIED\x10\x00\x12\x0e\n\nPOINTS_PLY\x10\x01\x12\x0c\n\x08MESH_PLY\x10\x02\x12\x0e\n\nVOXELS_NPZ\x10\x03\x32\xcc\x05\n\x07Mapping\x12H\n\rCreateSession\x12\x1f.matmap.v1.CreateSessionRequest\x1a\x16.matmap.v1.SessionInfo\x12U\n\x0eIntegrateFrame\x12 .matmap.v1.IntegrateFrameRequest\x1a!.matmap.v1.IntegrateFrameResponse\x12X\n\x0fIntegrateFrames\x12 .matmap.v1.IntegrateFrameRequest\x1a!.matmap.v1.IntegrateFramesSummary(\x01\x12L\n\x0bQueryRegion\x12\x1d.matmap.v1.QueryRegionRequest\x1a\x1e.matmap.v1.QueryRegionResponse\x12\x42\n\tExportMap\x12\x1b.matmap.v1.ExportMapRequest\x1a\x16.matmap.v1.ExportChunk0\x01\x12L\n\x0bSaveSession\x12\x1d.matmap.v1.SaveSessionRequest\x1a\x1e.matmap.v1.SaveSessionResponse\x12\x44\n\x0bLoadSession\x12\x1d.matmap.v1.LoadSessionRequest\x1a\x16.matmap.v1.SessionInfo\x12O\n\x0c\x43loseSession\x12\x1e.matmap.v1.CloseSessionRequest\x1a\x1f.matmap.v1.CloseSessionResponse\x12O\n\x0cListSessions\x12\x1e.matmap.v1.ListSessionsRequest\x1a\x1f.matmap.v1.ListSessionsResponseB%\n\rdev.matmap.v1P\x01Z\x12matmap/v1;matmapv1b\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -34,12 +34,12 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'matmap.v1.mapping_pb2', _gl
 if not _descriptor._USE_C_DESCRIPTORS:
   _globals['DESCRIPTOR']._loaded_options = None
   _globals['DESCRIPTOR']._serialized_options = b'\n\rdev.matmap.v1P\001Z\022matmap/v1;matmapv1'
-  _globals['_POSESOURCE']._serialized_start=3058
-  _globals['_POSESOURCE']._serialized_end=3125
-  _globals['_TRACKINGSTATE']._serialized_start=3127
-  _globals['_TRACKINGSTATE']._serialized_end=3230
-  _globals['_EXPORTFORMAT']._serialized_start=3232
-  _globals['_EXPORTFORMAT']._serialized_end=3323
+  _globals['_POSESOURCE']._serialized_start=3103
+  _globals['_POSESOURCE']._serialized_end=3170
+  _globals['_TRACKINGSTATE']._serialized_start=3172
+  _globals['_TRACKINGSTATE']._serialized_end=3275
+  _globals['_EXPORTFORMAT']._serialized_start=3277
+  _globals['_EXPORTFORMAT']._serialized_end=3368
   _globals['_SESSIONCONFIG']._serialized_start=92
   _globals['_SESSIONCONFIG']._serialized_end=451
   _globals['_CREATESESSIONREQUEST']._serialized_start=453
@@ -51,41 +51,41 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_INTEGRATEFRAMEREQUEST']._serialized_start=827
   _globals['_INTEGRATEFRAMEREQUEST']._serialized_end=1020
   _globals['_INTEGRATEFRAMERESPONSE']._serialized_start=1023
-  _globals['_INTEGRATEFRAMERESPONSE']._serialized_end=1381
-  _globals['_INTEGRATEFRAMESSUMMARY']._serialized_start=1384
-  _globals['_INTEGRATEFRAMESSUMMARY']._serialized_end=1514
-  _globals['_AXISALIGNEDBOX']._serialized_start=1516
-  _globals['_AXISALIGNEDBOX']._serialized_end=1598
-  _globals['_ORIENTEDBOX']._serialized_start=1600
-  _globals['_ORIENTEDBOX']._serialized_end=1703
-  _globals['_SPHERE']._serialized_start=1705
-  _globals['_SPHERE']._serialized_end=1765
-  _globals['_QUERYREGIONREQUEST']._serialized_start=1768
-  _globals['_QUERYREGIONREQUEST']._serialized_end=2055
-  _globals['_CLASSSUMMARY']._serialized_start=2057
-  _globals['_CLASSSUMMARY']._serialized_end=2176
-  _globals['_VOXEL']._serialized_start=2178
-  _globals['_VOXEL']._serialized_end=2278
-  _globals['_QUERYREGIONRESPONSE']._serialized_start=2281
-  _globals['_QUERYREGIONRESPONSE']._serialized_end=2503
-  _globals['_EXPORTMAPREQUEST']._serialized_start=2505
-  _globals['_EXPORTMAPREQUEST']._serialized_end=2605
-  _globals['_EXPORTCHUNK']._serialized_start=2607
-  _globals['_EXPORTCHUNK']._serialized_end=2685
-  _globals['_SAVESESSIONREQUEST']._serialized_start=2687
-  _globals['_SAVESESSIONREQUEST']._serialized_end=2727
-  _globals['_SAVESESSIONRESPONSE']._serialized_start=2729
-  _globals['_SAVESESSIONRESPONSE']._serialized_end=2802
-  _globals['_LOADSESSIONREQUEST']._serialized_start=2804
-  _globals['_LOADSESSIONREQUEST']._serialized_end=2865
-  _globals['_CLOSESESSIONREQUEST']._serialized_start=2867
-  _globals['_CLOSESESSIONREQUEST']._serialized_end=2922
-  _globals['_CLOSESESSIONRESPONSE']._serialized_start=2924
-  _globals['_CLOSESESSIONRESPONSE']._serialized_end=2967
-  _globals['_LISTSESSIONSREQUEST']._serialized_start=2969
-  _globals['_LISTSESSIONSREQUEST']._serialized_end=2990
-  _globals['_LISTSESSIONSRESPONSE']._serialized_start=2992
-  _globals['_LISTSESSIONSRESPONSE']._serialized_end=3056
-  _globals['_MAPPING']._serialized_start=3326
-  _globals['_MAPPING']._serialized_end=4042
+  _globals['_INTEGRATEFRAMERESPONSE']._serialized_end=1400
+  _globals['_INTEGRATEFRAMESSUMMARY']._serialized_start=1403
+  _globals['_INTEGRATEFRAMESSUMMARY']._serialized_end=1559
+  _globals['_AXISALIGNEDBOX']._serialized_start=1561
+  _globals['_AXISALIGNEDBOX']._serialized_end=1643
+  _globals['_ORIENTEDBOX']._serialized_start=1645
+  _globals['_ORIENTEDBOX']._serialized_end=1748
+  _globals['_SPHERE']._serialized_start=1750
+  _globals['_SPHERE']._serialized_end=1810
+  _globals['_QUERYREGIONREQUEST']._serialized_start=1813
+  _globals['_QUERYREGIONREQUEST']._serialized_end=2100
+  _globals['_CLASSSUMMARY']._serialized_start=2102
+  _globals['_CLASSSUMMARY']._serialized_end=2221
+  _globals['_VOXEL']._serialized_start=2223
+  _globals['_VOXEL']._serialized_end=2323
+  _globals['_QUERYREGIONRESPONSE']._serialized_start=2326
+  _globals['_QUERYREGIONRESPONSE']._serialized_end=2548
+  _globals['_EXPORTMAPREQUEST']._serialized_start=2550
+  _globals['_EXPORTMAPREQUEST']._serialized_end=2650
+  _globals['_EXPORTCHUNK']._serialized_start=2652
+  _globals['_EXPORTCHUNK']._serialized_end=2730
+  _globals['_SAVESESSIONREQUEST']._serialized_start=2732
+  _globals['_SAVESESSIONREQUEST']._serialized_end=2772
+  _globals['_SAVESESSIONRESPONSE']._serialized_start=2774
+  _globals['_SAVESESSIONRESPONSE']._serialized_end=2847
+  _globals['_LOADSESSIONREQUEST']._serialized_start=2849
+  _globals['_LOADSESSIONREQUEST']._serialized_end=2910
+  _globals['_CLOSESESSIONREQUEST']._serialized_start=2912
+  _globals['_CLOSESESSIONREQUEST']._serialized_end=2967
+  _globals['_CLOSESESSIONRESPONSE']._serialized_start=2969
+  _globals['_CLOSESESSIONRESPONSE']._serialized_end=3012
+  _globals['_LISTSESSIONSREQUEST']._serialized_start=3014
+  _globals['_LISTSESSIONSREQUEST']._serialized_end=3035
+  _globals['_LISTSESSIONSRESPONSE']._serialized_start=3037
+  _globals['_LISTSESSIONSRESPONSE']._serialized_end=3101
+  _globals['_MAPPING']._serialized_start=3371
+  _globals['_MAPPING']._serialized_end=4087
 # @@protoc_insertion_point(module_scope)

@@ -121,7 +121,7 @@ class IntegrateFrameRequest(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., frame: _Optional[_Union[_types_pb2.Frame, _Mapping]] = ..., camera_to_world: _Optional[_Union[_types_pb2.Pose, _Mapping]] = ..., return_labels: _Optional[bool] = ..., segment_options: _Optional[_Union[_segmentation_pb2.SegmentOptions, _Mapping]] = ...) -> None: ...
 
 class IntegrateFrameResponse(_message.Message):
-    __slots__ = ("session_id", "camera_to_world", "tracking", "integrated", "points_integrated", "voxels_updated", "stats", "timings", "labels", "timestamp_ns", "sequence")
+    __slots__ = ("session_id", "camera_to_world", "tracking", "integrated", "points_integrated", "voxels_updated", "stats", "timings", "labels", "timestamp_ns", "sequence", "duplicate")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     CAMERA_TO_WORLD_FIELD_NUMBER: _ClassVar[int]
     TRACKING_FIELD_NUMBER: _ClassVar[int]
@@ -133,6 +133,7 @@ class IntegrateFrameResponse(_message.Message):
     LABELS_FIELD_NUMBER: _ClassVar[int]
     TIMESTAMP_NS_FIELD_NUMBER: _ClassVar[int]
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    DUPLICATE_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     camera_to_world: _types_pb2.Pose
     tracking: TrackingState
@@ -144,17 +145,20 @@ class IntegrateFrameResponse(_message.Message):
     labels: _types_pb2.Image
     timestamp_ns: int
     sequence: int
-    def __init__(self, session_id: _Optional[str] = ..., camera_to_world: _Optional[_Union[_types_pb2.Pose, _Mapping]] = ..., tracking: _Optional[_Union[TrackingState, str]] = ..., integrated: _Optional[bool] = ..., points_integrated: _Optional[int] = ..., voxels_updated: _Optional[int] = ..., stats: _Optional[_Union[MapStatistics, _Mapping]] = ..., timings: _Optional[_Union[_segmentation_pb2.StageTimings, _Mapping]] = ..., labels: _Optional[_Union[_types_pb2.Image, _Mapping]] = ..., timestamp_ns: _Optional[int] = ..., sequence: _Optional[int] = ...) -> None: ...
+    duplicate: bool
+    def __init__(self, session_id: _Optional[str] = ..., camera_to_world: _Optional[_Union[_types_pb2.Pose, _Mapping]] = ..., tracking: _Optional[_Union[TrackingState, str]] = ..., integrated: _Optional[bool] = ..., points_integrated: _Optional[int] = ..., voxels_updated: _Optional[int] = ..., stats: _Optional[_Union[MapStatistics, _Mapping]] = ..., timings: _Optional[_Union[_segmentation_pb2.StageTimings, _Mapping]] = ..., labels: _Optional[_Union[_types_pb2.Image, _Mapping]] = ..., timestamp_ns: _Optional[int] = ..., sequence: _Optional[int] = ..., duplicate: _Optional[bool] = ...) -> None: ...
 
 class IntegrateFramesSummary(_message.Message):
-    __slots__ = ("frames_received", "frames_integrated", "responses")
+    __slots__ = ("frames_received", "frames_integrated", "responses", "frames_duplicate")
     FRAMES_RECEIVED_FIELD_NUMBER: _ClassVar[int]
     FRAMES_INTEGRATED_FIELD_NUMBER: _ClassVar[int]
     RESPONSES_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_DUPLICATE_FIELD_NUMBER: _ClassVar[int]
     frames_received: int
     frames_integrated: int
     responses: _containers.RepeatedCompositeFieldContainer[IntegrateFrameResponse]
-    def __init__(self, frames_received: _Optional[int] = ..., frames_integrated: _Optional[int] = ..., responses: _Optional[_Iterable[_Union[IntegrateFrameResponse, _Mapping]]] = ...) -> None: ...
+    frames_duplicate: int
+    def __init__(self, frames_received: _Optional[int] = ..., frames_integrated: _Optional[int] = ..., responses: _Optional[_Iterable[_Union[IntegrateFrameResponse, _Mapping]]] = ..., frames_duplicate: _Optional[int] = ...) -> None: ...
 
 class AxisAlignedBox(_message.Message):
     __slots__ = ("min", "max")

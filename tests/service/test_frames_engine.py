@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import cv2
+import grpc
 import numpy as np
 import onnx
 import pytest
@@ -11,7 +12,7 @@ from svc_tiny_model import palette_image
 
 from matmap.v1 import types_pb2
 from service import frames, validation
-from service.errors import InvalidArgument
+from service.errors import InvalidArgument, status_of
 from service.inference import ModelError, SegmenterEngine
 
 E = types_pb2
@@ -69,8 +70,10 @@ def test_pose_validation_tolerates_float32_noise_and_rejects_shear():
     pose[:3, 3] = (1, 2, 3)
     np.testing.assert_allclose(validation.pose(validation.pose_message(pose), "p"), pose)
     pose[0, 1] += 0.05  # shear
-    with pytest.raises(InvalidArgument, match="not rigid"):
+    with pytest.raises(ValueError, match="not rigid") as err:  # the mapper's check (one tolerance) ...
         validation.pose(validation.pose_message(pose), "p")
+    code, message = status_of(err.value)                      # ... mapped once to INVALID_ARGUMENT
+    assert code == grpc.StatusCode.INVALID_ARGUMENT and message.startswith("p.matrix: not rigid")
 
 
 def test_engine_resizes_both_ways(tiny_model_dir):

@@ -283,7 +283,8 @@ def test_stream_window_keeps_frame_order_and_the_same_map(tiny_model_dir, tmp_pa
             for rgb, depth, pose in frames_in:
                 c.integrate_frame(unary, rgb, depth, camera_to_world=pose)
             assert summary.frames_received == summary.frames_integrated == len(materials)
-            assert [r.sequence for r in summary.responses] == list(range(len(materials)))
+            sequences = [r.sequence for r in summary.responses]  # the client's, echoed in order
+            assert sequences[0] > 0 and all(a < b for a, b in zip(sequences, sequences[1:]))
             assert [np.asarray(r.camera_to_world.matrix)[3] for r in summary.responses] == \
                 [pytest.approx(0.01 * i) for i in range(len(materials))]
             a = np.load(io.BytesIO(c.export_map(streamed, "voxels_npz")))
