@@ -48,6 +48,9 @@ RUN mkdir -p /var/lib/matmap/snapshots \
 # Everything the process writes goes to the snapshot volume or /tmp (an emptyDir/tmpfs when the
 # root filesystem is read-only); byte-code is precompiled by pip, caches point at /tmp (numba's compiled mapper kernels too:
 # the first frame after a start compiles them, the warm-up does it before SERVING).
+# A container's loopback is unreachable from outside, so the image listens on all interfaces and
+# says so explicitly (MATMAP_ALLOW_INSECURE_REMOTE=1: the server logs 'insecure remote access'
+# while no MATMAP_AUTH_TOKENS / mTLS is configured; docs/security.md).
 ENV PATH=/opt/matmap/venv/bin:${PATH} \
     PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
@@ -56,7 +59,9 @@ ENV PATH=/opt/matmap/venv/bin:${PATH} \
     NUMBA_CACHE_DIR=/tmp/numba \
     MATMAP_HOST=0.0.0.0 \
     MATMAP_PORT=50051 \
+    MATMAP_METRICS_HOST=0.0.0.0 \
     MATMAP_METRICS_PORT=9100 \
+    MATMAP_ALLOW_INSECURE_REMOTE=1 \
     MATMAP_MODEL_DIR=/opt/matmap/models/default \
     MATMAP_SNAPSHOT_DIR=/var/lib/matmap/snapshots \
     MATMAP_LOG_JSON=1

@@ -13,13 +13,19 @@ services:
     image: matmap:0.1.0
     restart: unless-stopped
     ports:
-      - "50051:50051"
+      # Host loopback only: auth is off until MATMAP_AUTH_TOKEN(S) is set (docs/security.md);
+      # publish "50051:50051" to reach it from robots once tokens (and TLS) are configured.
+      - "127.0.0.1:50051:50051"
       - "127.0.0.1:9100:9100"
     environment:
       MATMAP_INTRA_OP_THREADS: "2"   # = cpus below: onnxruntime ignores the quota by itself
       MATMAP_MAX_CONCURRENT_REQUESTS: "2"
       MATMAP_SNAPSHOT_DIR: /var/lib/matmap/snapshots
       MATMAP_LOG_JSON: "true"
+      # The image listens on all container interfaces; explicit here too (a warning is logged
+      # while no token is configured). Memory budget: 80% of mem_limit unless
+      # MATMAP_MEMORY_BUDGET_BYTES says otherwise.
+      MATMAP_ALLOW_INSECURE_REMOTE: "true"
       # Optional: MATMAP_AUTH_TOKEN, MATMAP_TLS_CERT_FILE / MATMAP_TLS_KEY_FILE (mount them).
     cpus: 2
     mem_limit: 6g

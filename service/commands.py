@@ -24,7 +24,8 @@ def _parse_levels(text: str) -> list[int]:
 
 
 def serve(
-    host: Optional[str] = typer.Option(None, help="bind address [env MATMAP_HOST; default 0.0.0.0]"),
+    host: Optional[str] = typer.Option(None, help="bind address [env MATMAP_HOST; default 127.0.0.1: a non-loopback "
+                                       "address needs auth tokens / mTLS or --allow-insecure-remote]"),
     port: Optional[int] = typer.Option(None, help="gRPC port, 0 = any free [MATMAP_PORT; 50051]"),
     metrics_port: Optional[int] = typer.Option(None, help="Prometheus /metrics port, 0 disables [MATMAP_METRICS_PORT; 9100]"),
     model_dir: Optional[Path] = typer.Option(None, help="folder with segmenter.onnx (+ fcn.onnx) [MATMAP_MODEL_DIR; deploy/models/default]"),
@@ -47,6 +48,16 @@ def serve(
     tls_cert: Optional[Path] = typer.Option(None, help="server certificate PEM [MATMAP_TLS_CERT_FILE]"),
     tls_key: Optional[Path] = typer.Option(None, help="server key PEM [MATMAP_TLS_KEY_FILE]"),
     tls_client_ca: Optional[Path] = typer.Option(None, help="client CA PEM: requires client certs (mTLS) [MATMAP_TLS_CLIENT_CA_FILE]"),
+    allow_insecure_remote: Optional[bool] = typer.Option(
+        None, "--allow-insecure-remote/--no-allow-insecure-remote",
+        help="listen beyond loopback with no client authentication (logged as a warning) "
+             "[MATMAP_ALLOW_INSECURE_REMOTE; off]"),
+    max_working_pixels: Optional[int] = typer.Option(None, help="largest working width*height [MATMAP_MAX_WORKING_PIXELS; 1048576]"),
+    max_request_bytes: Optional[int] = typer.Option(None, help="largest memory estimate of one call [MATMAP_MAX_REQUEST_BYTES; 1 GiB]"),
+    memory_budget_bytes: Optional[int] = typer.Option(None, help="memory of the whole process, 0 = 80%% of the "
+                                                      "cgroup limit or machine [MATMAP_MEMORY_BUDGET_BYTES; 0]"),
+    max_open_streams: Optional[int] = typer.Option(None, help="streams open at once [MATMAP_MAX_OPEN_STREAMS; 32]"),
+    stream_read_timeout_s: Optional[float] = typer.Option(None, help="idle stream timeout [MATMAP_STREAM_READ_TIMEOUT_S; 60]"),
     log_level: Optional[str] = typer.Option(None, help="[MATMAP_LOG_LEVEL; INFO]"),
     log_json: Optional[bool] = typer.Option(None, "--log-json/--log-text", help="[MATMAP_LOG_JSON; json]"),
     drain_grace_s: Optional[float] = typer.Option(None, help="SIGTERM grace for in-flight calls [MATMAP_DRAIN_GRACE_S; 20]"),
@@ -66,7 +77,10 @@ def serve(
             max_queue=max_queue, max_sessions=max_sessions, session_ttl_s=session_ttl_s,
             default_max_voxels=default_max_voxels, intra_op_threads=intra_op_threads,
             intra_op_spinning=intra_op_spinning, stream_window=stream_window, auth_token=auth_token,
-            tls_cert_file=tls_cert, tls_key_file=tls_key, tls_client_ca_file=tls_client_ca, log_level=log_level,
+            tls_cert_file=tls_cert, tls_key_file=tls_key, tls_client_ca_file=tls_client_ca,
+            allow_insecure_remote=allow_insecure_remote, max_working_pixels=max_working_pixels,
+            max_request_bytes=max_request_bytes, memory_budget_bytes=memory_budget_bytes,
+            max_open_streams=max_open_streams, stream_read_timeout_s=stream_read_timeout_s, log_level=log_level,
             log_json=log_json, drain_grace_s=drain_grace_s, drain_notice_s=drain_notice_s)
     except ValidationError as exc:
         typer.echo(f"invalid configuration:\n{exc}", err=True)

@@ -101,6 +101,11 @@ spec:
               value: /var/lib/matmap/snapshots
             - name: MATMAP_LOG_JSON
               value: "true"
+            # The pod listens on its IP (the gateway must reach it): explicit, and logged as a
+            # warning while the optional matmap-auth Secret is absent. Ingress is limited to the
+            # gateway by the matmap-server NetworkPolicy (docs/security.md).
+            - name: MATMAP_ALLOW_INSECURE_REMOTE
+              value: "true"
             - name: MATMAP_AUTH_TOKENS
               valueFrom:
                 secretKeyRef:

@@ -38,7 +38,10 @@ def test_compose_matmap_service_is_hardened_and_builds_the_dockerfile():
     assert any(t.startswith("/tmp") for t in svc["tmpfs"])
     assert any(v.endswith(":/var/lib/matmap/snapshots") for v in svc["volumes"])
     assert int(svc["environment"]["MATMAP_INTRA_OP_THREADS"]) == svc["cpus"]
-    assert "50051:50051" in svc["ports"]
+    # auth is off by default: gRPC published on the host's loopback only, and the container's
+    # all-interfaces bind is explicit (the server logs a warning while no token is set)
+    assert "127.0.0.1:50051:50051" in svc["ports"] and "50051:50051" not in svc["ports"]
+    assert svc["environment"]["MATMAP_ALLOW_INSECURE_REMOTE"] == "true"
     from service.config import Settings
 
     fields = Settings.model_fields

@@ -155,6 +155,10 @@ def test_matmap_pod_spec(deployment):
     envoy = _envoy_config()["static_resources"]["clusters"][0]["health_checks"][0]
     assert notice_s >= int(envoy["interval"].rstrip("s")) * envoy["unhealthy_threshold"]
     assert spec["terminationGracePeriodSeconds"] >= pre_stop_s + notice_s + drain_s + 10
+    # The pod binds its IP (no loopback-only default there): said explicitly, next to the
+    # optional token Secret, and ingress is limited by the matmap-server NetworkPolicy.
+    assert env["MATMAP_ALLOW_INSECURE_REMOTE"]["value"] == "true"
+    assert env["MATMAP_AUTH_TOKENS"]["valueFrom"]["secretKeyRef"]["name"] == "matmap-auth"
     mounts = {m["mountPath"]: m["name"] for m in container["volumeMounts"]}
     assert set(mounts) == {"/tmp", "/var/lib/matmap/snapshots"}
     assert env["MATMAP_SNAPSHOT_DIR"]["value"] == "/var/lib/matmap/snapshots"
@@ -239,6 +243,10 @@ def test_dockerfiles_runtime_stage_contract():
         assert "USER 10001:10001" in runtime
         assert 'VOLUME ["/var/lib/matmap/snapshots"]' in runtime
         assert "EXPOSE 50051 9100" in runtime
+        # listening on all interfaces is explicit in the image (secure default elsewhere: loopback)
+        env = runtime.replace(" ", "")
+        assert "MATMAP_HOST=0.0.0.0" in env and "MATMAP_METRICS_HOST=0.0.0.0" in env
+        assert "MATMAP_ALLOW_INSECURE_REMOTE=1" in env
         assert 'CMD ["python", "/opt/matmap/healthcheck.py"]' in runtime
         assert "COPY deploy/models/default /opt/matmap/models/default" in runtime
         assert "torch" not in text.replace("no torch", "")
