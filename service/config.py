@@ -56,6 +56,9 @@ class Settings(BaseSettings):
     max_stream_frames: int = Field(100_000, gt=0, description="frames per IntegrateFrames call")
     # Storage
     snapshot_dir: Path = Path("./snapshots")
+    max_snapshot_bytes: int = Field(256 * 1024 * 1024, gt=0,
+                                    description="largest snapshot map file LoadSession reads (checked before "
+                                    "reading); a map at the default 2 M voxel cap is ~62 MB")
     snapshot_on_evict: bool = True
     snapshot_on_shutdown: bool = True
     # Security

@@ -16,7 +16,6 @@ import grpc
 from mapper import errors as mapper_errors
 
 
-
 class MatmapError(Exception):
     """Base of every error the service reports to a caller."""
 

@@ -5,7 +5,8 @@ used by the tests); `MatmapServer.start()` starts serving and loads + warms the 
 background: grpc.health.v1 says NOT_SERVING until then, SERVING after, NOT_SERVING again while
 draining. `serve(settings)` is `matmap serve`: it installs SIGTERM/SIGINT handlers that drain
 (NOT_SERVING for drain_notice_s while still serving, so balancers notice; then refuse new
-calls, let in-flight calls finish within drain_grace_s, snapshot every session, exit 0).
+calls, let in-flight calls finish within drain_grace_s, snapshot every session, exit 0; exit 1
+with an ERROR log line naming the lost sessions when a snapshot or the manifest cannot be written).
 
 Threading: grpc's synchronous server runs each call on a worker thread; onnxruntime and the
 numpy-heavy mapper release the GIL, so there is no event loop to block. The pool holds
@@ -38,6 +39,7 @@ from service.metrics import Metrics
 from service.mapping_servicer import MappingServicer
 from service.servicers import SegmentationServicer, ServiceState
 from service.sessions import SessionManager
+from service.snapshots import STALE_TMP_S, SnapshotLimits, clean_temp_files
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +101,7 @@ class MatmapServer:
         self.stopped = threading.Event()
         self.snapshots: dict[str, str] = {}
         self._drain_lock = threading.Lock()
+        self.exit_code = 0   # serve()'s: 1 when a shutdown could not save every session
         self._sweeper_stop = threading.Event()
 
     # ------------------------------------------------------------------ lifecycle
@@ -110,6 +113,10 @@ class MatmapServer:
                                                 "tls": self.settings.tls_enabled,
                                                 "mtls": self.settings.tls_client_ca_file is not None,
                                                 "auth": bool(self.settings.tokens)}})
+        try:  # temp files of saves a crash interrupted (old enough not to be another replica's)
+            clean_temp_files(Path(self.settings.snapshot_dir))
+        except OSError as exc:
+            log.warning("snapshot folder not cleaned", extra={"fields": {"error": str(exc)}})
         if load_in_background:
             threading.Thread(target=self._load_model, name="matmap-model-loader", daemon=True).start()
         else:
@@ -132,7 +139,10 @@ class MatmapServer:
             return
         self.state.sessions = SessionManager(
             engine.classes, max_sessions=self.settings.max_sessions, session_ttl_s=self.settings.session_ttl_s,
-            snapshot_dir=self.settings.snapshot_dir, snapshot_on_evict=self.settings.snapshot_on_evict)
+            snapshot_dir=self.settings.snapshot_dir, snapshot_on_evict=self.settings.snapshot_on_evict,
+            snapshot_limits=SnapshotLimits(max_bytes=self.settings.max_snapshot_bytes,
+                                           max_voxels=self.settings.default_max_voxels,
+                                           max_pixels=self.settings.max_pixels))
         self.state.engine = engine
         self.state.ready.set()
         self.metrics.model_ready.set(1)
@@ -148,11 +158,15 @@ class MatmapServer:
 
     def _sweep(self) -> None:
         interval = max(0.05, min(30.0, self.settings.session_ttl_s / 4))
+        last_clean = time.monotonic()
         while not self._sweeper_stop.wait(interval):
             sessions = self.state.sessions
             if sessions is None:
                 continue
             try:
+                if time.monotonic() - last_clean > STALE_TMP_S / 2:
+                    last_clean = time.monotonic()
+                    sessions.clean_temp_files()
                 sessions.evict_idle()
                 self.metrics.sessions.set(sessions.count())
                 self.metrics.voxels.set(sessions.total_voxels())
@@ -161,23 +175,54 @@ class MatmapServer:
 
     def drain(self, grace_s: float | None = None) -> dict[str, str]:
         """Graceful shutdown: NOT_SERVING, refuse new calls, let in-flight calls finish (up to
-        grace_s), snapshot every session, stop. Returns session_id -> snapshot_id."""
+        grace_s), snapshot every session, stop. Returns session_id -> snapshot_id.
+
+        Always ends stopped (so the process exits), whatever fails; `exit_code` is 1 and an
+        ERROR line names the sessions when a session could not be saved (its map is lost) or
+        the shutdown manifest could not be written."""
         with self._drain_lock:
             if self.stopped.is_set():
                 return self.snapshots
-            grace_s = self.settings.drain_grace_s if grace_s is None else grace_s
-            log.info("draining", extra={"fields": {"grace_s": grace_s, "notice_s": self.settings.drain_notice_s}})
-            self.state.draining = True
-            self.health.enter_graceful_shutdown()  # NOT_SERVING: balancers stop sending new calls
-            time.sleep(self.settings.drain_notice_s)  # ... give them time to notice, still serving
-            self.grpc_server.stop(grace_s).wait()  # refuse new calls, in-flight ones get grace_s
-            self._sweeper_stop.set()
-            if self.state.sessions is not None and self.settings.snapshot_on_shutdown:
-                self.snapshots = self.state.sessions.snapshot_all()
-            self.metrics.stop_http()
-            self.stopped.set()
-            log.info("stopped", extra={"fields": {"snapshots": len(self.snapshots)}})
+            try:
+                self._drain(self.settings.drain_grace_s if grace_s is None else grace_s)
+            except Exception as exc:  # noqa: BLE001 - logged; the process must still exit
+                self.exit_code = 1
+                log.exception("drain failed", extra={"fields": {"error": str(exc)}})
+            finally:
+                self._sweeper_stop.set()
+                try:
+                    self.metrics.stop_http()
+                except Exception:  # noqa: BLE001
+                    log.exception("metrics server did not stop")
+                self.stopped.set()
+            log.log(logging.INFO if self.exit_code == 0 else logging.ERROR, "stopped",
+                    extra={"fields": {"snapshots": len(self.snapshots), "exit_code": self.exit_code}})
             return self.snapshots
+
+    def _drain(self, grace_s: float) -> None:
+        log.info("draining", extra={"fields": {"grace_s": grace_s, "notice_s": self.settings.drain_notice_s}})
+        self.state.draining = True
+        self.health.enter_graceful_shutdown()  # NOT_SERVING: balancers stop sending new calls
+        time.sleep(self.settings.drain_notice_s)  # ... give them time to notice, still serving
+        self.grpc_server.stop(grace_s).wait()  # refuse new calls, in-flight ones get grace_s
+        self._sweeper_stop.set()
+        sessions = self.state.sessions
+        if sessions is None:
+            return
+        if not self.settings.snapshot_on_shutdown:
+            if sessions.count():
+                log.warning("sessions not snapshotted (snapshot_on_shutdown is off)",
+                            extra={"fields": {"sessions": sessions.count()}})
+            return
+        self.snapshots = sessions.snapshot_all()
+        failures = dict(sessions.shutdown_failures)
+        if failures:
+            self.exit_code = 1
+            lost = sorted(sid for sid in failures if sid != "manifest")
+            log.error("shutdown incomplete: sessions could not be snapshotted and are lost"
+                      if lost else "shutdown incomplete: the shutdown manifest was not written",
+                      extra={"fields": {"lost_sessions": lost, "saved": len(self.snapshots),
+                                        "errors": failures}})
 
     def stop(self, grace_s: float = 0.0) -> None:
         """Stop without snapshots (tests, bench)."""
@@ -209,4 +254,4 @@ def serve(settings: Settings) -> int:
     signal.signal(signal.SIGINT, on_signal)
     while not server.stopped.wait(0.5):
         pass
-    return 0
+    return server.exit_code

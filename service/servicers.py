@@ -16,6 +16,7 @@ import time
 from collections import deque
 from concurrent import futures
 from dataclasses import dataclass, field
+from contextlib import contextmanager
 from typing import Callable, Optional
 
 import grpc
@@ -23,10 +24,11 @@ import numpy as np
 import onnxruntime
 
 from matmap.v1 import segmentation_pb2, segmentation_pb2_grpc
-from service import frames, validation
+from service import admission, budgets, frames, streams, validation
 from service.config import Settings
-from service.errors import (DeadlineExceeded, FailedPrecondition, InvalidArgument, MatmapError, Unavailable,
-                            domain_error, status_of)
+from service.errors import (Cancelled, DeadlineExceeded, FailedPrecondition, InvalidArgument, MatmapError,
+                            domain_error,
+                            Unavailable, status_of)
 from service.inference import SegmenterEngine, SegmentResult
 from service.limiter import Limiter
 from service.metrics import Metrics
@@ -49,6 +51,12 @@ class ServiceState:
     ready: threading.Event = field(default_factory=threading.Event)
     draining: bool = False
 
+    map_limiter: Optional[Limiter] = None           # map calls: query, export, save, load, create, close
+    quotas: Optional[admission.Quotas] = None       # per-client calls and streams, open streams
+    memory: Optional[budgets.MemoryLedger] = None   # set once the model is loaded (capacity after it)
+
+    def client_key(self, context) -> str:
+        return admission.client_key(context, self.settings.tokens)
     def require_engine(self) -> SegmenterEngine:
         if self.engine is None or not self.ready.is_set():
             raise Unavailable("model not loaded yet" + (f": {self.load_error}" if self.load_error else ""))
@@ -75,7 +83,11 @@ def _rpc(name: str) -> Callable:
     """Wrap a handler (plain or generator): status mapping, metrics, one log line."""
 
     def decorate(method: Callable) -> Callable:
-        def finish(self, context, t0: float, exc: BaseException | None) -> None:
+        def finish(self, context, t0: float, exc: BaseException | None, *, abort: bool = True) -> None:
+            # A client that cancelled or whose deadline passed is logged as CANCELLED /
+            # DEADLINE_EXCEEDED (what it saw), whatever the handler made of the broken call.
+            if exc is None or not isinstance(exc, MatmapError):
+                exc = streams.gone(context) or exc
             code, message = (grpc.StatusCode.OK, "") if exc is None else status_of(exc)
             if exc is not None:
                 if domain_error(exc) is None:  # a bug (mapper typed errors are the client's)
@@ -87,16 +99,26 @@ def _rpc(name: str) -> Callable:
             if exc is not None:
                 fields["error"] = message
             log.log(logging.INFO if exc is None else logging.WARNING, "rpc", extra={"fields": fields})
-            if exc is not None:
+            if exc is not None and abort:
                 context.abort(code, message)
 
         if inspect.isgeneratorfunction(method):
+        def quota(self, context):
+            """The per-client call (and stream) quota, held for the whole call (service.admission)."""
+            quotas = self.state.quotas
+            return quotas.call(name, self.state.client_key(context)) if quotas is not None else _no_quota()
+
             @functools.wraps(method)
             def stream_wrapper(self, request, context):
                 t0 = time.perf_counter()
                 self.state.metrics.requests.labels(name).inc()
                 try:
-                    yield from method(self, request, context)
+                    with quota(self, context):
+                        yield from method(self, request, context)
+                except GeneratorExit:  # grpc stopped reading: the client went away mid-stream
+                    finish(self, context, t0, streams.gone(context) or Cancelled("the client stopped reading"),
+                           abort=False)
+                    raise
                 except Exception as exc:  # noqa: BLE001 - mapped to a status in finish()
                     finish(self, context, t0, exc)
                     return
@@ -108,7 +130,8 @@ def _rpc(name: str) -> Callable:
             t0 = time.perf_counter()
             self.state.metrics.requests.labels(name).inc()
             try:
-                response = method(self, request, context)
+                with quota(self, context):
+                    response = method(self, request, context)
             except Exception as exc:  # noqa: BLE001 - mapped to a status in finish()
                 finish(self, context, t0, exc)
                 return None
@@ -119,6 +142,11 @@ def _rpc(name: str) -> Callable:
 
 
 def _timings(values: dict[str, float], t0: float) -> segmentation_pb2.StageTimings:
+@contextmanager
+def _no_quota():
+    yield
+
+
     return segmentation_pb2.StageTimings(decode_ms=values.get("decode_ms", 0.0),
                                          inference_ms=values.get("inference_ms", 0.0),
                                          integration_ms=values.get("integration_ms", 0.0),
@@ -135,6 +163,16 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
         return (options.working_width or s.working_width, options.working_height or s.working_height)
 
     def _segment(self, request: segmentation_pb2.SegmentRequest, context, *, field_prefix: str = "",
+    def segment_cost(self, image, options: segmentation_pb2.SegmentOptions, field_prefix: str,
+                     message_bytes: int, *, probabilities: bool = False, options_field: str = "options") -> int:
+        """The working-size budget, then the call's memory estimate (refused over max_request_bytes)."""
+        width, height = self.working_size(options)
+        budgets.check_working_size(width, height, self.state.settings, f"{field_prefix}{options_field}")
+        cost = budgets.segment_bytes(self.state.settings, self.state.engine.num_classes, message_bytes,
+                                     budgets.image_pixels(image, self.state.settings.max_pixels), width * height, probabilities=probabilities)
+        return budgets.check_request(f"{field_prefix or 'this '}segmentation", cost, self.state.settings,
+                                     "send a smaller image or ask for a smaller working size")
+
                  wait_beyond_queue: bool = False, stream: bool = False) -> segmentation_pb2.SegmentResponse:
         engine = self.state.require_engine()
         t0 = time.perf_counter()
@@ -145,8 +183,11 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
         if not request.HasField("image"):
             raise InvalidArgument(f"{field_prefix}image", "required")
         _check_deadline(context, "decode")
+        cost = self.segment_cost(request.image, request.options, field_prefix, request.ByteSize(),
+                                 probabilities=request.options.return_probabilities)
         # Admission before decoding: a refused call costs no decode CPU.
-        with self.state.limiter.slot(_time_remaining(context), wait_beyond_queue=wait_beyond_queue):
+        with self.state.limiter.slot(_time_remaining(context), wait_beyond_queue=wait_beyond_queue,
+                                     cost_bytes=cost, what=f"{field_prefix or 'this '}segmentation"):
             with self.state.metrics.time_stage("decode", timings):
                 rgb = frames.decode_color(request.image, f"{field_prefix}image", self.state.settings.max_pixels)
             with self.state.metrics.time_stage("inference", timings):
@@ -182,7 +223,8 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
 
         with futures.ThreadPoolExecutor(window, thread_name_prefix="matmap-segstream") as pool:
             try:
-                for index, request in enumerate(request_iterator):
+                requests = streams.timed_requests(request_iterator, context, self.state.settings.stream_read_timeout_s)
+                for index, request in enumerate(requests):
                     pending.append((index, request, pool.submit(
                         self._segment, request, context, field_prefix=f"requests[{index}].", wait_beyond_queue=True,
                         stream=window > 1)))

@@ -13,7 +13,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import secrets
 import threading
 import time
@@ -25,8 +24,10 @@ import numpy as np
 from google.protobuf import json_format
 
 from matmap.v1 import mapping_pb2
-from service.errors import AlreadyExists, FailedPrecondition, Internal, InvalidArgument, NotFound, ResourceExhausted
+from service import snapshots
+from service.errors import AlreadyExists, FailedPrecondition, InvalidArgument, NotFound, ResourceExhausted
 from service.idempotency import FrameLedger
+from service.snapshots import SnapshotLimits
 from service.validation import SESSION_ID_RE
 
 log = logging.getLogger(__name__)
@@ -68,6 +69,7 @@ class Session:
     lock: threading.Lock = field(default_factory=threading.Lock)
     closed: bool = False
     ledger: FrameLedger = field(default_factory=FrameLedger)  # processed frame sequences (idempotency)
+    last_snapshot: tuple = ()           # (snapshot id, bytes, sha256) of its latest save
 
     def touch(self) -> None:
         self.last_used_ns = _now_ns()
@@ -98,7 +100,7 @@ class SessionManager:
 
     def __init__(self, class_names: list[str], *, max_sessions: int, session_ttl_s: float,
                  snapshot_dir: Path, snapshot_on_evict: bool = True,
-                 on_change: Callable[[], None] | None = None) -> None:
+                 on_change: Callable[[], None] | None = None, snapshot_limits: SnapshotLimits | None = None) -> None:
         self.class_names = list(class_names)
         self.max_sessions = max_sessions
         self.session_ttl_s = session_ttl_s
@@ -107,6 +109,8 @@ class SessionManager:
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()
         self._on_change = on_change or (lambda: None)
+        self.snapshot_limits = snapshot_limits or SnapshotLimits()
+        self.shutdown_failures: dict[str, str] = {}   # snapshot_all: session id (or "manifest") -> why
 
     # ------------------------------------------------------------------ lifecycle
     def _build(self, config: mapping_pb2.SessionConfig, voxel_map: Any = None,
@@ -194,13 +198,13 @@ class SessionManager:
     def save(self, session: Session) -> tuple[str, int, str]:
         with session.lock:
             snapshot_id = self._save_locked(session)
-        meta = json.loads((self.snapshot_dir / f"{snapshot_id}.json").read_text())
-        return snapshot_id, int(meta["bytes"]), meta["sha256"]
+            _, size, sha = session.last_snapshot
+        return snapshot_id, size, sha
 
     def _save_locked(self, session: Session) -> str:
         """Caller holds session.lock."""
         snapshot_id = new_id()
-        self.snapshot_dir.mkdir(parents=True, exist_ok=True)
+        snapshots.make_dirs(self.snapshot_dir)
         data = session.voxel_map.to_bytes()
         sha = hashlib.sha256(data).hexdigest()
         meta = {
@@ -209,12 +213,14 @@ class SessionManager:
             "frames_received": session.frames_received, "saved_unix_ns": _now_ns(), "bytes": len(data),
             "sha256": sha, "classes": self.class_names,
             "last_pose": None if session.last_keyframe_pose is None else session.last_keyframe_pose.reshape(-1).tolist(),
+            "ledger": session.ledger.to_json(),   # retries after a resume are still recognised
         }
         _atomic_write(self.snapshot_dir / f"{snapshot_id}.map", data)
         _atomic_write(self.snapshot_dir / f"{snapshot_id}.json", json.dumps(meta, indent=1).encode())
         # Written last: the pointer only ever names a complete snapshot.
-        self._latest_path(session.session_id).parent.mkdir(exist_ok=True)
+        snapshots.make_dirs(self._latest_path(session.session_id).parent)
         _atomic_write(self._latest_path(session.session_id), json.dumps({"snapshot_id": snapshot_id}).encode())
+        session.last_snapshot = (snapshot_id, len(data), sha)
         log.info("session saved", extra={"fields": {"session": session.session_id, "snapshot": snapshot_id,
                                                     "bytes": len(data)}})
         return snapshot_id
@@ -224,52 +230,50 @@ class SessionManager:
 
     def latest_snapshot(self, session_id: str) -> str:
         """Id of the newest snapshot of a session id (NOT_FOUND when it was never saved)."""
-        try:
-            return str(json.loads(self._latest_path(session_id).read_text())["snapshot_id"])
-        except FileNotFoundError:
-            raise NotFound(f"session_id {session_id}: no snapshot of this session") from None
-        except (OSError, ValueError, KeyError) as exc:
-            raise FailedPrecondition(f"session_id {session_id}: unreadable snapshot pointer ({exc})") from exc
+        return snapshots.read_pointer(self._latest_path(session_id), session_id)  # an id, never a path
 
     def load(self, snapshot_id: str, owner: str, requested_id: str = "") -> Session:
         """A new session from a snapshot of the same owner (others get NOT_FOUND). With no
         snapshot_id, the latest snapshot of requested_id (resume after a pod moved)."""
-        if not snapshot_id:
+        # Snapshots are untrusted input (service.snapshots): ids only, sizes before reading,
+        # every field checked against the data and this server's limits.
+        via_pointer = not snapshot_id
+        if via_pointer:
             if not requested_id:
                 raise InvalidArgument("snapshot_id", "is required unless session_id names a saved session")
             snapshot_id = self.latest_snapshot(requested_id)
         meta_path = self.snapshot_dir / f"{snapshot_id}.json"
         map_path = self.snapshot_dir / f"{snapshot_id}.map"
-        try:
-            meta = json.loads(meta_path.read_text())
-        except FileNotFoundError:
-            raise NotFound(f"snapshot_id {snapshot_id}: no such snapshot") from None
-        except (OSError, ValueError) as exc:
-            raise FailedPrecondition(f"snapshot_id {snapshot_id}: unreadable metadata ({exc})") from exc
-        if meta.get("owner") != owner:
+        meta = snapshots.read_meta(meta_path, snapshot_id)
+        if meta["owner"] != owner:
             raise NotFound(f"snapshot_id {snapshot_id}: no such snapshot")
-        if meta.get("classes") != self.class_names:
+        if via_pointer and meta["session_id"] != requested_id:
+            raise FailedPrecondition(f"session_id {requested_id}: its snapshot pointer names snapshot {snapshot_id} "
+                                     f"of another session; refused")
+        if meta["classes"] != self.class_names:
             raise FailedPrecondition(f"snapshot_id {snapshot_id}: saved with other classes than this model's")
+        limits = self.snapshot_limits
+        config = snapshots.session_config(meta, snapshot_id, self.class_names, limits)
+        try:
+            ledger = FrameLedger.from_json(meta.get("ledger"))
+        except ValueError as exc:
+            raise FailedPrecondition(f"snapshot_id {snapshot_id}: metadata {exc}") from None
         self._check_capacity(requested_id)
+        data = snapshots.read_map_bytes(map_path, meta, snapshot_id, limits)
+        from mapper.persistence import SnapshotError, map_from_bytes
         try:
-            data = map_path.read_bytes()
-        except OSError as exc:
-            raise FailedPrecondition(f"snapshot_id {snapshot_id}: map file unreadable ({exc})") from exc
-        if hashlib.sha256(data).hexdigest() != meta.get("sha256"):
-            raise FailedPrecondition(f"snapshot_id {snapshot_id}: checksum mismatch (corrupt snapshot)")
-        _, voxel_map_mod = _mapper()
-        from mapper.persistence import SnapshotError
-        try:
-            voxel_map = voxel_map_mod.SemanticVoxelMap.from_bytes(data)
+            voxel_map = map_from_bytes(data, max_voxels=int(config.max_voxels) or None)
         except SnapshotError as exc:
             raise FailedPrecondition(f"snapshot_id {snapshot_id}: {exc}") from exc
-        config = json_format.ParseDict(meta["config"], mapping_pb2.SessionConfig())
+        del data
+        snapshots.check_map_matches(voxel_map, config, snapshot_id, self.class_names)
         last_pose = None if meta.get("last_pose") is None else np.asarray(meta["last_pose"], np.float64).reshape(4, 4)
         # Odometry resumes from the last integrated pose, so new frames land in the same frame.
         _, intrinsics, tracker, tsdf = self._build(config, voxel_map, last_pose)
         session = Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker, tsdf,
                           frames_integrated=int(meta.get("frames_integrated", 0)),
-                          frames_received=int(meta.get("frames_received", 0)), last_keyframe_pose=last_pose)
+                          frames_received=int(meta.get("frames_received", 0)), last_keyframe_pose=last_pose,
+                          ledger=ledger)
         return self._insert(session)
 
     # ------------------------------------------------------------------ housekeeping
@@ -290,8 +294,10 @@ class SessionManager:
                 if self.snapshot_on_evict:
                     try:
                         snapshot = self._save_locked(session)
-                    except Exception:  # keep evicting the others; the log says why
-                        log.exception("snapshot on eviction failed", extra={"fields": {"session": session.session_id}})
+                    except Exception as exc:  # noqa: BLE001 - never drop a map that is not saved
+                        log.error("snapshot on eviction failed: the idle session stays in memory (retried at the "
+                                  "next sweep)", extra={"fields": {"session": session.session_id, "error": str(exc)}})
+                        continue
                 session.closed = True
                 with self._lock:
                     self._sessions.pop(session.session_id, None)
@@ -306,35 +312,40 @@ class SessionManager:
 
     def snapshot_all(self) -> dict[str, str]:
         """Shutdown: snapshot every session; returns session_id -> snapshot_id (also written to
-        `<snapshot_dir>/shutdown-<unix_ns>.json` so an operator can find them)."""
+        `<snapshot_dir>/shutdown-<unix_ns>.json` so an operator can find them). Never raises:
+        what could not be saved is in `shutdown_failures` (session id or "manifest" -> why)."""
         with self._lock:
             sessions = list(self._sessions.values())
         saved: dict[str, str] = {}
+        self.shutdown_failures = {}  # never raises: the drain must go on and the process exit
         for session in sessions:
             try:
                 with session.lock:
                     saved[session.session_id] = self._save_locked(session)
-            except Exception:
-                log.exception("snapshot at shutdown failed", extra={"fields": {"session": session.session_id}})
+            except Exception as exc:  # noqa: BLE001 - recorded; the server exits non-zero
+                self.shutdown_failures[session.session_id] = str(exc)
+                log.error("snapshot at shutdown failed: this session's map is lost",
+                          extra={"fields": {"session": session.session_id, "error": str(exc)}})
         if saved:
             manifest = {"saved_unix_ns": _now_ns(),
                         "sessions": [{"session_id": sid, "owner": s.owner, "snapshot_id": saved[sid]}
                                      for s in sessions if (sid := s.session_id) in saved]}
-            _atomic_write(self.snapshot_dir / f"shutdown-{_now_ns()}.json", json.dumps(manifest, indent=1).encode())
+            try:
+                _atomic_write(self.snapshot_dir / f"shutdown-{_now_ns()}.json", json.dumps(manifest, indent=1).encode())
+            except Exception as exc:  # noqa: BLE001 - the snapshots exist; only the index of them is missing
+                self.shutdown_failures["manifest"] = str(exc)
+                log.error("shutdown manifest not written (the snapshots were; resume_session still finds them)",
+                          extra={"fields": {"error": str(exc)}})
         return saved
+
+    def clean_temp_files(self, older_than_s: float = snapshots.STALE_TMP_S) -> list[Path]:
+        """Remove temp files of saves a crash interrupted (start-up, sweeper)."""
+        return snapshots.clean_temp_files(self.snapshot_dir, older_than_s)
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    try:
-        with tmp.open("wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except OSError as exc:
-        tmp.unlink(missing_ok=True)
-        raise Internal(f"cannot write snapshot {path.name}: {exc}") from exc
+    """service.snapshots.write_atomic: storage failures become FAILED_PRECONDITION / UNAVAILABLE."""
+    snapshots.write_atomic(path, data)
 
 
 def valid_requested_id(value: str, field: str = "session_id") -> str:
