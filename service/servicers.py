@@ -15,8 +15,8 @@ import threading
 import time
 from collections import deque
 from concurrent import futures
-from dataclasses import dataclass, field
 from contextlib import contextmanager
+from dataclasses import dataclass, field
 from typing import Callable, Optional
 
 import grpc
@@ -50,13 +50,13 @@ class ServiceState:
     load_error: str = ""
     ready: threading.Event = field(default_factory=threading.Event)
     draining: bool = False
-
     map_limiter: Optional[Limiter] = None           # map calls: query, export, save, load, create, close
     quotas: Optional[admission.Quotas] = None       # per-client calls and streams, open streams
     memory: Optional[budgets.MemoryLedger] = None   # set once the model is loaded (capacity after it)
 
     def client_key(self, context) -> str:
         return admission.client_key(context, self.settings.tokens)
+
     def require_engine(self) -> SegmenterEngine:
         if self.engine is None or not self.ready.is_set():
             raise Unavailable("model not loaded yet" + (f": {self.load_error}" if self.load_error else ""))
@@ -102,12 +102,12 @@ def _rpc(name: str) -> Callable:
             if exc is not None and abort:
                 context.abort(code, message)
 
-        if inspect.isgeneratorfunction(method):
         def quota(self, context):
             """The per-client call (and stream) quota, held for the whole call (service.admission)."""
             quotas = self.state.quotas
             return quotas.call(name, self.state.client_key(context)) if quotas is not None else _no_quota()
 
+        if inspect.isgeneratorfunction(method):
             @functools.wraps(method)
             def stream_wrapper(self, request, context):
                 t0 = time.perf_counter()
@@ -141,12 +141,12 @@ def _rpc(name: str) -> Callable:
     return decorate
 
 
-def _timings(values: dict[str, float], t0: float) -> segmentation_pb2.StageTimings:
 @contextmanager
 def _no_quota():
     yield
 
 
+def _timings(values: dict[str, float], t0: float) -> segmentation_pb2.StageTimings:
     return segmentation_pb2.StageTimings(decode_ms=values.get("decode_ms", 0.0),
                                          inference_ms=values.get("inference_ms", 0.0),
                                          integration_ms=values.get("integration_ms", 0.0),
@@ -162,7 +162,6 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
         s = self.state.settings
         return (options.working_width or s.working_width, options.working_height or s.working_height)
 
-    def _segment(self, request: segmentation_pb2.SegmentRequest, context, *, field_prefix: str = "",
     def segment_cost(self, image, options: segmentation_pb2.SegmentOptions, field_prefix: str,
                      message_bytes: int, *, probabilities: bool = False, options_field: str = "options") -> int:
         """The working-size budget, then the call's memory estimate (refused over max_request_bytes)."""
@@ -173,6 +172,7 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
         return budgets.check_request(f"{field_prefix or 'this '}segmentation", cost, self.state.settings,
                                      "send a smaller image or ask for a smaller working size")
 
+    def _segment(self, request: segmentation_pb2.SegmentRequest, context, *, field_prefix: str = "",
                  wait_beyond_queue: bool = False, stream: bool = False) -> segmentation_pb2.SegmentResponse:
         engine = self.state.require_engine()
         t0 = time.perf_counter()
@@ -182,9 +182,9 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
             raise FailedPrecondition(f"{field_prefix}options.disable_crf: this model directory has no fcn.onnx")
         if not request.HasField("image"):
             raise InvalidArgument(f"{field_prefix}image", "required")
-        _check_deadline(context, "decode")
         cost = self.segment_cost(request.image, request.options, field_prefix, request.ByteSize(),
                                  probabilities=request.options.return_probabilities)
+        _check_deadline(context, "decode")
         # Admission before decoding: a refused call costs no decode CPU.
         with self.state.limiter.slot(_time_remaining(context), wait_beyond_queue=wait_beyond_queue,
                                      cost_bytes=cost, what=f"{field_prefix or 'this '}segmentation"):
