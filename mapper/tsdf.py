@@ -23,6 +23,8 @@ class FramePlan:
     ext: object        # open3d.core.Tensor 4x4 world-to-camera
     coords: object     # open3d.core.Tensor [B, 3] block coordinates
     new_blocks: int    # how many of coords the grid does not hold yet
+    capacity_after: int  # block slots allocated after it: Open3D doubles its hash map while
+    #                      size + len(coords) exceeds the capacity (existing blocks count too)
 
 
 class DenseGeometry:
@@ -61,8 +63,18 @@ class DenseGeometry:
         ext = o3c.Tensor(np.linalg.inv(pose))
         coords = self.grid.compute_unique_block_coordinates(depth, k, ext, 1000.0, self.max_depth, self.trunc)
         _, found = self.grid.hashmap().find(coords)
-        new = int(coords.shape[0]) - int(found.to(o3c.int64).sum().item())
-        return FramePlan(depth, k, ext, coords, new)
+        touched = int(coords.shape[0])
+        new = touched - int(found.to(o3c.int64).sum().item())
+        hashmap = self.grid.hashmap()
+        capacity = max(1, int(hashmap.capacity()))
+        while int(hashmap.size()) + touched > capacity:
+            capacity *= 2
+        return FramePlan(depth, k, ext, coords, new, capacity)
+
+    @property
+    def capacity(self) -> int:
+        """Allocated block slots (memory follows the capacity, ~83 KiB per slot, not the blocks)."""
+        return int(self.grid.hashmap().capacity())
 
     def integrate(self, depth_m: np.ndarray, rgb: np.ndarray, intrinsics: Intrinsics, camera_to_world,
                   plan: "FramePlan | None" = None) -> None:

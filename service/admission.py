@@ -75,17 +75,13 @@ class Quotas:
 
     @contextmanager
     def call(self, rpc: str, key: str) -> Iterator[None]:
-        """Hold one call (and one stream for streaming RPCs) of client `key` for the body."""
+        """Hold one unary call, or one stream, of client `key` for the body. Streams count only
+        against the stream quotas, so a client's open streams never block its unary calls."""
         if rpc in FREE_RPCS:
             yield
             return
         stream = rpc in STREAM_RPCS
         with self._lock:
-            calls = self._calls.get(key, 0)
-            if calls >= self.max_calls:
-                raise self._reject("client_calls", f"this client ({key}) already has {calls} calls in flight "
-                                   f"(max_calls_per_client={self.max_calls}, MATMAP_MAX_CALLS_PER_CLIENT); "
-                                   "wait for one to finish")
             if stream:
                 streams = self._streams.get(key, 0)
                 if streams >= self.max_streams:
@@ -96,17 +92,24 @@ class Quotas:
                     raise self._reject("open_streams", f"{self._open_streams} streams are open on this server "
                                        f"(max_open_streams={self.max_open_streams}, MATMAP_MAX_OPEN_STREAMS); "
                                        "retry with backoff")
-                self._streams[key] = self._streams.get(key, 0) + 1
+                self._streams[key] = streams + 1
                 self._open_streams += 1
-            self._calls[key] = calls + 1
+            else:
+                calls = self._calls.get(key, 0)
+                if calls >= self.max_calls:
+                    raise self._reject("client_calls", f"this client ({key}) already has {calls} calls in flight "
+                                       f"(max_calls_per_client={self.max_calls}, MATMAP_MAX_CALLS_PER_CLIENT); "
+                                       "wait for one to finish")
+                self._calls[key] = calls + 1
         try:
             yield
         finally:
             with self._lock:
-                self._drop(self._calls, key)
                 if stream:
                     self._drop(self._streams, key)
                     self._open_streams -= 1
+                else:
+                    self._drop(self._calls, key)
 
     @staticmethod
     def _drop(table: dict[str, int], key: str) -> None:

@@ -40,9 +40,12 @@ QUERY_VOXEL_ANSWER_BYTES = 600
 EXPORT_BYTES_PER_VOXEL = 300
 PLY_BYTES_PER_VOXEL = 28
 NPZ_BYTES_PER_VOXEL_PER_CLASS = 4
-# Open3D TSDF (mapper.tsdf): a 16^3 block of float32 tsdf + weight + rgb = 80 KiB; the block
-# hash map doubles when it grows, so a session reserves twice its block cap
-TSDF_BYTES_PER_BLOCK = 16 ** 3 * 20
+# Open3D TSDF (mapper.tsdf): a 16^3 block of float32 tsdf + weight + rgb = 80 KiB, measured 83-85
+# KiB per slot of the block hash map, whose capacity (not its size) is what is allocated: it
+# doubles whenever size + the blocks a frame touches exceed it (touching existing blocks
+# counts), and a doubling briefly holds old + new buffers. A session's grid may grow to
+# tsdf_capacity_limit(max_tsdf_blocks) slots and reserves 1.5x that.
+TSDF_BYTES_PER_BLOCK = 16 ** 3 * 22
 TSDF_BYTES_PER_PIXEL = 48          # uint16 depth copy, Open3D images, frustum block coordinates
 ODOMETRY_BYTES_PER_PIXEL = 120     # Open3D RGB-D odometry: image pyramids, gradients, vertex maps
 MESH_BYTES_PER_BLOCK = 16 ** 3 * 24  # marching cubes over a block: vertices, colours, triangles
@@ -119,10 +122,18 @@ def frame_bytes(settings, num_classes: int, message_bytes: int, color_pixels: in
     return cost
 
 
+def tsdf_capacity_limit(max_blocks: int) -> int:
+    """Most block slots a TSDF grid may allocate: the power of two >= 2 * max_blocks, so that a
+    grid holding max_blocks can still take a frame touching as many again."""
+    return 1 << max(0, (2 * max_blocks - 1).bit_length())
+
+
 def session_bytes(max_voxels: int, *, tsdf_blocks: int = 0, depth_pixels: int = 0, odometry: bool = False) -> int:
-    """What a session may grow to: its map at the voxel cap, its TSDF at the block cap (twice:
-    the hash map doubles), the odometry tracker's previous frame."""
-    cost = MAP_BYTES_PER_VOXEL * max_voxels + 2 * TSDF_BYTES_PER_BLOCK * tsdf_blocks
+    """What a session may grow to: its map at the voxel cap, its TSDF grid at its capacity limit
+    (1.5x: a doubling holds both buffers), the odometry tracker's previous frame."""
+    cost = MAP_BYTES_PER_VOXEL * max_voxels
+    if tsdf_blocks:
+        cost += 3 * TSDF_BYTES_PER_BLOCK * tsdf_capacity_limit(tsdf_blocks) // 2
     if odometry:
         cost += 16 * depth_pixels
     return cost

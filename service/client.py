@@ -124,8 +124,13 @@ class MatmapClient:
             metadata.append((SESSION_HEADER, session_id))
         return metadata
 
-    def _kw(self, session_id: Optional[str] = None, timeout_s: Optional[float] = None) -> dict:
-        return {"metadata": self._metadata(session_id), "timeout": timeout_s if timeout_s is not None else self.timeout_s}
+    def _kw(self, session_id: Optional[str] = None, timeout_s: Optional[float] = None, *,
+            stream: bool = False) -> dict:
+        """Call options. `timeout_s` (default: the client's) is a deadline for the whole call, so
+        streams get none unless one is given: a mapping stream may run for hours (the server
+        ends idle streams itself after stream_read_timeout_s)."""
+        default = None if stream else self.timeout_s
+        return {"metadata": self._metadata(session_id), "timeout": timeout_s if timeout_s is not None else default}
 
     def close(self) -> None:
         self.channel.close()
@@ -178,7 +183,7 @@ class MatmapClient:
                        **options: Any) -> Iterator[Segmentation]:
         """Segment a stream of images; results come back in order."""
         requests = (self.segment_request(image, sequence=i, **options) for i, image in enumerate(images))
-        for response in self.segmentation.StreamSegment(requests, **self._kw(None, timeout_s)):
+        for response in self.segmentation.StreamSegment(requests, **self._kw(None, timeout_s, stream=True)):
             yield _segmentation(response)
 
     def model_info(self) -> segmentation_pb2.ModelInfo:
@@ -255,7 +260,7 @@ class MatmapClient:
                 rgb, depth, pose = item[:3]
                 sequence = item[3] if len(item) > 3 else self.next_sequence(session_id)
                 yield self.frame_request(session_id, rgb, depth, camera_to_world=pose, sequence=sequence, **kw)
-        return self.mapping.IntegrateFrames(requests(), **self._kw(session_id, timeout_s))
+        return self.mapping.IntegrateFrames(requests(), **self._kw(session_id, timeout_s, stream=True))
 
     def query(self, session_id: str, request: mapping_pb2.QueryRegionRequest) -> mapping_pb2.QueryRegionResponse:
         request.session_id = session_id
@@ -281,13 +286,14 @@ class MatmapClient:
         return self.query(session_id, mapping_pb2.QueryRegionRequest(point=_vec(xyz), **kw))
 
     def export_map(self, session_id: str, format: str = "points_ply", *, path: Optional[Path] = None,
-                   chunk_bytes: int = 0) -> bytes:
-        """The exported file's bytes (also written to `path` if given); checks offsets/total."""
+                   chunk_bytes: int = 0, timeout_s: Optional[float] = None) -> bytes:
+        """The exported file's bytes (also written to `path` if given); checks offsets/total.
+        A stream: no deadline unless timeout_s is given (a large map over a slow link takes long)."""
         data = bytearray()
         total = None
         for chunk in self.mapping.ExportMap(mapping_pb2.ExportMapRequest(
                 session_id=session_id, format=_EXPORT_FORMATS[format], chunk_bytes=chunk_bytes),
-                **self._kw(session_id)):
+                **self._kw(session_id, timeout_s, stream=True)):
             if chunk.offset != len(data):
                 raise IOError(f"export chunk at offset {chunk.offset}, expected {len(data)}")
             data += chunk.data

@@ -107,7 +107,8 @@ class Settings(BaseSettings):
                                        "answered within this")
     # Per-client quotas, keyed on the client identity (service.admission.client_key)
     max_sessions_per_client: int = Field(16, gt=0, description="open sessions of one client")
-    max_calls_per_client: int = Field(8, gt=0, description="calls of one client in flight (streams included)")
+    max_calls_per_client: int = Field(8, gt=0, description="unary calls of one client in flight (its streams count "
+                                      "against max_streams_per_client)")
     max_streams_per_client: int = Field(8, gt=0, description="open streams of one client")
     # Operations
     log_level: str = "INFO"

@@ -12,8 +12,7 @@ no longer active (client cancelled, deadline passed) is not fused; a frame with 
 """
 from __future__ import annotations
 
-import io
-import tempfile
+import functools
 import time
 from collections import deque
 from concurrent import futures
@@ -25,7 +24,7 @@ import cv2
 import numpy as np
 
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, types_pb2
-from service import auth, frames, idempotency, validation
+from service import auth, budgets, exports, frames, idempotency, streams, validation
 from service.errors import (DOMAIN_ERRORS, Cancelled, DeadlineExceeded, FailedPrecondition, InvalidArgument,
                             MatmapError, NotFound, ResourceExhausted, domain_error)
 from service.inference import SegmentResult
@@ -33,7 +32,7 @@ from service.servicers import (SegmentationServicer, ServiceState, _check_deadli
                                _timings)
 from service.sessions import Session, valid_requested_id
 
-MAX_QUERY_VOXELS = 500_000          # QueryRegion return_voxels cap (ExportMap has no cap)
+MAX_QUERY_VOXELS = 500_000          # default of Settings.max_query_voxels (QueryRegion return_voxels cap)
 MIN_CHUNK_BYTES = 1024
 
 
@@ -49,6 +48,7 @@ class _PreparedFrame:
     depth_m: Optional[np.ndarray] = None  # float32 [h, w] metres at the session's intrinsics size
     fingerprint: str = ""                 # of the request when frame.sequence != 0 (idempotency)
     duplicate: Optional[mapping_pb2.IntegrateFrameResponse] = None  # already processed: the first answer
+    cost: int = 0                         # memory estimate (service.budgets), held with the admission slot
 
 
 class MappingServicer(mapping_pb2_grpc.MappingServicer):
@@ -66,6 +66,11 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             raise InvalidArgument(field, f"disagrees with the {auth.SESSION_HEADER} header ({header!r}); "
                                          "the balancer routes on that header")
         return self.state.require_sessions().get(session_id, self._owner(context))
+
+    def _map_slot(self, context, cost: int = 0, what: str = "this call"):
+        """A slot of the map-call limiter (max_concurrent_map_requests + max_map_queue) holding the
+        call's memory estimate: queries, exports, snapshots, session create/load/close."""
+        return self.state.map_limiter.slot(_time_remaining(context), cost_bytes=cost, what=what)
 
     def _refresh_gauges(self) -> None:
         sessions = self.state.sessions
@@ -102,7 +107,23 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             prepared.fingerprint = idempotency.fingerprint(request)
             prepared.duplicate = session.ledger.lookup(request.frame.sequence, prepared.fingerprint,
                                                        f"{prefix}frame.sequence")
+        if prepared.duplicate is None:
+            prepared.cost = self._frame_cost(session, request, prefix)
         return prepared
+
+    def _frame_cost(self, session: Session, request: mapping_pb2.IntegrateFrameRequest, prefix: str) -> int:
+        """The working-size budget, then the frame's memory estimate (refused over max_request_bytes)."""
+        s, config = self.state.settings, session.config
+        width, height = self.segmentation.working_size(request.segment_options)
+        budgets.check_working_size(width, height, s, f"{prefix}segment_options")
+        k = config.intrinsics
+        cost = budgets.frame_bytes(
+            s, self.state.engine.num_classes, request.ByteSize(), budgets.image_pixels(request.frame.color, s.max_pixels),
+            k.width * k.height, width * height, stride=int(config.pixel_stride or 1),
+            max_voxels=int(config.max_voxels), map_bytes=int(session.voxel_map.stats().bytes),
+            tsdf=session.tsdf is not None, odometry=session.tracker is not None)
+        return budgets.check_request(f"{prefix or 'this '}frame", cost, s,
+                                     "send smaller images, raise config.pixel_stride or ask for a smaller working size")
 
     def _decode(self, prepared: _PreparedFrame, timings: dict[str, float]) -> None:
         """Decode and check both images (inside the admission slot; still before any change)."""
@@ -157,7 +178,8 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
 
     def _segment_in_slot(self, prepared: _PreparedFrame, context, timings: dict[str, float], stream: bool):
         _check_deadline(context, "decode")
-        with self.state.limiter.slot(_time_remaining(context), wait_beyond_queue=True):
+        with self.state.limiter.slot(_time_remaining(context), wait_beyond_queue=True, cost_bytes=prepared.cost,
+                                     what=f"{prepared.prefix}frame"):
             return self._segment_frame(prepared, context, timings, stream=stream)
 
     def _integrate_locked(self, session: Session, prepared: _PreparedFrame, result: SegmentResult,
@@ -180,19 +202,35 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         if not tracked or (config.keyframes_only and not keyframe):
             response.integrated = False
             return
+        tsdf_plan = self._tsdf_plan(session, prepared, camera_to_world)  # refused before any map changes
         # Last point of no return: a call whose deadline passed leaves the map as it was.
         _check_deadline(context, "integration")
         stats = session.voxel_map.integrate_frame(
             prepared.depth_m, result.probs, session.intrinsics, camera_to_world, color=rgb_at_depth,
             min_depth=config.min_depth_m, max_depth=config.max_depth_m, stride=int(config.pixel_stride))
         if session.tsdf is not None:
-            session.tsdf.integrate(prepared.depth_m, rgb_at_depth, session.intrinsics, camera_to_world)
+            session.tsdf.integrate(prepared.depth_m, rgb_at_depth, session.intrinsics, camera_to_world, plan=tsdf_plan)
         session.frames_integrated += 1
         session.last_keyframe_pose = camera_to_world
         session.touch()
         response.integrated = True
         response.points_integrated = int(stats.points)
         response.voxels_updated = int(stats.voxels_updated)
+
+    def _tsdf_plan(self, session: Session, prepared: _PreparedFrame, camera_to_world: np.ndarray):
+        """The frame's TSDF blocks, refused (RESOURCE_EXHAUSTED) when the session would pass
+        max_tsdf_blocks: a moving camera must not grow the dense grid by gigabytes."""
+        if session.tsdf is None:
+            return None
+        plan = session.tsdf.plan(prepared.depth_m, session.intrinsics, camera_to_world)
+        held, cap = session.tsdf.blocks, self.state.settings.max_tsdf_blocks
+        if held + plan.new_blocks > cap or plan.capacity_after > budgets.tsdf_capacity_limit(cap):
+            raise ResourceExhausted(
+                f"{prepared.prefix}frame: would add {plan.new_blocks} TSDF blocks to the {held} this session holds "
+                f"(touching {int(plan.coords.shape[0])}), over max_tsdf_blocks={cap} (MATMAP_MAX_TSDF_BLOCKS, "
+                f"~85 KiB each); nothing was integrated. Lower config.max_depth_m, or export the mesh and "
+                f"continue in a new session")
+        return plan
 
     # --------------------------------------------------------------------------- RPCs
     @_rpc("CreateSession")
@@ -208,7 +246,9 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         config = validation.session_config(request.config, max_pixels=s.max_pixels,
                                            max_voxels_cap=s.default_max_voxels,
                                            num_classes=self.state.engine.num_classes)
-        session = sessions.create(config, self._owner(context), requested)
+        with self._map_slot(context):
+            session = sessions.create(config, self._owner(context), requested,
+                                      quota_key=self.state.client_key(context))
         self._refresh_gauges()
         return session.info()
 
@@ -220,7 +260,8 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         if prepared.duplicate is not None:  # a retry of a processed frame: the first answer again
             return prepared.duplicate
         _check_deadline(context, "decode")
-        with self.state.limiter.slot(_time_remaining(context)):  # one slot: decode, inference, fusion
+        with self.state.limiter.slot(_time_remaining(context), cost_bytes=prepared.cost,
+                                     what="this frame"):  # one slot: decode, inference, fusion
             result, rgb_at_depth = self._segment_frame(prepared, context, timings)
             response = self._fuse(prepared, result, rgb_at_depth, context, timings, t0)
         self._refresh_gauges()
@@ -258,22 +299,30 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
 
         with futures.ThreadPoolExecutor(window, thread_name_prefix="matmap-stream") as pool:
             try:
-                for index, request in enumerate(request_iterator):
-                    if index >= limit:
-                        raise ResourceExhausted(f"more than {limit} frames in one IntegrateFrames call")
-                    t0 = time.perf_counter()
-                    timings: dict[str, float] = {}
-                    try:
-                        prepared = self._prepare(request, context, f"requests[{index}].")
-                    except DOMAIN_ERRORS as exc:
-                        while pending:  # the frames before a refused one still count
+                requests = streams.timed_requests(request_iterator, context, self.state.settings.stream_read_timeout_s)
+                try:
+                    for index, request in enumerate(requests):
+                        if index >= limit:
+                            raise ResourceExhausted(f"more than {limit} frames in one IntegrateFrames call "
+                                                    "(max_stream_frames, MATMAP_MAX_STREAM_FRAMES); open a new stream")
+                        t0 = time.perf_counter()
+                        timings: dict[str, float] = {}
+                        try:
+                            prepared = self._prepare(request, context, f"requests[{index}].")
+                        except DOMAIN_ERRORS as exc:
+                            while pending:  # the frames before a refused one still count
+                                finish(pending.popleft())
+                            raise self._stream_error(exc, index, request, summary) from None
+                        future = None if prepared.duplicate is not None else \
+                            pool.submit(self._segment_in_slot, prepared, context, timings, window > 1)
+                        pending.append((index, request, prepared, timings, t0, future))
+                        if len(pending) >= max(2, window):  # fuse the oldest while the others segment
                             finish(pending.popleft())
-                        raise self._stream_error(exc, index, request, summary) from None
-                    future = None if prepared.duplicate is not None else \
-                        pool.submit(self._segment_in_slot, prepared, context, timings, window > 1)
-                    pending.append((index, request, prepared, timings, t0, future))
-                    if len(pending) >= max(2, window):  # fuse the oldest while the others segment
+                except streams.StreamIdle as exc:  # the frames received before it went quiet still count
+                    while pending:
                         finish(pending.popleft())
+                    exc.message = f"{summary.frames_integrated} earlier frames stay integrated: {exc.message}"
+                    raise
                 while pending:
                     finish(pending.popleft())
             finally:
@@ -296,11 +345,25 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         kind, kwargs = validation.region(request)
         method = {"box": "query_aabb", "oriented_box": "query_obb", "sphere": "query_sphere",
                   "point": "query_point"}[kind]
-        with session.lock:
-            answer = getattr(session.voxel_map, method)(
-                **kwargs, min_observations=int(request.min_observations),
-                min_confidence=float(request.min_confidence), return_voxels=request.return_voxels)
-        return region_response(answer, request.return_voxels)
+        s = self.state.settings
+        # Priced before any work: the voxels the region can hold (at most the map's), the listed ones.
+        bound = int(min(len(session.voxel_map), budgets.region_voxels(kind, kwargs, session.config.voxel_size_m)))
+        listed = min(bound, s.max_query_voxels) if request.return_voxels else 0
+        cost = budgets.check_request("this query", budgets.query_bytes(bound, voxels_returned=listed), s,
+                                     "query a smaller region")
+        query = functools.partial(getattr(session.voxel_map, method), **kwargs,
+                                  min_observations=int(request.min_observations),
+                                  min_confidence=float(request.min_confidence))
+        with self._map_slot(context, cost, "this query"):
+            with session.lock:
+                answer = query(return_voxels=False)  # count first: voxels are listed only under the cap
+                if request.return_voxels and answer.voxel_count > s.max_query_voxels:
+                    raise ResourceExhausted(
+                        f"return_voxels: the region holds {answer.voxel_count} voxels, over max_query_voxels="
+                        f"{s.max_query_voxels} (MATMAP_MAX_QUERY_VOXELS); query a smaller region or use ExportMap")
+                if request.return_voxels and answer.voxel_count:
+                    answer = query(return_voxels=True)
+            return region_response(answer, request.return_voxels, s.max_query_voxels)
 
     @_rpc("ExportMap")
     def ExportMap(self, request, context):
@@ -312,18 +375,32 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         fmt = request.format or mapping_pb2.POINTS_PLY
         if fmt not in mapping_pb2.ExportFormat.values():
             raise InvalidArgument("format", f"unknown value {request.format}")
-        with session.lock:
-            data = export_bytes(session, fmt, self.state.engine.palette)
+        s, name = self.state.settings, mapping_pb2.ExportFormat.Name(fmt)
+        voxels = len(session.voxel_map)
+        file_bytes, peak = budgets.export_bytes(fmt, voxels, self.state.engine.num_classes,
+                                                session.tsdf.blocks if session.tsdf is not None else 0)
+        if file_bytes > s.max_export_bytes:
+            raise ResourceExhausted(f"format {name}: the file would be ~{file_bytes >> 20} MiB ({voxels} voxels), "
+                                    f"over max_export_bytes={s.max_export_bytes >> 20} MiB (MATMAP_MAX_EXPORT_BYTES); "
+                                    "query regions instead, or lower config.max_voxels")
+        budgets.check_request(f"this {name} export", peak, s, "query regions instead, or lower config.max_voxels")
+        with self._map_slot(context, peak, f"this {name} export"):
+            data = exports.export_bytes(session, fmt, self.state.engine.palette)  # the lock only to copy
+            self.state.memory.hold(len(data))  # the file stays in memory while it streams
         total = len(data)
-        for offset in range(0, max(total, 1), chunk):
-            piece = data[offset:offset + chunk]
-            yield mapping_pb2.ExportChunk(data=piece, offset=offset, total_bytes=total,
-                                          last=offset + chunk >= total)
+        try:
+            for offset in range(0, max(total, 1), chunk):
+                piece = data[offset:offset + chunk]
+                yield mapping_pb2.ExportChunk(data=piece, offset=offset, total_bytes=total,
+                                              last=offset + chunk >= total)
+        finally:
+            self.state.memory.release_call(total)
 
     @_rpc("SaveSession")
     def SaveSession(self, request, context):
         session = self._session(request.session_id, context)
-        snapshot_id, size, sha = self.state.sessions.save(session)
+        with self._map_slot(context, 2 * int(session.voxel_map.stats().bytes), "this snapshot"):
+            snapshot_id, size, sha = self.state.sessions.save(session)
         return mapping_pb2.SaveSessionResponse(snapshot_id=snapshot_id, bytes=size, sha256=sha)
 
     @_rpc("LoadSession")
@@ -332,14 +409,18 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         if request.snapshot_id or not request.session_id:
             validation.snapshot_id(request.snapshot_id)
         requested = valid_requested_id(request.session_id)
-        session = sessions.load(request.snapshot_id, self._owner(context), requested)
+        with self._map_slot(context):  # the session's own reservation is taken in sessions.load
+            session = sessions.load(request.snapshot_id, self._owner(context), requested,
+                                    quota_key=self.state.client_key(context))
         self._refresh_gauges()
         return session.info()
 
     @_rpc("CloseSession")
     def CloseSession(self, request, context):
         session = self._session(request.session_id, context)
-        snapshot = self.state.sessions.close(session.session_id, session.owner, save=request.save)
+        cost = 2 * int(session.voxel_map.stats().bytes) if request.save else 0
+        with self._map_slot(context, cost, "this snapshot"):  # waits for the session's in-flight frame
+            snapshot = self.state.sessions.close(session.session_id, session.owner, save=request.save)
         self._refresh_gauges()
         return mapping_pb2.CloseSessionResponse(snapshot_id=snapshot)
 
@@ -361,7 +442,7 @@ def _check_active(context) -> None:
     raise Cancelled("the client cancelled the call before integration; the frame was not fused")
 
 
-def region_response(answer: Any, with_voxels: bool) -> mapping_pb2.QueryRegionResponse:
+def region_response(answer: Any, with_voxels: bool, max_voxels: int = MAX_QUERY_VOXELS) -> mapping_pb2.QueryRegionResponse:
     """mapper RegionAnswer -> QueryRegionResponse (classes sorted by voxel count)."""
     response = mapping_pb2.QueryRegionResponse(
         voxel_count=int(answer.voxel_count),
@@ -376,8 +457,8 @@ def region_response(answer: Any, with_voxels: bool) -> mapping_pb2.QueryRegionRe
     if with_voxels and answer.voxels is not None:
         voxels = answer.voxels
         count = len(voxels.labels)
-        if count > MAX_QUERY_VOXELS:
-            raise ResourceExhausted(f"return_voxels: {count} voxels exceed {MAX_QUERY_VOXELS}; use ExportMap")
+        if count > max_voxels:  # counted before the voxels were built (QueryRegion); kept as a guard
+            raise ResourceExhausted(f"return_voxels: {count} voxels exceed max_query_voxels={max_voxels}; use ExportMap")
         centers = np.asarray(voxels.centers, np.float64)
         labels = np.asarray(voxels.labels)
         confidence = np.asarray(voxels.confidence, np.float32)
@@ -387,38 +468,3 @@ def region_response(answer: Any, with_voxels: bool) -> mapping_pb2.QueryRegionRe
                                 label=int(labels[i]), confidence=float(confidence[i]),
                                 observations=int(observations[i]))
     return response
-
-
-def export_bytes(session: Session, fmt: int, palette) -> bytes:
-    """The whole file of one export format (caller holds the session lock)."""
-    voxel_map = session.voxel_map
-    if fmt == mapping_pb2.VOXELS_NPZ:
-        return voxels_npz(voxel_map)
-    if fmt == mapping_pb2.MESH_PLY and session.tsdf is None:
-        raise FailedPrecondition("format MESH_PLY: this session has no TSDF (create it with config.enable_tsdf)")
-    with tempfile.TemporaryDirectory(prefix="matmap-export-") as tmp:
-        path = Path(tmp) / "map.ply"
-        if fmt == mapping_pb2.MESH_PLY:  # TSDF mesh, vertices coloured by the material map
-            session.tsdf.export_mesh_ply(path, voxel_map, palette)
-        else:
-            voxel_map.export_ply(path, palette=palette)
-        return path.read_bytes()
-
-
-def voxels_npz(voxel_map: Any) -> bytes:
-    """Raw voxels as an .npz: coords int32 [N,3] (voxel indices; centre = (coords + 0.5) *
-    voxel_size_m), centers float32 [N,3] m, labels uint8 [N], confidence float32 [N],
-    observations uint16 [N], colors uint8 [N,3], log_probs float32 [N,C] (log posteriors),
-    classes, voxel_size_m."""
-    arrays = voxel_map.voxel_arrays()
-    payload = {
-        "coords": np.asarray(voxel_map.store.coords(), np.int32),
-        "centers": arrays.centers, "labels": arrays.labels, "confidence": arrays.confidence,
-        "observations": arrays.observations, "colors": arrays.colors,
-        "log_probs": np.log(np.maximum(arrays.probabilities, np.finfo(np.float32).tiny)).astype(np.float32),
-        "classes": np.asarray(list(voxel_map.class_names)),
-        "voxel_size_m": np.asarray(voxel_map.voxel_size_m),
-    }
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **payload)
-    return buffer.getvalue()

@@ -9,10 +9,13 @@ calls, let in-flight calls finish within drain_grace_s, snapshot every session, 
 with an ERROR log line naming the lost sessions when a snapshot or the manifest cannot be written).
 
 Threading: grpc's synchronous server runs each call on a worker thread; onnxruntime and the
-numpy-heavy mapper release the GIL, so there is no event loop to block. The pool holds
-max_concurrent_requests + max_queue + 32 workers (streams, health, cheap calls) and grpc
-refuses calls beyond that with RESOURCE_EXHAUSTED as a last line of defence behind the
-admission limiter (service.limiter).
+numpy-heavy mapper release the GIL, so there is no event loop to block. The pool is sized by
+service.admission.worker_threads: everything the admission limits can let in (open streams,
+inference and map calls running and queued) plus spare_threads, so health checks,
+reflection and GetModelInfo always find a thread; grpc's own maximum_concurrent_rpcs (which
+refuses every call, health included) is only a far-away backstop. Connections are bounded by
+keepalive, max idle and max age (`server_options`); client streams by a read timeout
+(service.streams).
 """
 from __future__ import annotations
 
@@ -30,7 +33,7 @@ from grpc_reflection.v1alpha import reflection
 
 from mapper.kernels import warm_up as warm_mapper_kernels
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, segmentation_pb2, segmentation_pb2_grpc
-from service import logs
+from service import admission, budgets, logs
 from service.auth import AuthInterceptor
 from service.config import Settings
 from service.inference import SegmenterEngine
@@ -61,24 +64,65 @@ def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:
             ("grpc.max_send_message_length", max_message_bytes)]
 
 
+def server_options(settings: Settings) -> list[tuple[str, int]]:
+    """Connection limits (grpc core channel arguments): pings find dead peers, idle
+    connections are closed, old ones are asked to reconnect (GOAWAY) and cut after a grace."""
+    ms = lambda seconds: int(seconds * 1000)  # noqa: E731
+    options = channel_options(settings.max_message_bytes) + [
+        ("grpc.so_reuseport", 0),
+        ("grpc.keepalive_time_ms", ms(settings.keepalive_time_s)),
+        ("grpc.keepalive_timeout_ms", ms(settings.keepalive_timeout_s)),
+        ("grpc.http2.max_pings_without_data", 0),
+        # clients may ping every 10 s (grpc's default client keepalive is off; 10 s is generous)
+        ("grpc.http2.min_ping_interval_without_data_ms", 10_000),
+    ]
+    if settings.max_connection_idle_s:
+        options.append(("grpc.max_connection_idle_ms", ms(settings.max_connection_idle_s)))
+    if settings.max_connection_age_s:
+        options += [("grpc.max_connection_age_ms", ms(settings.max_connection_age_s)),
+                    ("grpc.max_connection_age_grace_ms", ms(settings.max_connection_age_grace_s))]
+    return options
+
+
+def warn_if_insecure(settings: Settings) -> bool:
+    """Log a warning when the server listens beyond loopback without client authentication
+    (only possible with allow_insecure_remote, which the container image sets); True if so."""
+    if not settings.insecure_remote:
+        return False
+    log.warning("insecure remote access", extra={"fields": {
+        "host": settings.host, "metrics_host": settings.metrics_host,
+        "why": "allow_insecure_remote is set and no client authentication is configured: any peer that "
+               "reaches these ports can list, export and close every session; configure MATMAP_AUTH_TOKENS "
+               "(and TLS), or keep the ports on a private network (docs/security.md)"}})
+    return True
+
+
 class MatmapServer:
     def __init__(self, settings: Settings, *, engine_factory: Optional[EngineFactory] = None) -> None:
         self.settings = settings
         self.metrics = Metrics()
-        self.limiter = Limiter(settings.max_concurrent_requests, settings.max_queue, self.metrics)
-        self.state = ServiceState(settings=settings, metrics=self.metrics, limiter=self.limiter)
+        # The memory ledger's capacity is set once the model is loaded (budget minus the RSS then).
+        self.memory = budgets.MemoryLedger(0)
+        self.limiter = Limiter(settings.max_concurrent_requests, settings.max_queue, self.metrics,
+                               memory=self.memory)
+        self.map_limiter = Limiter(settings.max_concurrent_map_requests, settings.max_map_queue, self.metrics,
+                                   settings=("max_concurrent_map_requests", "max_map_queue"), memory=self.memory,
+                                   publish=False)
+        self.state = ServiceState(settings=settings, metrics=self.metrics, limiter=self.limiter,
+                                  map_limiter=self.map_limiter, quotas=admission.Quotas(settings, self.metrics),
+                                  memory=self.memory)
         self._engine_factory = engine_factory or default_engine_factory
         self.health = health.HealthServicer(experimental_non_blocking=True,
                                             experimental_thread_pool=futures.ThreadPoolExecutor(max_workers=2))
         for name in ("",) + SERVICE_NAMES:
             self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
-        workers = settings.max_concurrent_requests + settings.max_queue + 32
+        workers = admission.worker_threads(settings)
         tokens = settings.tokens
         self.grpc_server = grpc.server(
             futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="matmap-rpc"),
             interceptors=[AuthInterceptor(tokens)] if tokens else [],
-            options=channel_options(settings.max_message_bytes) + [("grpc.so_reuseport", 0)],
-            maximum_concurrent_rpcs=workers)
+            options=server_options(settings),
+            maximum_concurrent_rpcs=4 * workers)  # backstop only: admission refuses long before
         segmentation = SegmentationServicer(self.state)
         segmentation_pb2_grpc.add_SegmentationServicer_to_server(segmentation, self.grpc_server)
         mapping_pb2_grpc.add_MappingServicer_to_server(MappingServicer(self.state, segmentation), self.grpc_server)
@@ -109,10 +153,14 @@ class MatmapServer:
         self.grpc_server.start()
         if self.settings.metrics_port:
             self.metrics_port = self.metrics.serve_http(self.settings.metrics_host, self.settings.metrics_port)
-        log.info("listening", extra={"fields": {"port": self.port, "metrics_port": self.metrics_port,
+        log.info("listening", extra={"fields": {"host": self.settings.host, "port": self.port,
+                                                "metrics_host": self.settings.metrics_host,
+                                                "metrics_port": self.metrics_port,
                                                 "tls": self.settings.tls_enabled,
                                                 "mtls": self.settings.tls_client_ca_file is not None,
-                                                "auth": bool(self.settings.tokens)}})
+                                                "auth": bool(self.settings.tokens),
+                                                "threads": admission.worker_threads(self.settings)}})
+        warn_if_insecure(self.settings)
         try:  # temp files of saves a crash interrupted (old enough not to be another replica's)
             clean_temp_files(Path(self.settings.snapshot_dir))
         except OSError as exc:
@@ -128,8 +176,10 @@ class MatmapServer:
         t0 = time.perf_counter()
         try:
             engine = self._engine_factory(self.settings)
+            rss_before_warmup = budgets.process_rss_bytes()
             warm_s = engine.warmup((self.settings.working_width, self.settings.working_height)) \
                 if self.settings.warmup else 0.0
+            warm_bytes = max(0, budgets.process_rss_bytes() - rss_before_warmup)
             # the mapper's numba kernels: ~1 s from the cache, ~40 s when they must compile; done
             # here so the first IntegrateFrame does not pay it (health stays NOT_SERVING meanwhile)
             mapper_warm_s = warm_mapper_kernels() if self.settings.warmup else 0.0
@@ -137,9 +187,12 @@ class MatmapServer:
             self.state.load_error = f"{type(exc).__name__}: {exc}"
             log.exception("model load failed", extra={"fields": {"model_dir": str(self.settings.model_dir)}})
             return
+        self._size_memory_budget(warm_bytes)
         self.state.sessions = SessionManager(
             engine.classes, max_sessions=self.settings.max_sessions, session_ttl_s=self.settings.session_ttl_s,
             snapshot_dir=self.settings.snapshot_dir, snapshot_on_evict=self.settings.snapshot_on_evict,
+            max_sessions_per_client=self.settings.max_sessions_per_client, memory=self.memory,
+            price=self._session_price,
             snapshot_limits=SnapshotLimits(max_bytes=self.settings.max_snapshot_bytes,
                                            max_voxels=self.settings.default_max_voxels,
                                            max_pixels=self.settings.max_pixels))
@@ -152,6 +205,31 @@ class MatmapServer:
         log.info("model ready", extra={"fields": {"load_s": round(time.perf_counter() - t0, 3),
                                                   "warmup_s": round(warm_s, 3),
                                                   "mapper_warmup_s": round(mapper_warm_s, 3), "arch": engine.arch}})
+
+    def _size_memory_budget(self, warm_bytes: int) -> None:
+        """Capacity of the memory ledger: the budget minus what the process holds with the model
+        loaded and warmed (its arenas stay allocated)."""
+        s = self.settings
+        budget = s.memory_budget_bytes or budgets.default_memory_budget()
+        baseline = budgets.process_rss_bytes()
+        self.memory.capacity = max(0, budget - baseline)
+        fields = {"memory_budget_bytes": budget, "baseline_rss_bytes": baseline,
+                  "ledger_capacity_bytes": self.memory.capacity,
+                  "warmup_rss_bytes": warm_bytes}
+        log.info("memory budget", extra={"fields": fields})
+        if self.memory.capacity < s.max_request_bytes:
+            log.warning("memory budget below max_request_bytes", extra={"fields": {
+                **fields, "max_request_bytes": s.max_request_bytes,
+                "why": "calls estimated above the capacity are refused; raise memory_budget_bytes"}})
+
+    def _session_price(self, config) -> int:
+        """A session's memory reservation: its maximum size (service.budgets.session_bytes)."""
+        from matmap.v1 import mapping_pb2
+        k = config.intrinsics
+        return budgets.session_bytes(int(config.max_voxels),
+                                     tsdf_blocks=self.settings.max_tsdf_blocks if config.enable_tsdf else 0,
+                                     depth_pixels=k.width * k.height,
+                                     odometry=config.pose_source == mapping_pb2.ODOMETRY)
 
     def wait_ready(self, timeout_s: float | None = None) -> bool:
         return self.state.ready.wait(timeout_s)

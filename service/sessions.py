@@ -1,8 +1,12 @@
 """Mapping sessions: one `mapper.voxel_map.SemanticVoxelMap` per robot session.
 
 * ids are 128-bit random (secrets.token_hex(16)) or client-chosen in the same format;
-* every session has an owner (the client identity of its auth token); another owner gets
-  NOT_FOUND, exactly as for an id that does not exist, so ids cannot be probed;
+* every session has an owner (the client identity of its auth token) and ids live in the
+  owner's namespace: another owner's id answers exactly as a free one (NOT_FOUND, and
+  CreateSession with it succeeds in the caller's own namespace), so ids cannot be probed;
+* per-client quota (`max_sessions_per_client`, keyed on the caller's quota key) and a memory
+  reservation per session (its maximum size, `price(config)`, held in the server's
+  MemoryLedger until it closes), both checked before the map is built;
 * a per-session lock makes frames of one session integrate one at a time, in order;
 * idle sessions older than `session_ttl_s` are snapshotted (if configured) and evicted;
 * snapshots are `<snapshot_dir>/<snapshot_id>.map` (the mapper's `to_bytes()`) plus a
@@ -68,6 +72,8 @@ class Session:
     last_keyframe_pose: Optional[np.ndarray] = None
     lock: threading.Lock = field(default_factory=threading.Lock)
     closed: bool = False
+    quota_key: str = ""                 # whose per-client session quota it counts against
+    reserved_bytes: int = 0             # its memory reservation in the server's MemoryLedger
     ledger: FrameLedger = field(default_factory=FrameLedger)  # processed frame sequences (idempotency)
     last_snapshot: tuple = ()           # (snapshot id, bytes, sha256) of its latest save
 
@@ -100,13 +106,18 @@ class SessionManager:
 
     def __init__(self, class_names: list[str], *, max_sessions: int, session_ttl_s: float,
                  snapshot_dir: Path, snapshot_on_evict: bool = True,
-                 on_change: Callable[[], None] | None = None, snapshot_limits: SnapshotLimits | None = None) -> None:
+                 on_change: Callable[[], None] | None = None, max_sessions_per_client: int | None = None,
+                 memory: Any = None, price: Callable[[mapping_pb2.SessionConfig], int] | None = None,
+                 snapshot_limits: SnapshotLimits | None = None) -> None:
         self.class_names = list(class_names)
         self.max_sessions = max_sessions
+        self.max_sessions_per_client = max_sessions_per_client or max_sessions
+        self.memory = memory                # service.budgets.MemoryLedger | None
+        self.price = price or (lambda config: 0)
         self.session_ttl_s = session_ttl_s
         self.snapshot_dir = Path(snapshot_dir)
         self.snapshot_on_evict = snapshot_on_evict
-        self._sessions: dict[str, Session] = {}
+        self._sessions: dict[tuple[str, str], Session] = {}   # (owner, session id) -> session
         self._lock = threading.Lock()
         self._on_change = on_change or (lambda: None)
         self.snapshot_limits = snapshot_limits or SnapshotLimits()
@@ -138,33 +149,67 @@ class SessionManager:
 
     def _insert(self, session: Session) -> Session:
         with self._lock:
-            if session.session_id in self._sessions:
-                raise AlreadyExists(f"session_id {session.session_id} is already in use")
-            if len(self._sessions) >= self.max_sessions:
-                raise ResourceExhausted(f"session limit reached ({self.max_sessions}); close a session first")
-            self._sessions[session.session_id] = session
+            self._check_capacity_locked(session.owner, session.session_id, session.quota_key)
+            self._sessions[(session.owner, session.session_id)] = session
         self._on_change()
         log.info("session created", extra={"fields": {"session": session.session_id, "owner": session.owner}})
         return session
 
-    def _check_capacity(self, requested_id: str) -> None:
+    def _check_capacity_locked(self, owner: str, requested_id: str, quota_key: str) -> None:
+        if requested_id and (owner, requested_id) in self._sessions:
+            raise AlreadyExists(f"session_id {requested_id} is already in use")
+        if len(self._sessions) >= self.max_sessions:
+            raise ResourceExhausted(f"session limit reached ({self.max_sessions}, max_sessions, "
+                                    "MATMAP_MAX_SESSIONS); close a session first")
+        mine = sum(1 for s in self._sessions.values() if s.quota_key == quota_key)
+        if mine >= self.max_sessions_per_client:
+            raise ResourceExhausted(f"this client ({quota_key or owner}) already has {mine} open sessions "
+                                    f"(max_sessions_per_client="
+                                    f"{self.max_sessions_per_client}, MATMAP_MAX_SESSIONS_PER_CLIENT); "
+                                    "close one first")
+
+    def _check_capacity(self, owner: str, requested_id: str, quota_key: str = "") -> None:
         """Cheap early refusal before building a map (the insert re-checks under the lock)."""
         with self._lock:
-            if requested_id and requested_id in self._sessions:
-                raise AlreadyExists(f"session_id {requested_id} is already in use")
-            if len(self._sessions) >= self.max_sessions:
-                raise ResourceExhausted(f"session limit reached ({self.max_sessions}); close a session first")
+            self._check_capacity_locked(owner, requested_id, quota_key)
 
-    def create(self, config: mapping_pb2.SessionConfig, owner: str, requested_id: str = "") -> Session:
+    def _reserve(self, config: mapping_pb2.SessionConfig) -> int:
+        """The session's memory reservation (RESOURCE_EXHAUSTED when the budget cannot hold it)."""
+        cost = int(self.price(config))
+        if self.memory is not None and cost:
+            self.memory.reserve_session(cost)
+        return cost
+
+    def _unreserve(self, cost: int) -> None:
+        if self.memory is not None and cost:
+            self.memory.release_session(cost)
+
+    def _admit(self, session_factory: Callable[[], Session], config: mapping_pb2.SessionConfig) -> Session:
+        """Reserve memory, build the session, insert it; the reservation is returned on failure."""
+        cost = self._reserve(config)
+        try:
+            session = session_factory()
+            session.reserved_bytes = cost
+            return self._insert(session)
+        except BaseException:
+            self._unreserve(cost)
+            raise
+
+    def create(self, config: mapping_pb2.SessionConfig, owner: str, requested_id: str = "", *,
+               quota_key: str = "") -> Session:
         """`config` must already be validated (service.validation.session_config)."""
-        self._check_capacity(requested_id)
-        voxel_map, intrinsics, tracker, tsdf = self._build(config)
-        return self._insert(Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker, tsdf))
+        self._check_capacity(owner, requested_id, quota_key)
+
+        def build() -> Session:
+            voxel_map, intrinsics, tracker, tsdf = self._build(config)
+            return Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker, tsdf,
+                           quota_key=quota_key)
+        return self._admit(build, config)
 
     def get(self, session_id: str, owner: str) -> Session:
         with self._lock:
-            session = self._sessions.get(session_id)
-        if session is None or session.owner != owner:
+            session = self._sessions.get((owner, session_id))
+        if session is None:
             raise NotFound(f"session_id {session_id}: no such session")
         session.touch()
         return session
@@ -180,7 +225,8 @@ class SessionManager:
             snapshot = self._save_locked(session) if save else ""
             session.closed = True
         with self._lock:
-            self._sessions.pop(session_id, None)
+            self._sessions.pop((owner, session_id), None)
+        self._unreserve(session.reserved_bytes)
         self._on_change()
         log.info("session closed", extra={"fields": {"session": session_id, "snapshot": snapshot}})
         return snapshot
@@ -218,21 +264,24 @@ class SessionManager:
         _atomic_write(self.snapshot_dir / f"{snapshot_id}.map", data)
         _atomic_write(self.snapshot_dir / f"{snapshot_id}.json", json.dumps(meta, indent=1).encode())
         # Written last: the pointer only ever names a complete snapshot.
-        snapshots.make_dirs(self._latest_path(session.session_id).parent)
-        _atomic_write(self._latest_path(session.session_id), json.dumps({"snapshot_id": snapshot_id}).encode())
+        latest = self._latest_path(session.session_id, session.owner)
+        snapshots.make_dirs(latest.parent)
+        _atomic_write(latest, json.dumps({"snapshot_id": snapshot_id}).encode())
         session.last_snapshot = (snapshot_id, len(data), sha)
         log.info("session saved", extra={"fields": {"session": session.session_id, "snapshot": snapshot_id,
                                                     "bytes": len(data)}})
         return snapshot_id
 
-    def _latest_path(self, session_id: str) -> Path:
-        return self.snapshot_dir / "latest" / f"{session_id}.json"
+    def _latest_path(self, session_id: str, owner: str) -> Path:
+        """Per owner (session ids are per owner): <snapshot_dir>/latest/<sha256(owner)[:32]>/<id>.json."""
+        owner_dir = hashlib.sha256(owner.encode()).hexdigest()[:32]
+        return self.snapshot_dir / "latest" / owner_dir / f"{session_id}.json"
 
-    def latest_snapshot(self, session_id: str) -> str:
-        """Id of the newest snapshot of a session id (NOT_FOUND when it was never saved)."""
-        return snapshots.read_pointer(self._latest_path(session_id), session_id)  # an id, never a path
+    def latest_snapshot(self, session_id: str, owner: str) -> str:
+        """Id of the newest snapshot of the owner's session id (NOT_FOUND when it was never saved)."""
+        return snapshots.read_pointer(self._latest_path(session_id, owner), session_id)  # an id, never a path
 
-    def load(self, snapshot_id: str, owner: str, requested_id: str = "") -> Session:
+    def load(self, snapshot_id: str, owner: str, requested_id: str = "", *, quota_key: str = "") -> Session:
         """A new session from a snapshot of the same owner (others get NOT_FOUND). With no
         snapshot_id, the latest snapshot of requested_id (resume after a pod moved)."""
         # Snapshots are untrusted input (service.snapshots): ids only, sizes before reading,
@@ -241,7 +290,7 @@ class SessionManager:
         if via_pointer:
             if not requested_id:
                 raise InvalidArgument("snapshot_id", "is required unless session_id names a saved session")
-            snapshot_id = self.latest_snapshot(requested_id)
+            snapshot_id = self.latest_snapshot(requested_id, owner)
         meta_path = self.snapshot_dir / f"{snapshot_id}.json"
         map_path = self.snapshot_dir / f"{snapshot_id}.map"
         meta = snapshots.read_meta(meta_path, snapshot_id)
@@ -258,7 +307,7 @@ class SessionManager:
             ledger = FrameLedger.from_json(meta.get("ledger"))
         except ValueError as exc:
             raise FailedPrecondition(f"snapshot_id {snapshot_id}: metadata {exc}") from None
-        self._check_capacity(requested_id)
+        self._check_capacity(owner, requested_id, quota_key)
         data = snapshots.read_map_bytes(map_path, meta, snapshot_id, limits)
         from mapper.persistence import SnapshotError, map_from_bytes
         try:
@@ -268,13 +317,15 @@ class SessionManager:
         del data
         snapshots.check_map_matches(voxel_map, config, snapshot_id, self.class_names)
         last_pose = None if meta.get("last_pose") is None else np.asarray(meta["last_pose"], np.float64).reshape(4, 4)
-        # Odometry resumes from the last integrated pose, so new frames land in the same frame.
-        _, intrinsics, tracker, tsdf = self._build(config, voxel_map, last_pose)
-        session = Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker, tsdf,
-                          frames_integrated=int(meta.get("frames_integrated", 0)),
-                          frames_received=int(meta.get("frames_received", 0)), last_keyframe_pose=last_pose,
-                          ledger=ledger)
-        return self._insert(session)
+
+        def build() -> Session:
+            # Odometry resumes from the last integrated pose, so new frames land in the same frame.
+            _, intrinsics, tracker, tsdf = self._build(config, voxel_map, last_pose)
+            return Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker, tsdf,
+                           frames_integrated=int(meta.get("frames_integrated", 0)),
+                           frames_received=int(meta.get("frames_received", 0)), last_keyframe_pose=last_pose,
+                           quota_key=quota_key, ledger=ledger)
+        return self._admit(build, config)
 
     # ------------------------------------------------------------------ housekeeping
     def evict_idle(self, now_ns: int | None = None) -> list[str]:
@@ -300,7 +351,8 @@ class SessionManager:
                         continue
                 session.closed = True
                 with self._lock:
-                    self._sessions.pop(session.session_id, None)
+                    self._sessions.pop((session.owner, session.session_id), None)
+                self._unreserve(session.reserved_bytes)
                 evicted.append(session.session_id)
                 log.info("session evicted (idle)", extra={"fields": {"session": session.session_id,
                                                                      "snapshot": snapshot}})

@@ -23,6 +23,10 @@ T = TypeVar("T")
 _END = object()
 
 
+class StreamIdle(DeadlineExceeded):
+    """No complete message within stream_read_timeout_s (the messages before it were fine)."""
+
+
 def gone(context) -> Exception | None:
     """Cancelled / DeadlineExceeded when the call is no longer active (client cancelled, deadline
     passed), else None."""
@@ -64,7 +68,7 @@ def timed_requests(request_iterator: Iterable[T], context, timeout_s: float) -> 
             try:
                 ok, item = out.get(timeout=timeout_s)
             except queue.Empty:
-                raise DeadlineExceeded(
+                raise StreamIdle(
                     f"no complete message for {timeout_s:g} s after message {index} (stream_read_timeout_s, "
                     "MATMAP_STREAM_READ_TIMEOUT_S); send messages more often or open a new stream") from None
             if not ok:
