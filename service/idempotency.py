@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import base64
 import hashlib
+import struct
+import zlib
 from typing import Optional
 
 from matmap.v1 import mapping_pb2
@@ -35,10 +37,19 @@ WINDOW = 256  # frames remembered per session (~250 B each)
 
 
 def fingerprint(request: mapping_pb2.IntegrateFrameRequest) -> str:
-    """What makes two requests "the same frame": frame (images, timestamp, sequence), pose and
-    segment options (return_labels may differ between a call and its retry)."""
+    """What makes two requests "the same frame": both images (size, encoding, scale, length and
+    CRC-32 of the pixel bytes), timestamp, sequence, pose and segment options (return_labels may
+    differ between a call and its retry). CRC-32, not a cryptographic hash, over the megabytes:
+    ~1 ms for a 540x960 RGB-D frame instead of ~7 (it catches a reused sequence; a client forging
+    a collision could only hurt its own session)."""
     digest = hashlib.blake2b(digest_size=16)
-    for part in (request.frame, request.camera_to_world, request.segment_options):
+    frame = request.frame
+    for image in (frame.color, frame.depth):
+        data = image.data
+        digest.update(struct.pack("<IIid QI", image.width, image.height, image.encoding, image.depth_scale,
+                                  len(data), zlib.crc32(data)))
+    digest.update(struct.pack("<qQ", frame.timestamp_ns, frame.sequence))
+    for part in (request.camera_to_world, request.segment_options):
         digest.update(part.SerializeToString(deterministic=True))
         digest.update(b"\x00")
     return digest.hexdigest()
