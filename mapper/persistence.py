@@ -114,7 +114,7 @@ def map_from_bytes(data: bytes, *, max_voxels: int | None = None):
         _check_consistent(arrays, vmap)
     except SnapshotError:
         raise
-    except (KeyError, ValueError, TypeError, OverflowError, UnicodeDecodeError) as exc:
+    except (KeyError, ValueError, TypeError, OverflowError, UnicodeDecodeError, RecursionError) as exc:
         raise SnapshotError(f"map snapshot header is invalid: {type(exc).__name__}: {exc}") from None
     voxels = int(arrays["yz"].shape[0])
     for limit, what in ((vmap.max_voxels, "its own max_voxels"), (max_voxels, "this reader's limit")):

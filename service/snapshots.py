@@ -163,7 +163,7 @@ def read_pointer(path: Path, session_id: str) -> str:
     data = _read(path, MAX_POINTER_BYTES, what)
     try:
         pointer = json.loads(data)
-    except ValueError as exc:
+    except (ValueError, RecursionError) as exc:  # RecursionError: "[[[[..." nested past the stack
         raise FailedPrecondition(f"{what} is not JSON ({exc})") from None
     snapshot_id = pointer.get("snapshot_id") if isinstance(pointer, dict) else None
     if not isinstance(snapshot_id, str) or not SNAPSHOT_ID_RE.match(snapshot_id):
@@ -178,7 +178,7 @@ def read_meta(path: Path, snapshot_id: str) -> dict:
     data = _read(path, MAX_META_BYTES, f"{what}: metadata")
     try:
         meta = json.loads(data)
-    except ValueError as exc:
+    except (ValueError, RecursionError) as exc:
         raise FailedPrecondition(f"{what}: metadata is not JSON ({exc})") from None
     if not isinstance(meta, dict):
         raise FailedPrecondition(f"{what}: metadata is not a JSON object")

@@ -111,6 +111,7 @@ def test_a_pointer_to_another_sessions_snapshot_is_refused(client, folder):
     (b"{not json", "not JSON"),
     (b"[1, 2]", "not a snapshot id"),
     (b"x" * 5000, "over the 4096-byte limit; not read"),
+    (b"[" * 4000, "not JSON"),   # nested past Python's stack: was a RecursionError (INTERNAL)
 ])
 def test_malformed_pointers_are_failed_precondition(client, folder, content, text):
     sid, _ = saved_session(client)
@@ -139,6 +140,7 @@ def _edit_meta(folder, snapshot, edit) -> None:
                                               "cy": 30}), "config.intrinsics.fx"),
     (lambda m: m.update(config={"voxelSizeM": "thick"}), "not a SessionConfig"),
     (lambda m: m.update(ledger={"frames": "lots"}), "frame ledger"),
+    (lambda m: m.update(ledger={"frames": [[1, "a", "!!"]]}), "undecodable response"),
 ])
 def test_every_metadata_field_is_checked(server, client, folder, edit, text):
     _, snapshot = saved_session(client)

@@ -193,6 +193,13 @@ def test_every_header_field_is_checked_against_the_data(name, header_edit, paylo
         SemanticVoxelMap.from_bytes(data)
 
 
+def test_a_header_nested_past_the_parsers_stack_is_a_snapshot_error():
+    hdr = ("[" * 5000 + "]" * 5000).encode()   # was a RecursionError (INTERNAL at the service)
+    body = persistence.MAGIC + struct.pack("<II", 1, len(hdr)) + hdr
+    with pytest.raises(SnapshotError, match="RecursionError"):
+        SemanticVoxelMap.from_bytes(body + hashlib.sha256(body).digest())
+
+
 def test_the_readers_voxel_limit_and_a_round_trip_of_the_rewrite_helper():
     m = small_map()
     assert SemanticVoxelMap.from_bytes(rewrite(m.to_bytes())).to_bytes() == m.to_bytes()  # helper is faithful
