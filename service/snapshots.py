@@ -239,8 +239,8 @@ def session_config(meta: dict, snapshot_id: str, class_names: list[str],
     what = f"snapshot_id {snapshot_id}"
     try:
         stored = json_format.ParseDict(meta["config"], mapping_pb2.SessionConfig())
-    except json_format.ParseError as exc:
-        raise FailedPrecondition(f"{what}: metadata config is not a SessionConfig ({exc})") from None
+    except (json_format.ParseError, TypeError, ValueError, RecursionError) as exc:
+        raise FailedPrecondition(f"{what}: metadata config is not a SessionConfig ({str(exc)[:200]})") from None
     try:
         config = validation.session_config(stored, max_pixels=limits.max_pixels or 1 << 62,
                                            max_voxels_cap=limits.max_voxels or 1 << 62,
