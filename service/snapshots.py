@@ -196,7 +196,7 @@ def read_meta(path: Path, snapshot_id: str) -> dict:
     if not isinstance(classes, list) or not all(isinstance(c, str) for c in classes):
         raise bad("classes", "a list of strings")
     for key in ("bytes", "frames_integrated", "frames_received"):
-        value = meta.get(key, 0)
+        value = meta.get(key, 0 if key != "bytes" else None)  # the counters default to 0
         if not isinstance(value, int) or isinstance(value, bool) or value < 0:
             raise bad(key, "an integer >= 0")
     if not isinstance(meta.get("sha256"), str) or not SHA256_RE.match(meta["sha256"]):
