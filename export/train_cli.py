@@ -29,12 +29,17 @@ def _check_data(data: Path) -> None:
 
 
 def _quick_real(quick: bool) -> dict:
-    """RealContextConfig overrides of --quick."""
+    """RealContextConfig overrides of --quick: every phase 1 epoch of 2 iterations, tiny crops."""
     if not quick:
         return {}
-    return {"cls_size": 64, "cls_batch": 4, "cls_epochs": 1, "cls_iters": 2, "fcn_crop": 64, "fcn_batch": 2,
-            "fcn_epochs": 1, "fcn_iters": 2, "max_trashnet": 24, "max_smdra": 6, "max_real": 12,
-            "trashnet_per_class": 3, "real_backgrounds": 4}
+    from dataclasses import replace
+
+    from export.train.real import default_cls_phases, default_fcn_phases
+
+    return {"cls_size": 64, "cls_batch": 4, "fcn_crop": 64, "fcn_batch": 2, "max_trashnet": 24, "max_smdra": 6,
+            "max_real": 12, "trashnet_per_class": 3, "real_backgrounds": 4,
+            "cls_phases": tuple(replace(p, epochs=1, iters=2) for p in default_cls_phases()),
+            "fcn_phases": tuple(replace(p, epochs=1, iters=2) for p in default_fcn_phases())}
 
 
 def _quick_overrides(quick: bool):

@@ -40,6 +40,37 @@ from export.train.common import (History, Timer, get_logger, load_checkpoint, op
 CLS_STAGE, FCN_STAGE = "cls_real", "fcn_real"
 
 
+@dataclass(frozen=True)
+class Phase:
+    """One fine-tuning phase: its own checkpoint folder `out_dir/<name>/`, cosine schedule and
+    source shares; a phase starts from the previous phase's result."""
+    name: str
+    epochs: int
+    iters: int
+    lr: float
+    shares: dict
+    # FCN: cross-entropy averaged per sample, then over the batch, so a MINC patch (only its
+    # centre third labelled, 1/9 of its pixels) weighs as much as a densely labelled crop; False:
+    # averaged over every labelled pixel of the batch (MINC then gets ~1/9 of its share)
+    per_sample_loss: bool = False
+
+
+def default_cls_phases() -> tuple[Phase, ...]:
+    return (Phase(CLS_STAGE, 8, 80, 3e-4, {"trashnet": 0.4, "minc": 0.25, "kth": 0.15, "smdra": 0.15, "texture": 0.05}),
+            # a second warm restart, more TrashNet and MINC-2500 (phase 1 left TrashNet val at 92.6%
+            # and MINC-2500 val at 82.0%; KTH-TIPS val was at 100%)
+            Phase(CLS_STAGE + "_polish", 6, 80, 2e-4,
+                  {"trashnet": 0.5, "minc": 0.35, "kth": 0.05, "smdra": 0.07, "texture": 0.03}))
+
+
+def default_fcn_phases() -> tuple[Phase, ...]:
+    return (Phase(FCN_STAGE, 16, 60, 3e-4, {"smdra": 0.3, "heap": 0.2, "minc": 0.3, "kth": 0.2}),
+            # phase 1 reached 76.0% patch-centre accuracy on the MINC-2500 *calib* split (carpet 59%):
+            # its pixel-averaged loss gave MINC patches ~1/9 of their share; per-sample loss, more MINC
+            Phase(FCN_STAGE + "_2", 10, 60, 3e-4, {"smdra": 0.25, "heap": 0.15, "minc": 0.4, "kth": 0.2},
+                  per_sample_loss=True))
+
+
 @dataclass
 class RealContextConfig:
     data_root: Path
@@ -50,18 +81,11 @@ class RealContextConfig:
     frozen_blocks: int = 3
     cls_size: int = 192
     cls_batch: int = 16
-    cls_epochs: int = 8
-    cls_iters: int = 80
-    cls_lr: float = 3e-4
-    cls_shares: dict = field(default_factory=lambda: {"trashnet": 0.4, "minc": 0.25, "kth": 0.15,
-                                                      "smdra": 0.15, "texture": 0.05})
+    cls_phases: tuple = field(default_factory=default_cls_phases)
     fcn_crop: int = 224
     fcn_batch: int = 8
-    fcn_epochs: int = 16
-    fcn_iters: int = 60
-    fcn_lr: float = 3e-4
+    fcn_phases: tuple = field(default_factory=default_fcn_phases)
     backbone_lr_scale: float = 0.3
-    fcn_shares: dict = field(default_factory=lambda: {"smdra": 0.3, "heap": 0.2, "minc": 0.3, "kth": 0.2})
     real_backgrounds: int = 150       # per real source, for the heaps
     max_trashnet: int | None = None   # tests use a handful
     max_smdra: int | None = None
@@ -70,6 +94,16 @@ class RealContextConfig:
 
     def describe(self) -> dict:
         return {k: str(v) for k, v in asdict(self).items()}
+
+
+def per_sample_cross_entropy(scores: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """Pixel cross-entropy averaged over each sample's labelled pixels (255 ignored), then over
+    the samples that label any pixel."""
+    pixel = F.cross_entropy(scores, labels, ignore_index=IGNORE_INDEX, reduction="none")   # [N,H,W]
+    valid = (labels != IGNORE_INDEX).flatten(1).sum(1)
+    per_sample = pixel.flatten(1).sum(1) / valid.clamp_min(1)
+    keep = valid > 0
+    return per_sample[keep].mean() if keep.any() else pixel.sum() * 0.0
 
 
 def _batchnorm_eval(model: torch.nn.Module) -> None:
@@ -108,29 +142,36 @@ def _resume(path: Path, model, opt, rng, history: History, stage: str, iters: in
 
 
 def finetune_classifier(cfg: RealContextConfig, init=None):
-    """Returns the fine-tuned classifier (eval mode). init: a Classifier to start from (the staged
-    recipe's own); None: cfg.warm_start/classifier.onnx."""
+    """Every classifier phase in turn; returns the result (eval mode). init: a Classifier to start
+    from (the staged recipe's own); None: cfg.warm_start/classifier.onnx."""
     from export.models.from_onnx import classifier_from_onnx
 
-    rng = setup_torch(cfg.threads, cfg.seed)
-    out = cfg.out_dir / CLS_STAGE
-    log = get_logger(out)
     model = classifier_from_onnx(Path(cfg.warm_start) / "classifier.onnx") if init is None else init
+    for k, phase in enumerate(cfg.cls_phases):
+        model = _classifier_phase(cfg, model, phase, seed=cfg.seed + 10 * k)
+    return model
+
+
+def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
+    stage = phase.name
+    rng = setup_torch(cfg.threads, seed)
+    out = cfg.out_dir / phase.name
+    log = get_logger(out)
     freeze_early(model.backbone, cfg.frozen_blocks)
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.cls_lr, weight_decay=1e-4)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=phase.lr, weight_decay=1e-4)
     history = History(out)
     path = out / "classifier.pt"
-    start = _resume(path, model, opt, rng, history, CLS_STAGE, cfg.cls_iters, log)
-    if start >= cfg.cls_epochs:
-        log.info("%s: already trained (%d epochs), skipping", CLS_STAGE, start)
+    start = _resume(path, model, opt, rng, history, stage, phase.iters, log)
+    if start >= phase.epochs:
+        log.info("%s: already trained (%d epochs), skipping", stage, start)
         return model.eval()
     lab = ClassifierSamples.build(cfg.data_root, rng, size=cfg.cls_size, max_trashnet=cfg.max_trashnet)
     real = RealPhotos.load(cfg.data_root, max_per_source=cfg.max_real)
     entries = [(kind, i) for i, (kind, _, _) in enumerate(lab.entries)]
     entries += [("minc", i) for i in range(len(real.minc))] + [("kth", i) for i in range(len(real.kth))]
     labels = [e[2] for e in lab.entries] + [r[1] for r in real.minc] + [r[1] for r in real.kth]
-    probs = _source_weights([e[0] for e in entries], labels, cfg.cls_shares)
-    log.info("%s: warm start %s; %d lab entries, %d MINC-2500, %d KTH-TIPS train; config %s", CLS_STAGE,
+    probs = _source_weights([e[0] for e in entries], labels, phase.shares)
+    log.info("%s: warm start %s; %d lab entries, %d MINC-2500, %d KTH-TIPS train; config %s", stage,
              cfg.warm_start, len(lab.entries), len(real.minc), len(real.kth), cfg.describe())
 
     def draw(k: int) -> tuple[np.ndarray, int]:
@@ -142,47 +183,54 @@ def finetune_classifier(cfg: RealContextConfig, init=None):
             return dense_segmentation_sample(rgb, label, rng, crop=cfg.cls_size)[0], label
         return lab.draw(i, rng)
 
-    total, timer = cfg.cls_epochs * cfg.cls_iters, Timer()
-    for epoch in range(start, cfg.cls_epochs):
+    total, timer = phase.epochs * phase.iters, Timer()
+    for epoch in range(start, phase.epochs):
         model.train()
         _batchnorm_eval(model)
         running = []
-        bar = tqdm(range(cfg.cls_iters), desc=f"{CLS_STAGE} epoch {epoch + 1}/{cfg.cls_epochs}")
+        bar = tqdm(range(phase.iters), desc=f"{stage} epoch {epoch + 1}/{phase.epochs}")
         for it in bar:
             for g in opt.param_groups:
-                g["lr"] = cosine_lr(cfg.cls_lr, epoch * cfg.cls_iters + it, total)
+                g["lr"] = cosine_lr(phase.lr, epoch * phase.iters + it, total)
             batch = [draw(int(k)) for k in rng.choice(len(entries), size=cfg.cls_batch, p=probs)]
             x = to_batch([b[0] for b in batch])
             y = torch.tensor([b[1] for b in batch])
             loss = F.cross_entropy(model(x), y, label_smoothing=0.05)
-            optimizer_step(opt, loss, running=running, history=history, stage=CLS_STAGE, bar=bar)
+            optimizer_step(opt, loss, running=running, history=history, stage=stage, bar=bar)
         save_checkpoint(path, model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch + 1,
                         rng=rng.bit_generator.state, config=cfg.describe())
         history.save()
-        log.info("%s: epoch %d/%d mean loss %.4f, %.0f s so far", CLS_STAGE, epoch + 1, cfg.cls_epochs,
+        log.info("%s: epoch %d/%d mean loss %.4f, %.0f s so far", stage, epoch + 1, phase.epochs,
                  float(np.mean(running)), timer.seconds)
     return model.eval()
 
 
 def finetune_fcn(cfg: RealContextConfig, init=None):
-    """Returns the fine-tuned FCN-8s (T=0, eval mode). init: an FCN-8s Segmenter to start from;
-    None: cfg.warm_start/fcn.onnx."""
+    """Every FCN phase in turn; returns the FCN-8s (T=0, eval mode). init: an FCN-8s Segmenter to
+    start from; None: cfg.warm_start/fcn.onnx."""
     from export.models.from_onnx import segmenter_from_onnx
 
-    rng = setup_torch(cfg.threads, cfg.seed + 1)
-    out = cfg.out_dir / FCN_STAGE
-    log = get_logger(out)
     model = segmenter_from_onnx(Path(cfg.warm_start) / "fcn.onnx") if init is None else init
+    for k, phase in enumerate(cfg.fcn_phases):
+        model = _fcn_phase(cfg, model, phase, seed=cfg.seed + 1 + 10 * k)
+    return model
+
+
+def _fcn_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
+    stage = phase.name
+    rng = setup_torch(cfg.threads, seed)
+    out = cfg.out_dir / phase.name
+    log = get_logger(out)
     freeze_early(model.backbone, cfg.frozen_blocks)
     backbone = [p for p in model.backbone.parameters() if p.requires_grad]
     rest = [p for n, p in model.named_parameters() if not n.startswith(("backbone.", "crf.")) and p.requires_grad]
     opt = torch.optim.AdamW([{"params": backbone, "scale": cfg.backbone_lr_scale}, {"params": rest, "scale": 1.0}],
-                            lr=cfg.fcn_lr, weight_decay=1e-4)
+                            lr=phase.lr, weight_decay=1e-4)
     history = History(out)
     path = out / "fcn8s.pt"
-    start = _resume(path, model, opt, rng, history, FCN_STAGE, cfg.fcn_iters, log)
-    if start >= cfg.fcn_epochs:
-        log.info("%s: already trained (%d epochs), skipping", FCN_STAGE, start)
+    start = _resume(path, model, opt, rng, history, stage, phase.iters, log)
+    if start >= phase.epochs:
+        log.info("%s: already trained (%d epochs), skipping", stage, start)
         return model.eval()
     lab = SegmentationSamples.build(cfg.data_root, rng, crop=cfg.fcn_crop, trashnet_per_class=cfg.trashnet_per_class,
                                     max_smdra=cfg.max_smdra)
@@ -191,9 +239,9 @@ def finetune_fcn(cfg: RealContextConfig, init=None):
     entries = [("smdra", 0, 0), ("heap", 0, 0)]  # one entry each: drawn at random inside
     entries += [("minc", i, lab_) for i, (_, lab_) in enumerate(real.minc)]
     entries += [("kth", i, lab_) for i, (_, lab_) in enumerate(real.kth)]
-    probs = _source_weights([e[0] for e in entries], [e[2] for e in entries], cfg.fcn_shares)
+    probs = _source_weights([e[0] for e in entries], [e[2] for e in entries], phase.shares)
     log.info("%s: warm start %s; %d SMDRA photos, %d heap objects, %d backgrounds, %d MINC-2500, %d KTH-TIPS; "
-             "config %s", FCN_STAGE, cfg.warm_start, len(lab.smdra), len(lab.bank), len(backgrounds),
+             "config %s", stage, cfg.warm_start, len(lab.smdra), len(lab.bank), len(backgrounds),
              len(real.minc), len(real.kth), cfg.describe())
 
     def draw(k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -210,25 +258,27 @@ def finetune_fcn(cfg: RealContextConfig, init=None):
             return minc_segmentation_sample(real.minc[i][0], label, rng, crop=cfg.fcn_crop)
         return dense_segmentation_sample(real.kth[i][0], label, rng, crop=cfg.fcn_crop)
 
-    total, timer = cfg.fcn_epochs * cfg.fcn_iters, Timer()
-    for epoch in range(start, cfg.fcn_epochs):
+    total, timer = phase.epochs * phase.iters, Timer()
+    for epoch in range(start, phase.epochs):
         model.train()
         _batchnorm_eval(model)
         running = []
-        bar = tqdm(range(cfg.fcn_iters), desc=f"{FCN_STAGE} epoch {epoch + 1}/{cfg.fcn_epochs}")
+        bar = tqdm(range(phase.iters), desc=f"{stage} epoch {epoch + 1}/{phase.epochs}")
         for it in bar:
-            lr = cosine_lr(cfg.fcn_lr, epoch * cfg.fcn_iters + it, total)
+            lr = cosine_lr(phase.lr, epoch * phase.iters + it, total)
             for g in opt.param_groups:
                 g["lr"] = lr * g["scale"]
             batch = [draw(int(k)) for k in rng.choice(len(entries), size=cfg.fcn_batch, p=probs)]
             x = to_batch([b[0] for b in batch])
             y = torch.from_numpy(np.stack([b[1] for b in batch]).astype(np.int64))
-            loss = F.cross_entropy(model(x)["scores"], y, ignore_index=IGNORE_INDEX)
-            optimizer_step(opt, loss, running=running, history=history, stage=FCN_STAGE, bar=bar)
+            scores = model(x)["scores"]
+            loss = per_sample_cross_entropy(scores, y) if phase.per_sample_loss else \
+                F.cross_entropy(scores, y, ignore_index=IGNORE_INDEX)
+            optimizer_step(opt, loss, running=running, history=history, stage=stage, bar=bar)
         save_checkpoint(path, model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch + 1,
                         rng=rng.bit_generator.state, arch=model.arch, crf_iterations=0,
                         model_config=model.config(), config=cfg.describe())
         history.save()
-        log.info("%s: epoch %d/%d mean loss %.4f, %.0f s so far", FCN_STAGE, epoch + 1, cfg.fcn_epochs,
+        log.info("%s: epoch %d/%d mean loss %.4f, %.0f s so far", stage, epoch + 1, phase.epochs,
                  float(np.mean(running)), timer.seconds)
     return model.eval()

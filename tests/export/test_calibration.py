@@ -122,3 +122,21 @@ def test_fused_posterior_matches_the_map_and_confidence_tempers_it():
     tempered = fused_posterior(p, 0.3)[0]
     assert tempered.argmax() == 5 and tempered[5] < one[5]
     assert np.isclose(tempered.sum(), 1.0)
+
+
+def test_per_sample_loss_weighs_a_centre_labelled_patch_like_a_dense_crop():
+    import torch.nn.functional as F
+
+    from export.train.real import per_sample_cross_entropy
+
+    scores = torch.zeros(2, 3, 6, 6)
+    scores[:, 0] = 2.0                       # predicts class 0 everywhere
+    labels = torch.full((2, 6, 6), 255)
+    labels[0] = 0                            # dense, right: low loss
+    labels[1, 2:4, 2:4] = 1                  # centre only (4 pixels), wrong: high loss
+    right = F.cross_entropy(scores[:1], labels[:1], ignore_index=255)
+    wrong = F.cross_entropy(scores[1:], labels[1:], ignore_index=255)
+    assert per_sample_cross_entropy(scores, labels) == pytest.approx(float((right + wrong) / 2), rel=1e-5)
+    pixel_mean = F.cross_entropy(scores, labels, ignore_index=255)
+    assert pixel_mean < per_sample_cross_entropy(scores, labels)   # pixel averaging drowns the patch
+    assert per_sample_cross_entropy(scores, torch.full((2, 6, 6), 255)) == 0.0

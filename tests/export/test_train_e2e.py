@@ -1,11 +1,12 @@
-"""A tiny end-to-end run on generated data: train all stages -> export ONNX -> matmap eval."""
+"""A tiny end-to-end run on generated data: train all stages (lab stages, real-context stage,
+calibration) -> export ONNX -> matmap eval; and the warm-started recipe from exported files."""
 import json
 
 import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from export.data.fakes import write_smdra, write_trashnet
+from export.data.fakes import write_kth_tips, write_minc2500, write_smdra, write_trashnet
 
 pytest.importorskip("torch")
 
@@ -18,6 +19,8 @@ def run(tmp_path_factory):
     data = tmp / "data"
     write_smdra(data / "smdra", n_images=10)
     write_trashnet(data / "trashnet", per_class=2)
+    write_minc2500(data / "minc2500")
+    write_kth_tips(data / "kth_tips")
     out, onnx_dir = tmp / "run", tmp / "onnx"
     result = CliRunner().invoke(app, ["train", "all", "--data", str(data), "--out", str(out), "--export",
                                       str(onnx_dir), "--quick", "--threads", "1"])
@@ -28,13 +31,16 @@ def run(tmp_path_factory):
 def test_every_stage_leaves_a_checkpoint_log_and_loss_png(run):
     _, _, out, onnx_dir = run
     for name in ("classifier.pt", "fcn32s.pt", "fcn16s.pt", "fcn8s.pt", "crf.pt", "final.ckpt",
-                 "train_log.txt", "loss_curves.png", "history.json", "stage_times.json"):
+                 "train_log.txt", "loss_curves.png", "history.json", "stage_times.json", "calibration.json",
+                 "cls_real/classifier.pt", "cls_real_polish/classifier.pt", "fcn_real/fcn8s.pt",
+                 "fcn_real_2/fcn8s.pt", "crf_real/crf.pt", "cls_real/loss_curves.png", "fcn_real_2/history.json"):
         assert (out / name).is_file(), name
     hist = json.loads((out / "history.json").read_text())
-    assert set(hist) == {"classify", "fcn32s", "fcn16s", "fcn8s", "crf"}
+    assert {"classify", "fcn32s", "fcn16s", "fcn8s", "crf"} <= set(hist)
     assert all(len(v["loss"]) == 2 and np.isfinite(v["loss"]).all() for v in hist.values())
     for name in ("segmenter.onnx", "fcn.onnx", "classifier.onnx"):
         assert (onnx_dir / name).is_file()
+        assert (out / "uncalibrated" / name).is_file()
     assert (out / "fcn8s_alone" / "fcn.onnx").is_file()
 
 
@@ -91,7 +97,8 @@ def test_eval_errors_are_clear(run, tmp_path):
 
 
 def test_recipe_crf_stage_keeps_the_fcn_trained_alone(run):
-    """final.ckpt's segmenter = fcn8s.pt's FCN weights exactly + the fitted stride-4 CRF (T=3)."""
+    """final.ckpt's segmenter = the last FCN phase's weights exactly (fcn_real_2/fcn8s.pt) + the
+    stride-4 CRF (T=3) fitted on it, with the calibration fitted after."""
     import torch
 
     from export.models import load_checkpoint
@@ -99,10 +106,15 @@ def test_recipe_crf_stage_keeps_the_fcn_trained_alone(run):
 
     _, _, out, _ = run
     final = load_checkpoint(out / "final.ckpt").segmenter
-    alone = load_segmenter(out / "fcn8s.pt")
+    alone = load_segmenter(out / "fcn_real_2" / "fcn8s.pt")
     assert (final.crf.grid_stride, final.crf.window, final.crf_iterations) == (4, 3, 3)
     fcn = {k: v for k, v in alone.state_dict().items() if not k.startswith("crf.")}
     assert fcn and all(torch.equal(v, final.state_dict()[k]) for k, v in fcn.items())
+    report = json.loads((out / "calibration.json").read_text())
+    assert final.calibration.temperature == report["segmenter_temperature"]
+    assert final.fcn_calibration["temperature"] == report["fcn_temperature"]
+    assert list(final.calibration.known_classes) == report["known_classes"]
+    assert 0 < report["measurement_confidence"] <= 1
 
 
 def test_train_crf_rejects_an_unknown_mode(run):
@@ -111,9 +123,8 @@ def test_train_crf_rejects_an_unknown_mode(run):
     assert res.exit_code == 2 and "frozen or joint" in res.output
 
 
-def test_recipe_ships_the_polished_classifier(run):
-    """final.ckpt's classifier = classifier_polish/classifier.pt (epochs after the continuation),
-    which differs from the continuation it started from."""
+def test_recipe_ships_the_polished_real_context_classifier(run):
+    """final.ckpt's classifier = cls_real_polish/classifier.pt, which differs from the phase before."""
     import torch
 
     from export.models import load_checkpoint
@@ -121,8 +132,51 @@ def test_recipe_ships_the_polished_classifier(run):
 
     _, _, out, _ = run
     final = load_checkpoint(out / "final.ckpt").classifier.state_dict()
-    polish = load_classifier(out / "classifier_polish" / "classifier.pt").state_dict()
-    before = load_classifier(out / "classifier_final" / "classifier.pt").state_dict()
+    polish = load_classifier(out / "cls_real_polish" / "classifier.pt").state_dict()
+    before = load_classifier(out / "cls_real" / "classifier.pt").state_dict()
     assert all(torch.equal(v, final[k]) for k, v in polish.items())
-    assert torch.load(out / "classifier_polish" / "classifier.pt", weights_only=False)["epoch"] == 3
     assert any(not torch.equal(v, before[k]) for k, v in polish.items() if v.is_floating_point())
+
+
+def test_warm_start_runs_only_the_real_context_stage(run, tmp_path):
+    import onnxruntime as ort
+
+    from export.onnx_export import read_metadata
+    from mapper.classes import MINC_CLASSES
+
+    app, data, _, onnx_dir = run
+    out, export = tmp_path / "warm", tmp_path / "warm_onnx"
+    result = CliRunner().invoke(app, ["train", "all", "--data", str(data), "--out", str(out), "--export", str(export),
+                                      "--warm-start", str(onnx_dir), "--quick", "--threads", "1"])
+    assert result.exit_code == 0, result.output + repr(result.exception)
+    assert not (out / "fcn32s.pt").exists() and not (out / "classifier.pt").exists()
+    assert (out / "fcn_real_2" / "fcn8s.pt").is_file() and (out / "final.ckpt").is_file()
+    meta = read_metadata(export / "segmenter.onnx")
+    known = json.loads(meta["known_classes"])
+    assert set(known) >= {"brick", "carpet", "ceramic", "fabric", "metal", "food", "tile"} and "sky" not in known
+    assert float(meta["temperature"]) > 0
+    image = np.random.default_rng(0).integers(0, 256, (1, 64, 64, 3), np.uint8)
+    probs = ort.InferenceSession(str(export / "segmenter.onnx"), providers=["CPUExecutionProvider"]).run(
+        ["probs"], {"image": image})[0]
+    unknown = [i for i, n in enumerate(MINC_CLASSES) if n not in known]
+    assert probs[:, unknown].max() == 0.0
+
+
+def test_eval_real_photos_calibration_and_report(run, tmp_path):
+    app, data, out, onnx_dir = run
+    for dataset, root in (("minc2500", data / "minc2500"), ("kth-tips", data / "kth_tips")):
+        for model in ("segmenter.onnx", "classifier.onnx"):
+            res = CliRunner().invoke(app, ["eval", dataset, "--model", str(onnx_dir / model), "--root", str(root),
+                                           "--json", "--out", str(tmp_path / dataset / model)])
+            assert res.exit_code == 0, res.output
+            m = json.loads(res.output[res.output.index("{"):])
+            assert m["split"] == "val" and m["samples"] > 0 and 0 <= m["accuracy"] <= 1 and 0 <= m["ece"] <= 1
+            assert (tmp_path / dataset / model / "reliability.png").is_file()
+    res = CliRunner().invoke(app, ["eval", "calibration", str(onnx_dir / "segmenter.onnx"),
+                                   str(out / "uncalibrated" / "segmenter.onnx"), "--data", str(data), "--json"])
+    assert res.exit_code == 0, res.output
+    report = json.loads(res.output[res.output.index("{"):])
+    assert len(report["models"]) == 2 and report["bins"] == 10
+    res = CliRunner().invoke(app, ["eval", "minc2500", "--model", str(onnx_dir / "segmenter.onnx"), "--root",
+                                   str(tmp_path / "nothing")])
+    assert res.exit_code == 2 and "not a folder" in res.output
