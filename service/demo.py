@@ -142,10 +142,16 @@ def _map_scene(client: MatmapClient, server: str, out_dir: Path, result: DemoRes
     info = client.model_info()
     classes = list(info.classes)
     palette = [(c.r, c.g, c.b) for c in info.palette]
+    known = {c.name for c in info.class_info if c.trained} or set(classes)
     result.model = {"arch": info.arch, "crf_iterations": info.crf_iterations, "training": info.training,
-                    "working_size": [info.working_width, info.working_height]}
+                    "working_size": [info.working_width, info.working_height],
+                    "known_classes": sorted(known, key=classes.index), "temperature": info.temperature,
+                    "default_measurement_confidence": info.default_measurement_confidence}
     console.print(f"server {server} is SERVING: {info.arch}, CRF-RNN T={info.crf_iterations}, "
                   f"{len(classes)} classes, working size {info.working_width}x{info.working_height}")
+    console.print(f"the model was trained on {len(known)} of {len(classes)} classes; never trained (probability 0): "
+                  f"{', '.join(c for c in classes if c not in known) or 'none'}; calibration temperature "
+                  f"{info.temperature:g}, session measurement confidence {info.default_measurement_confidence:g}")
 
     scene = synthetic.make_scene(seed=seed)
     intrinsics = Intrinsics(width=width, height=height, fx=525.0 * width / 640, fy=525.0 * height / 480,
@@ -178,6 +184,7 @@ def _map_scene(client: MatmapClient, server: str, out_dir: Path, result: DemoRes
             "confidence": round(answer.dominant_confidence, 3), "voxels": int(answer.voxel_count),
             "mean_entropy_nats": round(answer.mean_entropy, 3),
             "correct": answer.dominant_class_name == classes[region.label],
+            "truth_known_to_model": classes[region.label] in known,
         })
 
     voxels = np.load(io.BytesIO(client.export_map(session_id, "voxels_npz")))
@@ -215,10 +222,18 @@ def _print_report(console: Console, result: DemoResult) -> None:
     for column in ("region", "true material", "matmap answer", "confidence", "voxels", "entropy", ""):
         table.add_column(column)
     for row in result.regions:
+        verdict = "[green]right[/]" if row["correct"] else "[red]wrong[/]"
+        if not row.get("truth_known_to_model", True):
+            verdict += " (material never trained)"
         table.add_row(row["region"], row["truth"], row["answer"], f"{row['confidence']:.2f}", str(row["voxels"]),
-                      f"{row['mean_entropy_nats']:.2f}", "[green]right[/]" if row["correct"] else "[red]wrong[/]")
+                      f"{row['mean_entropy_nats']:.2f}", verdict)
     console.print(table)
     right = sum(r["correct"] for r in result.regions)
+    learnable = [r for r in result.regions if r.get("truth_known_to_model", True)]
+    wrong_conf = [r["confidence"] for r in result.regions if not r["correct"]]
+    console.print(f"regions whose material the model was trained on: {sum(r['correct'] for r in learnable)}/"
+                  f"{len(learnable)} right; highest confidence on a wrong answer: "
+                  f"{max(wrong_conf) if wrong_conf else float('nan'):.2f}")
     console.print(f"single-frame pixel accuracy (mean over {result.frames} frames): {result.pixel_accuracy:.1%}")
     console.print(f"fused voxel accuracy ({result.voxels_compared} voxels with ground truth): "
                   f"{result.voxel_accuracy:.1%}")

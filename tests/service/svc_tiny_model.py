@@ -18,7 +18,7 @@ from onnx import TensorProto, helper, numpy_helper
 from mapper.classes import MINC_CLASSES, MINC_PALETTE
 
 
-def build_segmenter(path: Path, sigma: float, crf_iterations: int) -> Path:
+def build_segmenter(path: Path, sigma: float, crf_iterations: int, extra_metadata: dict | None = None) -> Path:
     palette = np.asarray(MINC_PALETTE, np.float32) / 255.0          # [C, 3]
     weight = (palette / sigma**2).reshape(len(palette), 3, 1, 1).astype(np.float32)
     bias = (-(palette**2).sum(axis=1) / (2 * sigma**2)).astype(np.float32)
@@ -48,17 +48,19 @@ def build_segmenter(path: Path, sigma: float, crf_iterations: int) -> Path:
     model.ir_version = 8
     for key, value in {"classes": json.dumps(list(MINC_CLASSES)), "palette": json.dumps([list(p) for p in MINC_PALETTE]),
                        "crf_iterations": str(crf_iterations), "arch": f"tiny-nearest-palette(sigma={sigma})",
-                       "training": "none: a test fixture that labels pixels by their nearest palette colour"}.items():
+                       "training": "none: a test fixture that labels pixels by their nearest palette colour",
+                       **(extra_metadata or {})}.items():
         model.metadata_props.add(key=key, value=value)
     onnx.checker.check_model(model)
     onnx.save(model, str(path))
     return path
 
 
-def build_model_dir(folder: Path) -> Path:
+def build_model_dir(folder: Path, extra_metadata: dict | None = None) -> Path:
+    """segmenter.onnx + fcn.onnx; `extra_metadata` adds metadata_props (e.g. known_classes)."""
     folder.mkdir(parents=True, exist_ok=True)
-    build_segmenter(folder / "segmenter.onnx", sigma=0.1, crf_iterations=5)
-    build_segmenter(folder / "fcn.onnx", sigma=0.3, crf_iterations=0)
+    build_segmenter(folder / "segmenter.onnx", sigma=0.1, crf_iterations=5, extra_metadata=extra_metadata)
+    build_segmenter(folder / "fcn.onnx", sigma=0.3, crf_iterations=0, extra_metadata=extra_metadata)
     return folder
 
 
