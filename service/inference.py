@@ -23,6 +23,7 @@ import numpy as np
 import onnxruntime as ort
 
 from service.config import usable_cpus
+from service.model_knowledge import read_knowledge
 
 log = logging.getLogger(__name__)
 
@@ -153,6 +154,10 @@ class SegmenterEngine:
         self.crf_iterations = int(self.metadata.get("crf_iterations", "0") or 0)
         self.arch = self.metadata.get("arch", "")
         self.training = self.metadata.get("training", "")
+        try:
+            self.knowledge = read_knowledge(self.metadata, self.classes)
+        except ValueError as exc:
+            raise ModelError(f"{segmenter}: {exc}") from exc
         self.model_sha256 = self._crf.sha256
         self.providers = self._crf.providers
         self.model_path = segmenter

@@ -245,7 +245,8 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         s = self.state.settings
         config = validation.session_config(request.config, max_pixels=s.max_pixels,
                                            max_voxels_cap=s.default_max_voxels,
-                                           num_classes=self.state.engine.num_classes)
+                                           num_classes=self.state.engine.num_classes,
+                                           default_measurement_confidence=self.state.engine.knowledge.measurement_confidence)
         with self._map_slot(context):
             session = sessions.create(config, self._owner(context), requested,
                                       quota_key=self.state.client_key(context))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import inspect
+import json
 import logging
 import threading
 import time
@@ -247,7 +248,14 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
             working_width=s.working_width, working_height=s.working_height, max_pixels=s.max_pixels,
             training=engine.training, server_version=SERVER_VERSION,
             onnxruntime_version=onnxruntime.__version__, model_sha256=engine.model_sha256,
-            execution_providers=engine.providers)
+            execution_providers=engine.providers, class_info=[
+                segmentation_pb2.ClassInfo(name=c.name, trained=c.trained, has_validation=c.validation_accuracy is not None,
+                                           validation_accuracy=c.validation_accuracy or 0.0,
+                                           validation_samples=c.validation_samples, validation_data=c.validation_data)
+                for c in engine.knowledge.classes],
+            temperature=engine.knowledge.temperature,
+            default_measurement_confidence=engine.knowledge.measurement_confidence,
+            validation_json=json.dumps(engine.knowledge.validation))
 
 
 def segment_response(result: SegmentResult, options: segmentation_pb2.SegmentOptions,

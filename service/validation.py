@@ -70,8 +70,11 @@ def pose_message(matrix: np.ndarray) -> types_pb2.Pose:
 
 
 def session_config(config: mapping_pb2.SessionConfig, *, max_pixels: int, max_voxels_cap: int,
-                   num_classes: int) -> mapping_pb2.SessionConfig:
-    """A copy of `config` with defaults filled in, or InvalidArgument naming the bad field."""
+                   num_classes: int,
+                   default_measurement_confidence: float = DEFAULT_MEASUREMENT_CONFIDENCE) -> mapping_pb2.SessionConfig:
+    """A copy of `config` with defaults filled in, or InvalidArgument naming the bad field.
+    `default_measurement_confidence`: the model's own (service.model_knowledge), used when the
+    client sends 0."""
     out = mapping_pb2.SessionConfig()
     out.CopyFrom(config)
     if not config.HasField("intrinsics"):
@@ -94,7 +97,7 @@ def session_config(config: mapping_pb2.SessionConfig, *, max_pixels: int, max_vo
     if config.max_voxels > max_voxels_cap:
         raise InvalidArgument("config.max_voxels", f"{config.max_voxels} exceeds this server's cap {max_voxels_cap}")
     out.max_voxels = config.max_voxels or max_voxels_cap
-    conf = config.measurement_confidence or DEFAULT_MEASUREMENT_CONFIDENCE
+    conf = config.measurement_confidence or default_measurement_confidence
     if not (math.isfinite(conf) and 0 < conf <= 1):
         raise InvalidArgument("config.measurement_confidence", f"must be in (0, 1], got {conf}")
     out.measurement_confidence = conf

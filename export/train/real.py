@@ -67,7 +67,7 @@ def default_fcn_phases() -> tuple[Phase, ...]:
     return (Phase(FCN_STAGE, 16, 60, 3e-4, {"smdra": 0.3, "heap": 0.2, "minc": 0.3, "kth": 0.2}),
             # phase 1 reached 76.0% patch-centre accuracy on the MINC-2500 *calib* split (carpet 59%):
             # its pixel-averaged loss gave MINC patches ~1/9 of their share; per-sample loss, more MINC
-            Phase(FCN_STAGE + "_2", 10, 60, 3e-4, {"smdra": 0.25, "heap": 0.15, "minc": 0.4, "kth": 0.2},
+            Phase(FCN_STAGE + "_2", 7, 60, 3e-4, {"smdra": 0.25, "heap": 0.15, "minc": 0.4, "kth": 0.2},
                   per_sample_loss=True))
 
 

@@ -86,7 +86,7 @@ class Color(_message.Message):
     def __init__(self, r: _Optional[int] = ..., g: _Optional[int] = ..., b: _Optional[int] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("classes", "palette", "arch", "crf_iterations", "working_width", "working_height", "max_pixels", "training", "server_version", "onnxruntime_version", "model_sha256", "execution_providers")
+    __slots__ = ("classes", "palette", "arch", "crf_iterations", "working_width", "working_height", "max_pixels", "training", "server_version", "onnxruntime_version", "model_sha256", "execution_providers", "class_info", "temperature", "default_measurement_confidence", "validation_json")
     CLASSES_FIELD_NUMBER: _ClassVar[int]
     PALETTE_FIELD_NUMBER: _ClassVar[int]
     ARCH_FIELD_NUMBER: _ClassVar[int]
@@ -99,6 +99,10 @@ class ModelInfo(_message.Message):
     ONNXRUNTIME_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_SHA256_FIELD_NUMBER: _ClassVar[int]
     EXECUTION_PROVIDERS_FIELD_NUMBER: _ClassVar[int]
+    CLASS_INFO_FIELD_NUMBER: _ClassVar[int]
+    TEMPERATURE_FIELD_NUMBER: _ClassVar[int]
+    DEFAULT_MEASUREMENT_CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
+    VALIDATION_JSON_FIELD_NUMBER: _ClassVar[int]
     classes: _containers.RepeatedScalarFieldContainer[str]
     palette: _containers.RepeatedCompositeFieldContainer[Color]
     arch: str
@@ -111,4 +115,24 @@ class ModelInfo(_message.Message):
     onnxruntime_version: str
     model_sha256: str
     execution_providers: _containers.RepeatedScalarFieldContainer[str]
-    def __init__(self, classes: _Optional[_Iterable[str]] = ..., palette: _Optional[_Iterable[_Union[Color, _Mapping]]] = ..., arch: _Optional[str] = ..., crf_iterations: _Optional[int] = ..., working_width: _Optional[int] = ..., working_height: _Optional[int] = ..., max_pixels: _Optional[int] = ..., training: _Optional[str] = ..., server_version: _Optional[str] = ..., onnxruntime_version: _Optional[str] = ..., model_sha256: _Optional[str] = ..., execution_providers: _Optional[_Iterable[str]] = ...) -> None: ...
+    class_info: _containers.RepeatedCompositeFieldContainer[ClassInfo]
+    temperature: float
+    default_measurement_confidence: float
+    validation_json: str
+    def __init__(self, classes: _Optional[_Iterable[str]] = ..., palette: _Optional[_Iterable[_Union[Color, _Mapping]]] = ..., arch: _Optional[str] = ..., crf_iterations: _Optional[int] = ..., working_width: _Optional[int] = ..., working_height: _Optional[int] = ..., max_pixels: _Optional[int] = ..., training: _Optional[str] = ..., server_version: _Optional[str] = ..., onnxruntime_version: _Optional[str] = ..., model_sha256: _Optional[str] = ..., execution_providers: _Optional[_Iterable[str]] = ..., class_info: _Optional[_Iterable[_Union[ClassInfo, _Mapping]]] = ..., temperature: _Optional[float] = ..., default_measurement_confidence: _Optional[float] = ..., validation_json: _Optional[str] = ...) -> None: ...
+
+class ClassInfo(_message.Message):
+    __slots__ = ("name", "trained", "has_validation", "validation_accuracy", "validation_samples", "validation_data")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    TRAINED_FIELD_NUMBER: _ClassVar[int]
+    HAS_VALIDATION_FIELD_NUMBER: _ClassVar[int]
+    VALIDATION_ACCURACY_FIELD_NUMBER: _ClassVar[int]
+    VALIDATION_SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    VALIDATION_DATA_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    trained: bool
+    has_validation: bool
+    validation_accuracy: float
+    validation_samples: int
+    validation_data: str
+    def __init__(self, name: _Optional[str] = ..., trained: _Optional[bool] = ..., has_validation: _Optional[bool] = ..., validation_accuracy: _Optional[float] = ..., validation_samples: _Optional[int] = ..., validation_data: _Optional[str] = ...) -> None: ...
