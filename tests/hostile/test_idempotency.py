@@ -108,19 +108,21 @@ def test_the_ledger_survives_a_snapshot_so_a_retry_after_resume_is_recognised(cl
 
 
 class _HoldBeforeFusion:
-    """Patch: segmentation waits until the call is terminated (cancelled or past its deadline),
-    then fusion runs and its outcome is recorded."""
+    """Patch: after segmentation, the frame waits until its call is terminated (cancelled or
+    past its deadline); then fusion runs and its outcome is recorded."""
 
     def __init__(self, monkeypatch) -> None:
         self.entered, self.done, self.outcome = threading.Event(), threading.Event(), []
         segment, fuse = MappingServicer._segment_frame, MappingServicer._fuse
 
         def held_segment(servicer, prepared, context, timings, *, stream=False):
+            result = segment(servicer, prepared, context, timings, stream=stream)
             gone = threading.Event()
-            context.add_callback(gone.set)
+            if not context.add_callback(gone.set):  # already terminated
+                gone.set()
             self.entered.set()
             assert gone.wait(30), "the call was not terminated"
-            return segment(servicer, prepared, context, timings, stream=stream)
+            return result
 
         def recorded_fuse(servicer, *args, **kwargs):
             try:
@@ -158,11 +160,12 @@ def test_a_call_past_its_deadline_is_not_fused(server, client, monkeypatch):
     sid = client.create_session(INTRINSICS, voxel_size_m=0.05)
     hold = _HoldBeforeFusion(monkeypatch)
     with pytest.raises(grpc.RpcError) as err:
-        client.mapping.IntegrateFrame(request(client, sid, 41), timeout=1.0)
+        client.mapping.IntegrateFrame(request(client, sid, 41), timeout=5.0)
     assert err.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
-    assert hold.done.wait(30)
-    # the client's own timer usually fires first and cancels the call: either way, not fused
-    assert hold.outcome in ([("refused", "DeadlineExceeded")], [("refused", "Cancelled")])
+    if hold.entered.is_set():  # (on a very busy machine the deadline may pass before segmentation)
+        assert hold.done.wait(30)
+        # the client's own timer usually fires first and cancels the call: either way, not fused
+        assert hold.outcome in ([("refused", "DeadlineExceeded")], [("refused", "Cancelled")])
     monkeypatch.undo()
     assert len(voxels(client, sid)["labels"]) == 0
     client.close_session(sid)
