@@ -186,10 +186,12 @@ def test_a_broken_stream_resent_with_the_same_sequences_fuses_every_frame_once(c
 
     with pytest.raises(grpc.RpcError):
         client.integrate_frames(sid, breaks_after_four())
-    fused_before = info(client, sid).stats.frames_integrated
-    assert fused_before <= 4
+    # (the server may still be fusing the broken stream's last frame when the client sees the
+    # error, so what it fused is read from the resend's answer, not raced for here)
     summary = client.integrate_frames(sid, frames)
-    assert summary.frames_duplicate == fused_before and summary.frames_integrated == 6 - fused_before
+    assert summary.frames_received == 6 and summary.frames_duplicate + summary.frames_integrated == 6
+    assert summary.frames_duplicate <= 4  # at most the frames the broken stream delivered
+    assert [r.duplicate for r in summary.responses] == [i < summary.frames_duplicate for i in range(6)]
     assert observations(client, sid) == {6} and info(client, sid).stats.frames_integrated == 6
     client.close_session(sid)
 
