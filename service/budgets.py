@@ -31,9 +31,10 @@ MAPPER_BYTES_PER_PIXEL = 32
 MAPPER_BYTES_PER_NEW_VOXEL = 420
 # A session's map: 31 B per voxel (quantised log-probabilities, keys, colour, count, block table)
 MAP_BYTES_PER_VOXEL = 40
-# QueryRegion over n voxels: decoded posteriors and entropies, ~300 B each (1 M voxels: 299 MB);
-# with return_voxels ~560 B each plus the protobuf answer
-QUERY_BYTES_PER_VOXEL = 320
+# QueryRegion over n voxels: decoded posteriors and entropies, 275-321 B each (1 M voxels in
+# process: 299 MB; 651 k in a server: 180-209 MB); with return_voxels ~560 B each plus the
+# protobuf answer
+QUERY_BYTES_PER_VOXEL = 400
 QUERY_VOXEL_ANSWER_BYTES = 600
 # ExportMap POINTS_PLY / VOXELS_NPZ: ~280 B per voxel while encoding (1 M voxels: 277 MB), plus
 # the file and the copy of the map the encoder works on (outside the session lock)
