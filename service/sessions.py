@@ -308,24 +308,27 @@ class SessionManager:
         except ValueError as exc:
             raise FailedPrecondition(f"snapshot_id {snapshot_id}: metadata {exc}") from None
         self._check_capacity(owner, requested_id, quota_key)
-        data = snapshots.read_map_bytes(map_path, meta, snapshot_id, limits)
-        from mapper.persistence import SnapshotError, map_from_bytes
+        cost = self._reserve(config)  # the session's maximum size, before its map is read
         try:
-            voxel_map = map_from_bytes(data, max_voxels=int(config.max_voxels) or None)
-        except SnapshotError as exc:
-            raise FailedPrecondition(f"snapshot_id {snapshot_id}: {exc}") from exc
-        del data
-        snapshots.check_map_matches(voxel_map, config, snapshot_id, self.class_names)
-        last_pose = None if meta.get("last_pose") is None else np.asarray(meta["last_pose"], np.float64).reshape(4, 4)
-
-        def build() -> Session:
+            data = snapshots.read_map_bytes(map_path, meta, snapshot_id, limits)
+            from mapper.persistence import SnapshotError, map_from_bytes
+            try:
+                voxel_map = map_from_bytes(data, max_voxels=int(config.max_voxels) or None)
+            except SnapshotError as exc:
+                raise FailedPrecondition(f"snapshot_id {snapshot_id}: {exc}") from exc
+            del data
+            snapshots.check_map_matches(voxel_map, config, snapshot_id, self.class_names)
+            last_pose = None if meta.get("last_pose") is None else np.asarray(meta["last_pose"], np.float64).reshape(4, 4)
             # Odometry resumes from the last integrated pose, so new frames land in the same frame.
             _, intrinsics, tracker, tsdf = self._build(config, voxel_map, last_pose)
-            return Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker, tsdf,
-                           frames_integrated=int(meta.get("frames_integrated", 0)),
-                           frames_received=int(meta.get("frames_received", 0)), last_keyframe_pose=last_pose,
-                           quota_key=quota_key, ledger=ledger)
-        return self._admit(build, config)
+            session = Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker, tsdf,
+                              frames_integrated=int(meta.get("frames_integrated", 0)),
+                              frames_received=int(meta.get("frames_received", 0)), last_keyframe_pose=last_pose,
+                              quota_key=quota_key, ledger=ledger, reserved_bytes=cost)
+            return self._insert(session)
+        except BaseException:
+            self._unreserve(cost)
+            raise
 
     # ------------------------------------------------------------------ housekeeping
     def evict_idle(self, now_ns: int | None = None) -> list[str]:

@@ -202,6 +202,9 @@ def test_sessions_and_calls_are_priced_against_the_memory_budget(server_factory)
         client.create_session(INTRINSICS, max_voxels=max_voxels)
         code, details = status_of(lambda: client.create_session(INTRINSICS, max_voxels=max_voxels))
         assert code == RE and "memory_budget_bytes" in details and "config.max_voxels" in details, details
+        snapshot = client.save_session(first).snapshot_id  # a loaded session is priced the same, before its map is read
+        code, details = status_of(lambda: client.load_session(snapshot))
+        assert code == RE and "memory_budget_bytes" in details, details
         # a call that cannot fit beside the sessions is refused at once, naming the budget
         image = palette_image(BRICK, 2600, 2600)  # ~150 MB estimate > the 20% left
         code, details = status_of(lambda: client.segment(image))
