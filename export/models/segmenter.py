@@ -43,6 +43,9 @@ PAD_MULTIPLE = 32
 EFFNET_PAD_MULTIPLE = 8
 BACKBONES = ("effnet_lite0", "vgg16")
 ARCHS = tuple(f"{b}_{v}" for b in BACKBONES for v in FCN_VARIANTS)
+# Backbones a Segmenter can be built on directly (not through build_segmenter, the training
+# recipe or checkpoints) for the backbone comparison of export/bench_backbones.py.
+COMPARISON_BACKBONES = ("effnet_lite1", "effnet_lite2")
 _TINY = 1e-30  # floor before log: softmax can underflow to 0 for very confident nets
 UNKNOWN_LOGIT = -1e4  # added to the logits of classes the model never learned: softmax gives them 0
 
@@ -94,9 +97,9 @@ class OutputCalibration(nn.Module):
         return logits * (1.0 / self.temperature) + self.bias.view(shape)
 
 
-def parse_arch(arch: str) -> tuple[str, int]:
+def parse_arch(arch: str, backbones: tuple[str, ...] = BACKBONES) -> tuple[str, int]:
     """'effnet_lite0_fcn8s' -> ('effnet_lite0', 8); raises ValueError naming the valid archs."""
-    for backbone in BACKBONES:
+    for backbone in backbones:
         for variant, stride in FCN_VARIANTS.items():
             if arch == f"{backbone}_{variant}":
                 return backbone, stride
@@ -148,11 +151,16 @@ class Segmenter(nn.Module):
     def __init__(self, arch: str, num_classes: int, backbone: nn.Module, crf: CrfRnn, dropout: float = 0.2):
         super().__init__()
         self.arch = arch
-        self.backbone_name, output_stride = parse_arch(arch)
+        self.backbone_name, output_stride = parse_arch(arch, BACKBONES + COMPARISON_BACKBONES)
         self.num_classes = num_classes
         self.backbone = backbone
         if self.backbone_name == "effnet_lite0":
             channels = (effnet.STRIDE8_CHANNELS, effnet.STRIDE16_CHANNELS, effnet.STRIDE32_CHANNELS)
+        elif self.backbone_name in COMPARISON_BACKBONES:  # Lite1/Lite2: their own skip channels
+            variant = self.backbone_name.removeprefix("effnet_")
+            if getattr(backbone, "variant", None) != variant:
+                raise TypeError(f"{arch} needs an EfficientNetLite({variant!r}) backbone, got {type(backbone).__name__}")
+            channels = backbone.skip_channels
         else:
             channels = (vgg.STRIDE8_CHANNELS, vgg.STRIDE16_CHANNELS, vgg.STRIDE32_CHANNELS)
         self.head = FCNHead(num_classes, channels, output_stride, dropout)
@@ -161,7 +169,7 @@ class Segmenter(nn.Module):
         # the calibration of the same net run without its CRF (T=0: fcn.onnx), fitted separately
         self.fcn_calibration: dict | None = None
         # see PAD_MULTIPLE; also a multiple of the CRF grid, so no grid cell is partial (`tiled`)
-        base = EFFNET_PAD_MULTIPLE if self.backbone_name == "effnet_lite0" else PAD_MULTIPLE
+        base = EFFNET_PAD_MULTIPLE if self.backbone_name.startswith("effnet_") else PAD_MULTIPLE
         self.pad_multiple = math.lcm(base, crf.grid_stride)
 
     def config(self) -> dict:
@@ -184,7 +192,7 @@ class Segmenter(nn.Module):
         self.crf.set_iterations(iterations)
 
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
-        if self.backbone_name == "effnet_lite0":
+        if self.backbone_name.startswith("effnet_"):
             return effnet.normalize_rgb255(x)
         return self.backbone.normalize(x)
 
