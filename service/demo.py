@@ -142,15 +142,15 @@ def _map_scene(client: MatmapClient, server: str, out_dir: Path, result: DemoRes
     info = client.model_info()
     classes = list(info.classes)
     palette = [(c.r, c.g, c.b) for c in info.palette]
-    known = {c.name for c in info.class_info if c.trained} or set(classes)
+    trained = {c.name for c in info.class_info if c.trained} or set(classes)
     result.model = {"arch": info.arch, "crf_iterations": info.crf_iterations, "training": info.training,
                     "working_size": [info.working_width, info.working_height],
-                    "known_classes": sorted(known, key=classes.index), "temperature": info.temperature,
+                    "known_classes": sorted(trained, key=classes.index), "temperature": info.temperature,
                     "default_measurement_confidence": info.default_measurement_confidence}
     console.print(f"server {server} is SERVING: {info.arch}, CRF-RNN T={info.crf_iterations}, "
                   f"{len(classes)} classes, working size {info.working_width}x{info.working_height}")
-    console.print(f"the model was trained on {len(known)} of {len(classes)} classes; never trained (probability 0): "
-                  f"{', '.join(c for c in classes if c not in known) or 'none'}; calibration temperature "
+    console.print(f"the model was trained on {len(trained)} of {len(classes)} classes; never trained (probability 0): "
+                  f"{', '.join(c for c in classes if c not in trained) or 'none'}; calibration temperature "
                   f"{info.temperature:g}, session measurement confidence {info.default_measurement_confidence:g}")
 
     scene = synthetic.make_scene(seed=seed)
@@ -184,7 +184,7 @@ def _map_scene(client: MatmapClient, server: str, out_dir: Path, result: DemoRes
             "confidence": round(answer.dominant_confidence, 3), "voxels": int(answer.voxel_count),
             "mean_entropy_nats": round(answer.mean_entropy, 3),
             "correct": answer.dominant_class_name == classes[region.label],
-            "truth_known_to_model": classes[region.label] in known,
+            "truth_known_to_model": classes[region.label] in trained,
         })
 
     voxels = np.load(io.BytesIO(client.export_map(session_id, "voxels_npz")))

@@ -43,8 +43,29 @@ def classification_table(results: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def real_photo_table(results: dict[str, dict]) -> str:
+    """`matmap eval minc2500|kth-tips` results: accuracy, mean class accuracy, ECE, mean
+    confidence, samples per model; then accuracy per class."""
+    lines = ["| model | dataset | split | accuracy | mean class acc | ECE (10 bins) | mean confidence | samples |",
+             "|---|---|---|---|---|---|---|---|"]
+    for name, r in results.items():
+        lines.append(f"| {name} | {r['dataset']} | {r['split']} | {_pct(r['accuracy'])} | {_pct(r['mean_acc'])} | "
+                     f"{r['ece']:.4f} | {r['mean_confidence']:.3f} | {r['samples']} |")
+    classes = sorted({c for r in results.values() for c in r["per_class"]})
+    lines += ["", "| class (accuracy %, samples) | " + " | ".join(results) + " |", "|---|" + "---|" * len(results)]
+    for c in classes:
+        cells = [f"{_pct(r['per_class'][c]['accuracy'])} ({r['per_class'][c]['samples']})" if c in r["per_class"]
+                 else "-" for r in results.values()]
+        lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(folders: list[str]) -> None:
     results = {Path(f).name: json.loads((Path(f) / "metrics.json").read_text()) for f in folders}
+    real = {k: v for k, v in results.items() if "ece" in v}
+    if real:
+        print(real_photo_table(real) + "\n")
+    results = {k: v for k, v in results.items() if k not in real}
     seg = {k: v for k, v in results.items() if v["kind"] == "segmenter"}
     clf = {k: v for k, v in results.items() if v["kind"] == "classifier"}
     if seg:

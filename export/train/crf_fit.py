@@ -142,14 +142,21 @@ def draw_crop(view: View, crop: int, rng: np.random.Generator):
     return np.ascontiguousarray(image), np.ascontiguousarray(coarse), np.ascontiguousarray(labels)
 
 
-def crf_step_loss(model, batch) -> torch.Tensor:
-    """Pixel cross-entropy (255 ignored) of the CRF marginals on a batch of draw_crop() tuples."""
+def crf_step_loss(model, batch, *, per_sample: bool = False) -> torch.Tensor:
+    """Pixel cross-entropy (255 ignored) of the CRF marginals on a batch of draw_crop() tuples;
+    per_sample: averaged over each crop's labelled pixels, then over the crops (a centre-labelled
+    MINC patch then weighs as much as a densely labelled photo)."""
     images = torch.from_numpy(np.stack([b[0] for b in batch])).permute(0, 3, 1, 2).float()
     coarse = torch.from_numpy(np.stack([b[1] for b in batch]))
     labels = torch.from_numpy(np.stack([b[2] for b in batch]))
     with fixed_unary(model, coarse):
         out = model(images)
-    return F.nll_loss(out["scores"], labels, ignore_index=IGNORE_INDEX)
+    if not per_sample:
+        return F.nll_loss(out["scores"], labels, ignore_index=IGNORE_INDEX)
+    pixel = F.nll_loss(out["scores"], labels, ignore_index=IGNORE_INDEX, reduction="none")
+    valid = (labels != IGNORE_INDEX).flatten(1).sum(1)
+    keep = valid > 0
+    return (pixel.flatten(1).sum(1)[keep] / valid[keep]).mean()
 
 
 def boundary_error_profile(model, views: list[View], bins_px=(0, 2, 4, 8, 16, 32)) -> list[dict]:

@@ -20,9 +20,10 @@ from export.train.common import get_logger
 from export.train.segment import (FCN_STAGES, SegmenterConfig, StageSchedule, default_schedules, load_segmenter,
                                   train_stage)
 
+REAL_CRF_VIEWS = 150   # MINC-2500 and KTH-TIPS train photos each, next to the SMDRA photos in the CRF fit
 REAL_TRAINING_LINE = ("matmap real-context stage on ../shared/data, from {start}: classifier and FCN-8s "
                       "fine-tuned on MINC-2500 + KTH-TIPS train (+ TrashNet train, SMDRA train, heaps on real "
-                      "photos) -> CRF-RNN T={t} fitted on the frozen FCN-8s (SMDRA train photos) -> temperature "
+                      "photos) -> CRF-RNN T={t} fitted on the frozen FCN-8s (SMDRA train photos + MINC-2500/KTH-TIPS train) -> temperature "
                       "and known-class mask fitted on the calib splits; held out: MINC-2500 every 7th file per "
                       "class, KTH-TIPS scales 3 and 7, SMDRA every 5th image by id, TrashNet val")
 TRAINING_LINE = ("matmap staged recipe on ../shared/data: ImageNet EfficientNet-Lite0 -> patch classifier "
@@ -134,8 +135,11 @@ def run_real(cfg: RecipeConfig, *, classifier_init=None, fcn_init=None, start: s
                              threads=cfg.threads, **cfg.real_overrides)
     classifier = timed("cls_real", lambda: finetune_classifier(rcfg, init=classifier_init))
     fcn = timed("fcn_real", lambda: finetune_fcn(rcfg, init=fcn_init))
+    # the CRF fitted on SMDRA photos alone lowered the calib patch-centre accuracy of the phase-2 FCN
+    # (MINC-2500 84.6% -> 76.8%, KTH-TIPS 85.2% -> 75.3%): it is fitted on real photos too
+    seg_over = {"crf_real_views": REAL_CRF_VIEWS, "crf_per_sample_loss": True, **cfg.segmenter}
     scfg = SegmenterConfig(data_root=Path(cfg.data_root), out_dir=out / "crf_real", seed=cfg.seed, threads=cfg.threads,
-                           schedules=cfg.schedules, **cfg.segmenter)
+                           schedules=cfg.schedules, **seg_over)
     segmenter, _, _ = timed("crf_real", lambda: train_stage("crf", scfg, fcn))
     report = timed("calibrate", lambda: calibrate(segmenter, classifier, Path(cfg.data_root),
                                                   limit=cfg.calibration_limit, seed=cfg.seed, log=log.info))

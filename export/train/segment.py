@@ -78,6 +78,8 @@ class SegmenterConfig:
     crf_crop: int = 256              # frozen mode: training crops (multiple of 32) of the cached views
     crf_heaps: int = 0               # frozen mode: composite heaps cached next to the SMDRA photos (see the docstring)
     crf_heap_size: int = 256         # side of those heaps in px
+    crf_real_views: int = 0          # frozen mode: + this many MINC-2500 and this many KTH-TIPS train photos
+    crf_per_sample_loss: bool = False  # frozen mode: loss averaged per crop (centre-labelled MINC views count fully)
     crf_validation_every: int = 0    # frozen mode: > 0 keeps every k-th training photo out of the fit (validation)
     crf_validation_offset: int = -1  # position of the first validation photo (-1: k//2; e.g. 4 for a second fold)
     crf_warmup_epochs: int = 1       # joint mode: first epochs train the CRF parameters only (FCN fixed)
@@ -254,7 +256,26 @@ def _crf_views(cfg: SegmenterConfig, model, data: SegmentationSamples | None, rn
         heaps = [make_heap(data.bank, rng, size=cfg.crf_heap_size, backgrounds=data.smdra)
                  for _ in range(cfg.crf_heaps)]
         fit += cache_views(model, heaps, None)
+    if cfg.crf_real_views > 0:
+        fit += cache_views(model, _real_views(cfg, rng), None)
     return fit, val, data
+
+
+def _real_views(cfg: SegmenterConfig, rng: np.random.Generator) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`crf_real_views` MINC-2500 train patches (centre third labelled) and as many KTH-TIPS train
+    photos (dense), resized to crf_crop x crf_crop so every crop of a batch has one size."""
+    import cv2
+
+    from export.data.real_samples import RealPhotos, centre_labels
+
+    real = RealPhotos.load(Path(cfg.data_root), max_per_source=cfg.crf_real_views)
+    side = cfg.crf_crop
+    out = []
+    for rows, dense in ((real.minc, False), (real.kth, True)):
+        for rgb, label in rows:
+            image = cv2.resize(rgb, (side, side), interpolation=cv2.INTER_LINEAR)
+            out.append((image, np.full((side, side), label, np.uint8) if dense else centre_labels(side, label)))
+    return out
 
 
 def _crf_summary(crf) -> str:
@@ -313,7 +334,8 @@ def _train_crf_frozen(cfg: SegmenterConfig, init, data, rng: np.random.Generator
             for g in opt.param_groups:
                 g["lr"] = lr
             batch = [draw_crop(fit[int(rng.integers(len(fit)))], cfg.crf_crop, rng) for _ in range(cfg.batch_size)]
-            optimizer_step(opt, crf_step_loss(model, batch), running=running, history=history, stage="crf", bar=bar)
+            optimizer_step(opt, crf_step_loss(model, batch, per_sample=cfg.crf_per_sample_loss), running=running,
+                           history=history, stage="crf", bar=bar)
         save_checkpoint(ckpt_path, model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch + 1,
                         rng=rng.bit_generator.state, arch=_arch("crf"), crf_iterations=model.crf_iterations,
                         crf_mode="frozen", model_config=model.config(),

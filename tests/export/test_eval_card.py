@@ -37,3 +37,14 @@ def test_confusion_png(tmp_path):
     cm[19, 19], cm[19, 14], cm[14, 14] = 90, 10, 50
     path = plot_confusion(cm, [str(i) for i in range(23)], tmp_path / "c.png", title="t")
     assert path.stat().st_size > 2000
+
+
+def test_real_photo_table_rows_and_per_class():
+    from export.train.card import real_photo_table
+
+    r = {"dataset": "minc2500", "split": "val", "accuracy": 0.875, "mean_acc": 0.8, "ece": 0.0312,
+         "mean_confidence": 0.861, "samples": 8, "per_class": {"brick": {"accuracy": 1.0, "samples": 4},
+                                                              "carpet": {"accuracy": 0.75, "samples": 4}}}
+    table = real_photo_table({"segmenter_minc2500": r})
+    assert "| segmenter_minc2500 | minc2500 | val | 87.50 | 80.00 | 0.0312 | 0.861 | 8 |" in table
+    assert "| carpet | 75.00 (4) |" in table
