@@ -43,3 +43,45 @@ def test_500px_numbers_reproduce_and_match_512px(shared_data, default_model_dir)
     assert 100 * r["pixel_acc"] == pytest.approx(float(pixel_acc), abs=0.05)
     r512 = evaluate(default_model_dir / "segmenter.onnx", "smdra", shared_data / "smdra", size=512)
     assert abs(r["mean_iou"] - r512["mean_iou"]) < 0.01
+
+
+@pytest.mark.parametrize("row, dataset, sub, model", [
+    ("segmenter_minc2500", "minc2500", "minc2500", "segmenter.onnx"),
+    ("segmenter_kth", "kth-tips", "kth_tips", "segmenter.onnx"),
+    ("classifier_minc2500", "minc2500", "minc2500", "classifier.onnx"),
+])
+def test_real_photo_numbers_reproduce(shared_data, default_model_dir, row, dataset, sub, model):
+    """The card's MINC-2500 / KTH-TIPS val rows (accuracy, ECE) are what `matmap eval` gives."""
+    from export.evaluate import OnnxModel
+    from export.evaluate_real import evaluate_real
+
+    card = (default_model_dir / "MODEL_CARD.md").read_text()
+    _, split, accuracy, mean_acc, ece, mean_conf, samples = _card_row(card, row)
+    r = evaluate_real(OnnxModel(default_model_dir / model), dataset, shared_data / sub, split=split)
+    assert r["samples"] == int(samples)
+    assert 100 * r["accuracy"] == pytest.approx(float(accuracy), abs=0.05)
+    assert r["ece"] == pytest.approx(float(ece), abs=5e-4)
+
+
+def test_shipped_model_says_what_it_knows(default_model_dir):
+    """Known classes and calibration are in the metadata the service reads; never-trained classes
+    get probability 0 on a real image."""
+    import json
+
+    import numpy as np
+    import onnxruntime as ort
+
+    from mapper.classes import MINC_CLASSES
+    from service.model_knowledge import read_knowledge
+
+    session = ort.InferenceSession(str(default_model_dir / "segmenter.onnx"), providers=["CPUExecutionProvider"])
+    meta = dict(session.get_modelmeta().custom_metadata_map)
+    knowledge = read_knowledge(meta, list(MINC_CLASSES))
+    unknown = [i for i, c in enumerate(knowledge.classes) if not c.trained]
+    assert [MINC_CLASSES[i] for i in unknown] == ["hair", "leather", "mirror", "painted", "polishedstone", "skin",
+                                                  "sky", "wallpaper", "water"]
+    assert 0 < knowledge.measurement_confidence < 1 and knowledge.temperature != 1.0
+    assert json.loads(meta["class_validation"])["brick"]["data"] == "minc2500 val"
+    image = np.random.default_rng(0).integers(0, 256, (1, 96, 128, 3), np.uint8)
+    probs = session.run(["probs"], {"image": image})[0]
+    assert probs[:, unknown].max() == 0.0
