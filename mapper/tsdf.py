@@ -21,10 +21,27 @@ class FramePlan:
     depth: object      # open3d.t.geometry.Image, uint16 millimetres
     k: object          # open3d.core.Tensor 3x3
     ext: object        # open3d.core.Tensor 4x4 world-to-camera
-    coords: object     # open3d.core.Tensor [B, 3] block coordinates
+    coords: object     # open3d.core.Tensor [B, 3] block coordinates; None: the frame touches no block
     new_blocks: int    # how many of coords the grid does not hold yet
     capacity_after: int  # block slots allocated after it: Open3D doubles its hash map while
     #                      size + len(coords) exceeds the capacity (existing blocks count too)
+
+
+# Open3D's VoxelBlockGrid.compute_unique_block_coordinates looks at every 4th pixel of every
+# 4th row only (its DepthTouch kernel's down_factor), and raises when none of those has a depth
+# in (0, depth_max): "No block is touched in TSDF volume".
+_TOUCH_STRIDE = 4
+_NO_BLOCK = "No block is touched"
+
+
+def _touches_blocks(depth_mm: np.ndarray, max_depth: float) -> bool:
+    """Whether Open3D will find a block to touch in this frame: a pixel of its sampling lattice
+    with 0 < d < max_depth (d in metres; the bound is pulled in by 1e-6 so that Open3D's float32
+    test agrees on pixels at the edge)."""
+    s = _TOUCH_STRIDE
+    sampled = depth_mm[:depth_mm.shape[0] // s * s:s, :depth_mm.shape[1] // s * s:s]
+    limit_mm = max_depth * 1000.0 * (1.0 - 1e-6)
+    return bool(np.any((sampled > 0) & (sampled < limit_mm)))
 
 
 class DenseGeometry:
@@ -57,11 +74,23 @@ class DenseGeometry:
         pose = check_pose(camera_to_world)
         if intrinsics.skew != 0:
             raise ValueError("DenseGeometry: Open3D's TSDF has no skew term (intrinsics.skew must be 0)")
-        depth_mm = np.rint(np.nan_to_num(depth_m, nan=0.0) * 1000.0).clip(0, 65535).astype(np.uint16)
+        # clipped in metres first: a huge float depth must not overflow (NaN, inf: invalid, 0)
+        metres = np.clip(np.nan_to_num(depth_m, nan=0.0, posinf=0.0, neginf=0.0), 0.0, 65.535)
+        depth_mm = np.rint(metres * 1000.0).astype(np.uint16)
         depth = o3d.t.geometry.Image(o3c.Tensor(depth_mm))
         k = o3c.Tensor(intrinsics.matrix())
         ext = o3c.Tensor(np.linalg.inv(pose))
-        coords = self.grid.compute_unique_block_coordinates(depth, k, ext, 1000.0, self.max_depth, self.trunc)
+        # A frame with no depth Open3D samples in (0, max_depth) (a camera facing the sky, a
+        # covered lens, sparse depth) adds nothing to the TSDF; Open3D would raise for it.
+        empty = FramePlan(depth, k, ext, None, 0, max(1, int(self.grid.hashmap().capacity())))
+        if not _touches_blocks(depth_mm, self.max_depth):
+            return empty
+        try:
+            coords = self.grid.compute_unique_block_coordinates(depth, k, ext, 1000.0, self.max_depth, self.trunc)
+        except RuntimeError as exc:  # the same case, should Open3D sample differently than assumed
+            if _NO_BLOCK in str(exc):
+                return empty
+            raise
         _, found = self.grid.hashmap().find(coords)
         touched = int(coords.shape[0])
         new = touched - int(found.to(o3c.int64).sum().item())
@@ -82,6 +111,8 @@ class DenseGeometry:
         plan() of the same frame saves computing its blocks twice."""
         o3d, o3c = self._o3d, self._o3c
         plan = plan or self.plan(depth_m, intrinsics, camera_to_world)
+        if plan.coords is None:  # no valid depth: nothing to fuse (Open3D would raise)
+            return
         color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb, dtype=np.uint8)))
         self.grid.integrate(plan.coords, plan.depth, color, plan.k, plan.ext, 1000.0, self.max_depth, self.trunc)
         self.frames += 1
@@ -89,6 +120,9 @@ class DenseGeometry:
     def triangle_mesh(self, semantic_map=None, palette=None):
         """(vertices float32 [V,3], triangles int32 [T,3], colors uint8 [V,3], labels uint8 [V])."""
         from mapper.ply import palette_array
+        if self.blocks == 0:  # nothing fused yet (Open3D raises on an empty grid): an empty mesh
+            return (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8),
+                    np.zeros(0, np.uint8))
         mesh = self.grid.extract_triangle_mesh().to_legacy()
         v = np.asarray(mesh.vertices, np.float32)
         tri = np.asarray(mesh.triangles, np.int32)

@@ -124,11 +124,18 @@ def decode_color(image: types_pb2.Image, field: str, max_pixels: int) -> np.ndar
                           f"{encoding_name(enc)} is not a colour encoding (use RGB8, BGR8, MONO8, PNG or JPEG)")
 
 
+_F32 = np.finfo(np.float32)
+
+
 def _depth_scale(image: types_pb2.Image, field: str) -> float:
     scale = image.depth_scale
     if not math.isfinite(scale) or scale <= 0:
         raise InvalidArgument(f"{field}.depth_scale",
                               f"must be a finite value > 0 (raw units per metre, 1000 for mm), got {scale}")
+    if not float(_F32.tiny) <= scale <= float(_F32.max):  # the division is in float32: 1e-300 was 0 (inf depth)
+        raise InvalidArgument(f"{field}.depth_scale",
+                              f"{scale} is outside the float32 range the depth is converted in "
+                              f"({float(_F32.tiny):.3g}..{float(_F32.max):.3g}; 1000 for mm)")
     return scale
 
 

@@ -223,6 +223,8 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         if session.tsdf is None:
             return None
         plan = session.tsdf.plan(prepared.depth_m, session.intrinsics, camera_to_world)
+        if plan.coords is None:  # no valid depth pixel: the frame touches no block, the grid cannot grow
+            return plan
         held, cap = session.tsdf.blocks, self.state.settings.max_tsdf_blocks
         if held + plan.new_blocks > cap or plan.capacity_after > budgets.tsdf_capacity_limit(cap):
             raise ResourceExhausted(
