@@ -110,6 +110,10 @@ class Settings(BaseSettings):
     max_calls_per_client: int = Field(8, gt=0, description="unary calls of one client in flight (its streams count "
                                       "against max_streams_per_client)")
     max_streams_per_client: int = Field(8, gt=0, description="open streams of one client")
+    # Memory returned to the OS (service.heap): glibc keeps freed memory in up to 8 heaps per core
+    malloc_arena_max: int = Field(1, ge=0, description="glibc malloc arenas for `matmap serve` (mallopt "
+                                  "M_ARENA_MAX at start-up; 0 = glibc's default of 8 per core; an explicit "
+                                  "MALLOC_ARENA_MAX environment variable wins)")
     # Operations
     log_level: str = "INFO"
     log_json: bool = True

@@ -33,7 +33,7 @@ from grpc_reflection.v1alpha import reflection
 
 from mapper.kernels import warm_up as warm_mapper_kernels
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, segmentation_pb2, segmentation_pb2_grpc
-from service import admission, budgets, logs
+from service import admission, budgets, heap, logs
 from service.auth import AuthInterceptor
 from service.config import Settings
 from service.inference import SegmenterEngine
@@ -147,6 +147,10 @@ class MatmapServer:
         self._drain_lock = threading.Lock()
         self.exit_code = 0   # serve()'s: 1 when a shutdown could not save every session
         self._sweeper_stop = threading.Event()
+        # closed and evicted sessions' memory goes back to the OS (glibc keeps it otherwise: service.heap)
+        self.heap = heap.Trimmer()
+        self._sessions_seen = 0
+        self._sessions_seen_lock = threading.Lock()
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, *, load_in_background: bool = True) -> "MatmapServer":
@@ -192,7 +196,7 @@ class MatmapServer:
             engine.classes, max_sessions=self.settings.max_sessions, session_ttl_s=self.settings.session_ttl_s,
             snapshot_dir=self.settings.snapshot_dir, snapshot_on_evict=self.settings.snapshot_on_evict,
             max_sessions_per_client=self.settings.max_sessions_per_client, memory=self.memory,
-            price=self._session_price,
+            price=self._session_price, on_change=self._sessions_changed,
             snapshot_limits=SnapshotLimits(max_bytes=self.settings.max_snapshot_bytes,
                                            max_voxels=self.settings.default_max_voxels,
                                            max_pixels=self.settings.max_pixels))
@@ -221,6 +225,16 @@ class MatmapServer:
             log.warning("memory budget below max_request_bytes", extra={"fields": {
                 **fields, "max_request_bytes": s.max_request_bytes,
                 "why": "calls estimated above the capacity are refused; raise memory_budget_bytes"}})
+
+    def _sessions_changed(self) -> None:
+        """SessionManager's hook after a create, load, close or eviction: when sessions went
+        away, trim the heap (service.heap) once their memory is freed."""
+        sessions = self.state.sessions
+        count = sessions.count() if sessions is not None else 0
+        with self._sessions_seen_lock:
+            fewer, self._sessions_seen = count < self._sessions_seen, count
+        if fewer:
+            self.heap.request()
 
     def _session_price(self, config) -> int:
         """A session's memory reservation: its maximum size (service.budgets.session_bytes)."""
@@ -321,6 +335,7 @@ def create_server(settings: Settings, *, engine_factory: Optional[EngineFactory]
 def serve(settings: Settings) -> int:
     """`matmap serve`: run until SIGTERM/SIGINT, then drain; returns the exit code."""
     logs.configure(settings.log_level, settings.log_json)
+    heap.limit_arenas(settings.malloc_arena_max)  # before grpc and onnxruntime start their threads
     server, port = create_server(settings)
     server.start()
 
