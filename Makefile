@@ -54,7 +54,7 @@ bench: sysdeps $(STAMP_DEV)
 
 # Regenerate the Python stubs from protos/ (tests/test_protos.py fails if they drift).
 protos: $(STAMP_DEV)
-	$(BIN)/python -m service.protogen
+	$(BIN)/python -m matmap.service.protogen
 
 # Re-pin the runtime image's dependency set from .venv (tests fail when the lock is stale).
 lock: $(STAMP_DEV)

@@ -86,7 +86,7 @@ def select_items(dataset, cap: int | None) -> list[tuple[object, int]]:
 
 
 def load_datasets(data: Path, cap: int) -> dict[str, dict]:
-    from export.data.image_folders import KthTips, Minc2500Patches, read_rgb
+    from matmap.export.data.image_folders import KthTips, Minc2500Patches, read_rgb
 
     out = {}
     for name, cls, root in (("minc2500", Minc2500Patches, data / "minc2500"), ("kth_tips", KthTips, data / "kth_tips")):
@@ -109,7 +109,7 @@ def extract_features(model, images: list[np.ndarray], size: int, batch: int = 16
     import cv2
     import torch
 
-    from export.models.efficientnet_lite import normalize_rgb255
+    from matmap.export.models.efficientnet_lite import normalize_rgb255
 
     feats = []
     with torch.inference_mode():
@@ -130,7 +130,7 @@ def imagenet_sanity(model, size: int) -> dict:
     import skimage.data
     import torch
 
-    from export.models.efficientnet_lite import normalize_rgb255
+    from matmap.export.models.efficientnet_lite import normalize_rgb255
 
     out = {}
     with torch.inference_mode():
@@ -239,7 +239,7 @@ def mcnemar(correct_a: np.ndarray, correct_b: np.ndarray) -> dict:
 
 
 def score(y: np.ndarray, pred: np.ndarray, source: list[str]) -> dict:
-    from export.data.labels import MINC_CLASSES
+    from matmap.export.data.labels import MINC_CLASSES
 
     correct = pred == y
     per_class = {MINC_CLASSES[int(c)]: {"accuracy": round(float(correct[y == c].mean()), 4), "n": int((y == c).sum())}
@@ -257,7 +257,7 @@ def score(y: np.ndarray, pred: np.ndarray, source: list[str]) -> dict:
 def run_probes(datasets: dict, variants: tuple[str, ...]) -> tuple[dict, dict]:
     import torch
 
-    from export.models.efficientnet_lite import EfficientNetLite
+    from matmap.export.models.efficientnet_lite import EfficientNetLite
 
     torch.set_num_threads(1)
     results, correct = {}, {}
@@ -300,10 +300,10 @@ def build_bench_segmenter(variant: str, *, seed: int = 0):
     """FCN-8s + CrfRnn(T=3, grid_stride=4, window=3) on an ImageNet Lite backbone, random head."""
     import torch
 
-    from export.models import build_segmenter
-    from export.models.crf_rnn import CrfRnn
-    from export.models.efficientnet_lite import EfficientNetLite
-    from export.models.segmenter import Segmenter
+    from matmap.export.models import build_segmenter
+    from matmap.export.models.crf_rnn import CrfRnn
+    from matmap.export.models.efficientnet_lite import EfficientNetLite
+    from matmap.export.models.segmenter import Segmenter
 
     torch.manual_seed(seed)
     if variant == "lite0":  # exactly the shipped model's builder path
@@ -318,7 +318,7 @@ def build_bench_segmenter(variant: str, *, seed: int = 0):
 
 
 def export_variants(variants: tuple[str, ...], workdir: Path) -> dict[str, Path]:
-    from export.onnx_export import contract_metadata, export_segmenter
+    from matmap.export.onnx_export import contract_metadata, export_segmenter
 
     files, macs = {}, {}
     for variant in variants:
@@ -396,7 +396,7 @@ def conv_gmacs(model, size: tuple[int, int]) -> dict:
     padded as the graph pads it: a load-independent cost (the CRF is the same in every graph)."""
     import torch
 
-    from export.models.segmenter import pad_input
+    from matmap.export.models.segmenter import pad_input
 
     macs = {"backbone": 0, "head": 0}
     handles = []

@@ -88,7 +88,7 @@ def _machine() -> dict:
     import onnxruntime
     import torch
 
-    from export.quantize import cpu_has_vnni
+    from matmap.export.quantize import cpu_has_vnni
 
     model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                   if line.startswith("model name")), platform.processor())
@@ -102,9 +102,9 @@ def _prepare(workdir: Path, *, checkpoint: Path | None, calib_images: list[np.nd
              quick: bool) -> dict:
     import torch
 
-    from export.models import build_segmenter, load_checkpoint
-    from export.onnx_export import contract_metadata, export_crf, export_segmenter
-    from export.quantize import quantize_model
+    from matmap.export.models import build_segmenter, load_checkpoint
+    from matmap.export.onnx_export import contract_metadata, export_crf, export_segmenter
+    from matmap.export.quantize import quantize_model
 
     torch.manual_seed(0)
     notes = {}
@@ -137,7 +137,7 @@ def _prepare(workdir: Path, *, checkpoint: Path | None, calib_images: list[np.nd
 
 def _shipped_model() -> dict | None:
     """deploy/models/default/segmenter.onnx and its CRF iterations, when the checkout has it."""
-    from export.onnx_export import read_metadata
+    from matmap.export.onnx_export import read_metadata
 
     path = Path(__file__).resolve().parents[1] / "deploy" / "models" / "default" / "segmenter.onnx"
     if not path.is_file():
@@ -156,8 +156,8 @@ def _crf_copy(segmenter, iterations: int):
 def _fit_probe(model, data: Path) -> str:
     import cv2
 
-    from export.crf_reference import smdra_samples
-    from export.models.probe import fit_score_layers
+    from matmap.export.crf_reference import smdra_samples
+    from matmap.export.models.probe import fit_score_layers
 
     _log("fit a linear probe (score layers only) on 8 SMDRA photos for realistic predictions")
     train = list(itertools.islice(smdra_samples(data / "smdra"), 0, 40, 5))
@@ -172,9 +172,9 @@ def _rows_for_size(size, prepared, image_rgb, *, repeats, quick) -> list[dict]:
     import cv2
     import torch
 
-    from export.crf_reference import dense_crf, params_from_crf_rnn
-    from export.onnx_export import CrfContract
-    from export.quantize import ort_session
+    from matmap.export.crf_reference import dense_crf, params_from_crf_rnn
+    from matmap.export.onnx_export import CrfContract
+    from matmap.export.quantize import ort_session
 
     h, w = size
     label = f"{h}x{w}"
@@ -261,9 +261,9 @@ def _crf_agreement(prepared, data: Path | None, count: int) -> dict:
     """Ours vs pydensecrf2 (same parameters, T=5) on real SMDRA photos at their native 557x557."""
     import torch
 
-    from export.crf_reference import (dense_crf, fcn_like_logits, mean_iou, params_from_crf_rnn, pixel_agreement,
+    from matmap.export.crf_reference import (dense_crf, fcn_like_logits, mean_iou, params_from_crf_rnn, pixel_agreement,
                                       smdra_samples)
-    from export.models.crf_rnn import upsample_probs
+    from matmap.export.models.crf_rnn import upsample_probs
 
     if data is None:
         return {"skipped": "../shared/data is absent"}
@@ -290,8 +290,8 @@ def _crf_agreement(prepared, data: Path | None, count: int) -> dict:
 
 
 def _int8_agreement(prepared, data: Path | None, count: int) -> dict:
-    from export.crf_reference import smdra_samples
-    from export.quantize import ort_session
+    from matmap.export.crf_reference import smdra_samples
+    from matmap.export.quantize import ort_session
 
     if data is None:
         return {"skipped": "../shared/data is absent"}
@@ -332,7 +332,7 @@ def _targets(ratios: dict, rows: list[dict], agreement: dict) -> list[dict]:
 
 def run_bench(sizes=DEFAULT_SIZES, *, repeats: int | None = None, quick: bool = False, checkpoint: Path | None = None,
               calib_dir: Path | None = None, out: Path | None = None, print_json: bool = False) -> dict:
-    from export.quantize import calibration_images
+    from matmap.export.quantize import calibration_images
 
     started = time.time()
     data = _shared_data()
@@ -404,7 +404,7 @@ def compare_models(paths: list[Path], *, size: tuple[int, int] = TARGETS_AT, rep
     `python -m export.bench_model OLD.onnx NEW.onnx [--size 500] [--repeats 30] [--threads 2]`."""
     import cv2
 
-    from export.quantize import ort_session
+    from matmap.export.quantize import ort_session
 
     h, w = size
     image_rgb, image_name = _bench_image(_shared_data())

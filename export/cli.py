@@ -31,7 +31,7 @@ def export_command(
     """Write the contract ONNX models (uint8 NHWC image -> labels, probs) to --out-dir."""
     if int8 and calib_dir is None:
         raise typer.BadParameter("--int8 needs --calib-dir (a folder of real images)", param_hint="--calib-dir")
-    from export.onnx_export import export_all
+    from matmap.export.onnx_export import export_all
 
     written = export_all(out_dir, checkpoint=checkpoint, arch=arch, crf_iterations=crf_iterations,
                          also_iterations=also_iterations, int8=int8, calib_dir=calib_dir,
@@ -52,11 +52,11 @@ def bench_model_command(
                                              "(default: ../shared/data/smdra/rgb when present)."),
 ) -> None:
     """Time the default segmenter, VGG-16 FCN-8s, the CRF alone and the paper pipeline (one run)."""
-    from export.bench_model import parse_sizes, run_bench
+    from matmap.export.bench_model import parse_sizes, run_bench
 
     report = run_bench(parse_sizes(sizes), repeats=repeats or None, quick=quick, checkpoint=checkpoint,
                        calib_dir=calib_dir, out=out, print_json=json_output)
     if not json_output:
-        from export.bench_model import print_table
+        from matmap.export.bench_model import print_table
 
         print_table(report)

@@ -107,7 +107,7 @@ def smdra_samples(root, count: int | None = None):
     from pathlib import Path
 
     import cv2
-    from mapper.classes import class_index
+    from matmap.mapper.classes import class_index
 
     root = Path(root)
     meta = json.loads((root / "annotations.json").read_text())

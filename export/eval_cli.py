@@ -27,7 +27,7 @@ def _print_result(result: dict, json_output: bool) -> None:
         return
     from rich.console import Console
 
-    from export.evaluate import per_class_table
+    from matmap.export.evaluate import per_class_table
 
     Console(width=120).print(per_class_table(result))
     if "ece" in result:
@@ -49,7 +49,7 @@ def eval_lab(ctx: typer.Context,
     """Lab data sets (with --model/--dataset/--root), or one of the commands below."""
     if ctx.invoked_subcommand is not None:
         return
-    from export.evaluate import DATASETS, evaluate
+    from matmap.export.evaluate import DATASETS, evaluate
 
     if model is None or dataset is None or root is None:
         typer.echo(ctx.get_help())
@@ -66,7 +66,7 @@ def eval_lab(ctx: typer.Context,
 
 def _real(dataset: str, model: Path, root: Path, split: str, size: Optional[int], json_output: bool,
           out: Optional[Path]) -> None:
-    from export.evaluate_real import evaluate_real_file
+    from matmap.export.evaluate_real import evaluate_real_file
 
     try:
         result = evaluate_real_file(model, dataset, root, split=split, size=size, out_dir=out)
@@ -109,7 +109,7 @@ def eval_calibration(models: List[Path] = typer.Argument(..., help="ONNX files t
                      out: Optional[Path] = typer.Option(None, help="calibration.json + reliability_<dataset>.png"),
                      json_output: bool = typer.Option(False, "--json")):
     """Expected calibration error (10 bins), NLL and accuracy of each model on MINC-2500 and KTH-TIPS."""
-    from export.evaluate_real import evaluate_calibration
+    from matmap.export.evaluate_real import evaluate_calibration
 
     try:
         report = evaluate_calibration(models, data, split=split, out_dir=out)
@@ -134,7 +134,7 @@ def eval_frames(model: Path = typer.Option(Path("deploy/models/default/segmenter
                 uncertain_below: float = typer.Option(0.5, min=0.0, max=1.0, help="Grey out pixels whose "
                                                       "confidence is below this (the third column).")):
     """A panel of the real RGB-D frames (TUM, NYU, SUN, Redwood): photo, labels, labels where sure."""
-    from export.frame_panel import write_frame_panel
+    from matmap.export.frame_panel import write_frame_panel
 
     try:
         summary = write_frame_panel(model, rgbd, out, size=size, uncertain_below=uncertain_below)
@@ -151,7 +151,7 @@ def eval_report(model_dir: Path = typer.Option(Path("deploy/models/default"), he
                                                            "measurement_confidence becomes the sessions' default).")):
     """Measure every model file on the validation splits and write class_validation / validation
     (and measurement_confidence) into its ONNX metadata."""
-    from export.model_report import write_report
+    from matmap.export.model_report import write_report
 
     try:
         report = write_report(model_dir, data, calibration_json=calibration)

@@ -24,8 +24,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from export.metrics import classification_metrics, confusion_matrix, segmentation_metrics
-from mapper.classes import MINC_CLASSES
+from matmap.export.metrics import classification_metrics, confusion_matrix, segmentation_metrics
+from matmap.mapper.classes import MINC_CLASSES
 
 DATASETS = ("smdra", "trashnet", "minc")
 DEFAULT_SEGMENTER_SIZE = 500
@@ -71,14 +71,14 @@ def _progress(items, desc):
 
 def _segmentation_pairs(dataset: str, root: Path, split: str | None):
     if dataset == "smdra":
-        from export.data.smdra import SmdraDataset
+        from matmap.export.data.smdra import SmdraDataset
 
         ds = SmdraDataset(root, split or "holdout", read_depth=False)
         for i in range(len(ds)):
             s = ds[i]
             yield s.image_id, s.rgb, s.labels
     elif dataset == "minc":
-        from export.data.minc import MincSegments
+        from matmap.export.data.minc import MincSegments
 
         ds = MincSegments(root, segment_list=split or "segments.txt")
         for i in range(len(ds)):
@@ -111,15 +111,15 @@ def evaluate_segmenter(model: OnnxModel, dataset: str, root: Path, *, split: str
 def _classification_items(dataset: str, root: Path, split: str | None, size: int):
     """Yields (uint8 [size,size,3], true label, patch size or None)."""
     if dataset == "trashnet":
-        from export.data.trashnet import TrashnetDataset
+        from matmap.export.data.trashnet import TrashnetDataset
 
         ds = TrashnetDataset(root, split or "val")
         for i in range(len(ds)):
             yield cv2.resize(ds.read(i), (size, size), interpolation=cv2.INTER_AREA), ds.items[i].label, None
     elif dataset == "smdra":
-        from export.data.smdra import SmdraDataset
-        from export.train.samples import centred_patch, smdra_points
-        from export.data.minc import PATCH_SIZES
+        from matmap.export.data.smdra import SmdraDataset
+        from matmap.export.train.samples import centred_patch, smdra_points
+        from matmap.export.data.minc import PATCH_SIZES
 
         ds = SmdraDataset(root, split or "holdout", read_depth=False)
         rng = np.random.default_rng(1234)  # fixed points: the table is reproducible
@@ -131,7 +131,7 @@ def _classification_items(dataset: str, root: Path, split: str | None, size: int
                     if p is not None:
                         yield cv2.resize(p, (size, size), interpolation=cv2.INTER_AREA), c, ps
     elif dataset == "minc":
-        from export.data.minc import MincPatches
+        from matmap.export.data.minc import MincPatches
 
         for patch, label, ps in MincPatches(root, patch_list=split or "test.txt"):
             yield cv2.resize(patch, (size, size), interpolation=cv2.INTER_AREA), label, ps

@@ -18,15 +18,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from export.evaluate import DEFAULT_CLASSIFIER_SIZE, OnnxModel, _progress, plot_confusion
-from export.metrics import calibration_bins, classification_metrics, expected_calibration_error
+from matmap.export.evaluate import DEFAULT_CLASSIFIER_SIZE, OnnxModel, _progress, plot_confusion
+from matmap.export.metrics import calibration_bins, classification_metrics, expected_calibration_error
 
 REAL_DATASETS = ("minc2500", "kth-tips")
 ECE_BINS = 10
 
 
 def open_real_dataset(dataset: str, root: str | Path, split: str = "val"):
-    from export.data.image_folders import KthTips, Minc2500Patches
+    from matmap.export.data.image_folders import KthTips, Minc2500Patches
 
     if dataset == "minc2500":
         return Minc2500Patches(root, split)

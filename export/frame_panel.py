@@ -13,8 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from export.evaluate import OnnxModel
-from mapper.classes import MINC_PALETTE
+from matmap.export.evaluate import OnnxModel
+from matmap.mapper.classes import MINC_PALETTE
 
 FRAMES = (("TUM RGB-D", "single_frames/TUM_color.png"), ("NYU Depth v2", "single_frames/NYU_color.ppm"),
           ("SUN RGB-D", "single_frames/SUN_color.jpg"), ("Redwood living room (rendered)",
@@ -53,7 +53,7 @@ def write_frame_panel(model_path: str | Path, rgbd_root: str | Path, out: str | 
     import matplotlib.pyplot as plt
     from matplotlib.patches import Patch
 
-    from service.overlay import blend
+    from matmap.service.overlay import blend
 
     model = OnnxModel(model_path)
     if model.kind != "segmenter":

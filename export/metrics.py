@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapper.classes import IGNORE_INDEX, MINC_CLASSES
+from matmap.mapper.classes import IGNORE_INDEX, MINC_CLASSES
 
 
 def confusion_matrix(truth: np.ndarray, pred: np.ndarray, num_classes: int = len(MINC_CLASSES),

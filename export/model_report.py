@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from export.evaluate import OnnxModel, evaluate
-from export.evaluate_real import evaluate_real
+from matmap.export.evaluate import OnnxModel, evaluate
+from matmap.export.evaluate_real import evaluate_real
 
 REAL = (("minc2500", "minc2500"), ("kth-tips", "kth_tips"))
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from export.models.crf_rnn import manual_softmax
+from matmap.export.models.crf_rnn import manual_softmax
 
 OPSET = 17
 
@@ -54,7 +54,7 @@ def contract_metadata(*, arch: str, crf_iterations: int, training: str,
                       palette: tuple[tuple[int, int, int], ...] | None = None,
                       extra: dict[str, str] | None = None) -> dict[str, str]:
     """metadata_props of the contract (JSON strings), MINC classes and palette by default."""
-    from mapper.classes import MINC_CLASSES, MINC_PALETTE
+    from matmap.mapper.classes import MINC_CLASSES, MINC_PALETTE
 
     classes = tuple(MINC_CLASSES if classes is None else classes)
     palette = tuple(MINC_PALETTE if palette is None else palette)
@@ -181,7 +181,7 @@ def export_classifier(model: nn.Module, path: str | Path, *, metadata: dict[str,
 def calibration_metadata(calibration) -> dict[str, str]:
     """metadata_props of an OutputCalibration: `temperature` and `known_classes` (JSON names;
     every class when the calibration names none)."""
-    from mapper.classes import MINC_CLASSES
+    from matmap.mapper.classes import MINC_CLASSES
 
     known = calibration.known_classes
     names = list(MINC_CLASSES) if known is None else [MINC_CLASSES[i] for i in known]
@@ -202,7 +202,7 @@ def export_all(out_dir: str | Path, *, checkpoint: str | Path | None = None, arc
     """What `matmap export` does: segmenter.onnx (T=crf_iterations; None: the checkpoint's own T,
     5 without a checkpoint), fcn.onnx (T=0), classifier.onnx, optional segmenter_t{T}.onnx and
     *.int8.onnx; returns the paths written."""
-    from export.models import build_classifier, build_segmenter, load_checkpoint
+    from matmap.export.models import build_classifier, build_segmenter, load_checkpoint
 
     out_dir = Path(out_dir)
     if int8 and calib_dir is None:
@@ -247,7 +247,7 @@ def export_all(out_dir: str | Path, *, checkpoint: str | Path | None = None, arc
                              extra=calibration_metadata(classifier.calibration))
     written.append(export_classifier(classifier, out_dir / "classifier.onnx", metadata=meta))
     if int8:
-        from export.quantize import calibration_images, quantize_model
+        from matmap.export.quantize import calibration_images, quantize_model
 
         seg_images = calibration_images(calib_dir, count=calib_count, size=(384, 384))
         clf_images = calibration_images(calib_dir, count=calib_count, size=(224, 224))
@@ -273,7 +273,7 @@ class CrfContract(nn.Module):
         self.crf = crf
 
     def forward(self, logits: torch.Tensor, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        from export.models.crf_rnn import upsample_probs
+        from matmap.export.models.crf_rnn import upsample_probs
 
         x = image.permute(0, 3, 1, 2).to(torch.float32)
         probs = upsample_probs(self.crf(x, logits=logits), x.shape[-2:])

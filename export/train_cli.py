@@ -16,7 +16,7 @@ OUT_HELP = "Run folder: stage checkpoints, train_log.txt, loss_curves.png (resum
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
-    from export.eval_cli import eval_app
+    from matmap.export.eval_cli import eval_app
 
     app.add_typer(train_app, name="train")
     app.add_typer(eval_app, name="eval")
@@ -34,7 +34,7 @@ def _quick_real(quick: bool) -> dict:
         return {}
     from dataclasses import replace
 
-    from export.train.real import default_cls_phases, default_fcn_phases
+    from matmap.export.train.real import default_cls_phases, default_fcn_phases
 
     return {"cls_size": 64, "cls_batch": 4, "fcn_crop": 64, "fcn_batch": 2, "max_trashnet": 24, "max_smdra": 6,
             "max_real": 12, "trashnet_per_class": 3, "real_backgrounds": 4,
@@ -46,7 +46,7 @@ def _quick_overrides(quick: bool):
     """Tiny settings for smoke runs and tests (seconds, not minutes)."""
     if not quick:
         return {}, {}, None
-    from export.train.segment import StageSchedule
+    from matmap.export.train.segment import StageSchedule
 
     sched = {s: StageSchedule(1, 2, 1e-3) for s in ("fcn32s", "fcn16s", "fcn8s", "crf")}
     return ({"size": 64, "batch_size": 4, "epochs": 1, "iters_per_epoch": 2, "max_trashnet": 24,
@@ -68,7 +68,7 @@ def classify_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path =
                                                                     "rest SMDRA:texture 3:1.")):
     """Stage 1: ImageNet EfficientNet-Lite0 -> 23-class material patch classifier (classifier.pt)."""
     _check_data(data)
-    from export.train.classify import ClassifierConfig, train_classifier
+    from matmap.export.train.classify import ClassifierConfig, train_classifier
 
     over = _quick_overrides(quick)[0] or {"epochs": epochs, "iters_per_epoch": iters_per_epoch, "size": size,
                                           "batch_size": batch_size}
@@ -86,8 +86,8 @@ def fcn_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
                 quick: bool = typer.Option(False, "--quick")):
     """Stage 2: FCN-32s -> 16s -> 8s from the classifier's convolution stack (needs classifier.pt in --out)."""
     _check_data(data)
-    from export.train.classify import load_classifier
-    from export.train.segment import FCN_STAGES, SegmenterConfig, default_schedules, train_stage
+    from matmap.export.train.classify import load_classifier
+    from matmap.export.train.segment import FCN_STAGES, SegmenterConfig, default_schedules, train_stage
 
     _, seg_over, sched = _quick_overrides(quick)
     cfg = SegmenterConfig(data_root=data, out_dir=out, seed=seed, threads=threads,
@@ -114,10 +114,10 @@ def crf_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
                                                       "photo (-1: k//2, the recipe's fold; e.g. 4 for a second fold).")):
     """Stage 3: CRF-RNN on the FCN-8s (needs fcn8s.pt and classifier.pt in --out); writes final.ckpt."""
     _check_data(data)
-    from export.models.checkpoint import save_checkpoint
-    from export.train.classify import load_classifier
-    from export.train.pipeline import TRAINING_LINE
-    from export.train.segment import (SegmenterConfig, default_schedules, joint_crf_schedule, load_segmenter,
+    from matmap.export.models.checkpoint import save_checkpoint
+    from matmap.export.train.classify import load_classifier
+    from matmap.export.train.pipeline import TRAINING_LINE
+    from matmap.export.train.segment import (SegmenterConfig, default_schedules, joint_crf_schedule, load_segmenter,
                                       train_stage)
 
     if mode not in ("frozen", "joint"):
@@ -159,10 +159,10 @@ def all_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
     """The whole recipe: classify -> fcn32s -> fcn16s -> fcn8s -> (crf) -> real context -> crf -> calibrate
     -> final.ckpt [-> ONNX]."""
     _check_data(data)
-    from export.train.pipeline import RecipeConfig, calibration_folder, export_recipe, run_all
-    from export.train.segment import default_schedules
+    from matmap.export.train.pipeline import RecipeConfig, calibration_folder, export_recipe, run_all
+    from matmap.export.train.segment import default_schedules
 
-    from export.train.pipeline import FINAL_CLASSIFIER_EPOCHS, POLISH_CLASSIFIER_EPOCHS
+    from matmap.export.train.pipeline import FINAL_CLASSIFIER_EPOCHS, POLISH_CLASSIFIER_EPOCHS
 
     clf_over, seg_over, sched = _quick_overrides(quick)
     if final_classifier_epochs is None:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapper.classes import MINC_CLASSES
+from matmap.mapper.classes import MINC_CLASSES
 
 REDWOOD = "rgbd/redwood_livingroom"
 
@@ -54,14 +54,14 @@ def soft_probs(rng, shape_hw, c: int = len(MINC_CLASSES)) -> np.ndarray:
 
 def _test_frame():
     """(rgb, depth_m, intrinsics, source) 640x480: Redwood frame 0 or a synthetic view."""
-    from mapper.geometry import Intrinsics
+    from matmap.mapper.geometry import Intrinsics
     data = shared_data_dir()
     if data is not None and (data / REDWOOD).is_dir():
-        from mapper.sequences import open_sequence
+        from matmap.mapper.sequences import open_sequence
         seq = open_sequence(data / REDWOOD)
         f = seq[0]
         return f.rgb, f.depth_m, seq.intrinsics, "redwood_livingroom frame 0"
-    from mapper.synthetic import make_scene, orbit_poses
+    from matmap.mapper.synthetic import make_scene, orbit_poses
     k = Intrinsics(640, 480, 525.0, 525.0, 319.5, 239.5)
     f = make_scene(0).render(orbit_poses(1)[0], k)
     return f.rgb, f.depth_m, k, "synthetic scene (shared data absent)"
@@ -80,8 +80,8 @@ def _service_frame(rgb, depth, k):
 def bench_integrate(repeats: int = 15) -> dict:
     import open3d as o3d
     import open3d.core as o3c
-    from mapper import kernels
-    from mapper.voxel_map import SemanticVoxelMap
+    from matmap.mapper import kernels
+    from matmap.mapper.voxel_map import SemanticVoxelMap
     t0 = time.perf_counter()
     kernels.warm_up()   # compiles, or loads the numba cache (see mapper/kernels.py)
     warm_up_s = time.perf_counter() - t0
@@ -157,7 +157,7 @@ def bench_integrate(repeats: int = 15) -> dict:
 
 def build_million_voxel_map(n_side: int = 1000, voxel_size_m: float = 0.02, seed: int = 0):
     """A 1 M-voxel map: a rolling 20 m x 20 m terrain surface, one voxel per (x, y) column."""
-    from mapper.voxel_map import SemanticVoxelMap
+    from matmap.mapper.voxel_map import SemanticVoxelMap
     rng = np.random.default_rng(seed)
     vmap = SemanticVoxelMap(MINC_CLASSES, voxel_size_m)
     x, y = np.meshgrid(np.arange(n_side), np.arange(n_side), indexing="ij")
@@ -204,8 +204,8 @@ def _rot_z(a: float) -> np.ndarray:
 def fusion_view_png(path, vmap, gt_labels: np.ndarray, title: str) -> Path:
     """Side by side: fused voxel labels | ground-truth voxel labels | legend."""
     import cv2
-    from mapper.ply import palette_array
-    from mapper.render import default_view, legend, splat
+    from matmap.mapper.ply import palette_array
+    from matmap.mapper.render import default_view, legend, splat
     v = vmap.voxel_arrays()
     pal = palette_array(None, vmap.num_classes)
     pose, k = default_view(v.centers, 640, 480)
@@ -227,9 +227,9 @@ def fusion_view_png(path, vmap, gt_labels: np.ndarray, title: str) -> Path:
 def bench_fusion(frames: int = 24, width: int = 320, height: int = 240, seed: int = 0, progress: bool = True,
                  view_png: Path | None = None) -> dict:
     """Synthetic multi-view run: single-frame accuracy vs fused, and uint8 vs float32 storage."""
-    from mapper.geometry import Intrinsics
-    from mapper.synthetic import corrupt_probabilities, make_scene, orbit_poses
-    from mapper.voxel_map import SemanticVoxelMap
+    from matmap.mapper.geometry import Intrinsics
+    from matmap.mapper.synthetic import corrupt_probabilities, make_scene, orbit_poses
+    from matmap.mapper.voxel_map import SemanticVoxelMap
     k = Intrinsics(width, height, 0.82 * width, 0.82 * width, width / 2 - 0.5, height / 2 - 0.5)
     scene = make_scene(seed)
     rng = np.random.default_rng(seed + 1)
@@ -278,8 +278,8 @@ def bench_fusion(frames: int = 24, width: int = 320, height: int = 240, seed: in
 
 
 def bench_odometry() -> dict:
-    from mapper.odometry import OdometryTracker, trajectory_errors
-    from mapper.sequences import open_sequence
+    from matmap.mapper.odometry import OdometryTracker, trajectory_errors
+    from matmap.mapper.sequences import open_sequence
     data = shared_data_dir()
     if data is None or not (data / REDWOOD).is_dir():
         return {"skipped": "../shared/data/rgbd/redwood_livingroom is absent"}
@@ -301,9 +301,9 @@ def bench_odometry() -> dict:
 
 def bench_odometry_synthetic(frames: int = 12, width: int = 320, height: int = 240) -> dict:
     """Drift of frame-to-keyframe odometry along a synthetic orbit (exact ground-truth poses)."""
-    from mapper.geometry import Intrinsics
-    from mapper.odometry import OdometryTracker, trajectory_errors
-    from mapper.synthetic import make_scene, orbit_poses
+    from matmap.mapper.geometry import Intrinsics
+    from matmap.mapper.odometry import OdometryTracker, trajectory_errors
+    from matmap.mapper.synthetic import make_scene, orbit_poses
     k = Intrinsics(width, height, 0.82 * width, 0.82 * width, width / 2 - 0.5, height / 2 - 0.5)
     scene = make_scene(0)
     poses = orbit_poses(frames, arc_deg=40.0)

@@ -16,7 +16,7 @@ def register(app, bench_app) -> None:
         quick: bool = typer.Option(False, "--quick", help="Fewer repeats and frames (a smoke run)."),
     ) -> None:
         """Mapper targets: integrate vs Open3D TSDF, 1M-voxel queries, bytes/voxel, fusion gain, odometry drift."""
-        from mapper.bench import run
+        from matmap.mapper.bench import run
         path = None
         if out is not None:
             path = out / "bench_map.json" if (out.is_dir() or str(out).endswith("/")) else out

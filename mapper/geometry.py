@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapper.errors import BadGeometryError, OutOfRangeError
+from matmap.mapper.errors import BadGeometryError, OutOfRangeError
 
 # ONE tolerance for every rotation the service or the mapper accepts (poses, oriented boxes):
 # max |R^T R - I| entry. float32 poses from robots carry ~1e-6 noise; 1e-3 is ~0.06 deg.

@@ -51,8 +51,8 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from mapper.errors import OutOfRangeError
-from mapper.voxel_store import COORD_MIN, COORD_MAX, COUNT_MAX, X_OFFSET, YZ_BITS
+from matmap.mapper.errors import OutOfRangeError
+from matmap.mapper.voxel_store import COORD_MIN, COORD_MAX, COUNT_MAX, X_OFFSET, YZ_BITS
 
 # libgomp's default wait policy spins, then sleeps in a way that cost 16 ms per parallel pass
 # on this shared 2-core machine (a whole frame: 68 ms vs 23 ms with PASSIVE or 1 thread);
@@ -716,7 +716,7 @@ def apply_measurements(store, codec, ukeys, meas, mean_color, threads):
         numba.set_num_threads(threads)
         index, pos = _find_sorted(ukeys, store.slab_x, store.slab_start, store.yz, chunks)
         if codec.kind == "uint8":
-            from mapper.fusion import _ENC_LUT, _decode_lut
+            from matmap.mapper.fusion import _ENC_LUT, _decode_lut
             rows = _apply_uint8(index, meas, mean_color, store.logp, store.color, store.count,
                                 _decode_lut(codec.log_range), _ENC_LUT, np.float32(1.0 / codec.log_range))
         else:
@@ -729,8 +729,8 @@ def warm_up() -> float:
     stores, colour and none, probs smaller than depth, float32 and float64 depth, new and
     existing voxels. Returns the seconds it took. Call before serving the first frame."""
     import time
-    from mapper.geometry import Intrinsics
-    from mapper.voxel_map import SemanticVoxelMap
+    from matmap.mapper.geometry import Intrinsics
+    from matmap.mapper.voxel_map import SemanticVoxelMap
     t0 = time.perf_counter()
     k = Intrinsics(8, 6, 8.0, 8.0, 3.5, 2.5)
     depth = np.full((6, 8), 1.0, np.float32)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapper.geometry import Intrinsics
+from matmap.mapper.geometry import Intrinsics
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapper.errors import SnapshotError  # noqa: F401 (re-exported: persistence.SnapshotError)
+from matmap.mapper.errors import SnapshotError  # noqa: F401 (re-exported: persistence.SnapshotError)
 
 MAGIC = b"MATMAPVX"
 FORMAT_VERSION = 1
@@ -67,7 +67,7 @@ def map_from_bytes(data: bytes, *, max_voxels: int | None = None):
     what some writer wrote, so every header field is also checked against the data (array
     names, dtypes, shapes, offsets, lengths, sorted unique keys) and, when given, the voxel
     count against `max_voxels` (the caller's limit, e.g. the server's cap)."""
-    from mapper.voxel_map import SemanticVoxelMap
+    from matmap.mapper.voxel_map import SemanticVoxelMap
     data = bytes(data) if not isinstance(data, bytes) else data
     if len(data) < len(MAGIC) or data[:len(MAGIC)] != MAGIC:
         raise SnapshotError("not a matmap map snapshot (bad magic bytes; is this the right file?)")
@@ -177,7 +177,7 @@ def _check_consistent(arrays: dict, vmap) -> None:
     """Shapes agree, slabs are strictly increasing x within the store's range and partition
     the voxels, keys are strictly increasing within each slab (the store's sorted invariant),
     observation counts >= 1, float32 log-probabilities finite."""
-    from mapper.voxel_store import X_OFFSET
+    from matmap.mapper.voxel_store import X_OFFSET
     m = arrays["yz"].shape[0]
     s = arrays["slab_x"].shape[0]
     ok = (arrays["yz"].ndim == 1 and arrays["slab_x"].ndim == 1

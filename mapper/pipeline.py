@@ -11,7 +11,7 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from mapper.geometry import Intrinsics
+from matmap.mapper.geometry import Intrinsics
 
 
 @dataclass

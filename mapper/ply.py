@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapper.classes import MINC_PALETTE
+from matmap.mapper.classes import MINC_PALETTE
 
 _VERTEX_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"),
                           ("blue", "u1"), ("label", "u1"), ("confidence", "<f4"),

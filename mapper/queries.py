@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mapper.geometry import check_rotation
-from mapper.voxel_store import EXTENT_VOXELS
+from matmap.mapper.geometry import check_rotation
+from matmap.mapper.voxel_store import EXTENT_VOXELS
 
 
 @dataclass(frozen=True)

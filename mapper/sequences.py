@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mapper.geometry import Intrinsics, depth_to_metres
+from matmap.mapper.geometry import Intrinsics, depth_to_metres
 
 TUM_INTRINSICS = {
     "freiburg1": (517.3, 516.5, 318.6, 255.3),

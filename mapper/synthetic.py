@@ -18,8 +18,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mapper.classes import IGNORE_INDEX, MINC_CLASSES, class_index
-from mapper.geometry import Intrinsics, ray_table
+from matmap.mapper.classes import IGNORE_INDEX, MINC_CLASSES, class_index
+from matmap.mapper.geometry import Intrinsics, ray_table
 
 # pairs a segmenter plausibly confuses (symmetric)
 CONFUSABLE = {

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mapper.geometry import Intrinsics, check_pose
+from matmap.mapper.geometry import Intrinsics, check_pose
 
 
 @dataclass
@@ -119,7 +119,7 @@ class DenseGeometry:
 
     def triangle_mesh(self, semantic_map=None, palette=None):
         """(vertices float32 [V,3], triangles int32 [T,3], colors uint8 [V,3], labels uint8 [V])."""
-        from mapper.ply import palette_array
+        from matmap.mapper.ply import palette_array
         if self.blocks == 0:  # nothing fused yet (Open3D raises on an empty grid): an empty mesh
             return (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8),
                     np.zeros(0, np.uint8))
@@ -142,6 +142,6 @@ class DenseGeometry:
 
     def export_mesh_ply(self, path: str | Path, semantic_map=None, palette=None) -> int:
         """Write the mesh (coloured by material when semantic_map is given); returns triangles."""
-        from mapper.ply import write_mesh_ply
+        from matmap.mapper.ply import write_mesh_ply
         v, tri, colors, labels = self.triangle_mesh(semantic_map, palette)
         return write_mesh_ply(path, v, tri, colors, labels)

@@ -27,12 +27,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mapper.fusion import (LogCodec, aggregate_frame, aggregate_frame_planes, measurement_log_likelihood,
+from matmap.mapper.fusion import (LogCodec, aggregate_frame, aggregate_frame_planes, measurement_log_likelihood,
                            measurement_log_likelihood_cm, softmax_rows)
-from mapper.errors import OutOfRangeError
-from mapper.geometry import (Intrinsics, check_pixel_selection, check_pose, check_reach, max_ray_norm, ray_table,
+from matmap.mapper.errors import OutOfRangeError
+from matmap.mapper.geometry import (Intrinsics, check_pixel_selection, check_pose, check_reach, max_ray_norm, ray_table,
                              valid_pixels)
-from mapper.voxel_store import (COORD_MAX, COORD_MIN, COUNT_MAX, EXTENT_VOXELS, X_OFFSET, VoxelStore, keys_to_coords,
+from matmap.mapper.voxel_store import (COORD_MAX, COORD_MIN, COUNT_MAX, EXTENT_VOXELS, X_OFFSET, VoxelStore, keys_to_coords,
                                 sort_keys)
 
 BACKENDS = ("numba", "numpy")
@@ -286,7 +286,7 @@ class SemanticVoxelMap:
                                   pose: np.ndarray, color: np.ndarray | None, *, min_depth: float,
                                   max_depth: float, stride: int) -> FrameStats:
         """integrate_frame through mapper.kernels (same semantics; arguments already checked)."""
-        from mapper import kernels
+        from matmap.mapper import kernels
         check_pixel_selection(min_depth=min_depth, max_depth=max_depth, stride=stride)
         t0 = time.perf_counter()
         threads = kernels.mapper_threads(self.threads)
@@ -470,44 +470,44 @@ class SemanticVoxelMap:
 
     # ------------------------------------------------------------------ queries
     def query_aabb(self, min_xyz, max_xyz, **kw):
-        from mapper import queries
+        from matmap.mapper import queries
         return queries.query_aabb(self, min_xyz, max_xyz, **kw)
 
     def query_obb(self, center, extent, rotation, **kw):
-        from mapper import queries
+        from matmap.mapper import queries
         return queries.query_obb(self, center, extent, rotation, **kw)
 
     def query_sphere(self, center, radius, **kw):
-        from mapper import queries
+        from matmap.mapper import queries
         return queries.query_sphere(self, center, radius, **kw)
 
     def query_point(self, xyz, **kw):
-        from mapper import queries
+        from matmap.mapper import queries
         return queries.query_point(self, xyz, **kw)
 
     # ------------------------------------------------------------------ persistence
     def to_bytes(self) -> bytes:
-        from mapper import persistence
+        from matmap.mapper import persistence
         return persistence.map_to_bytes(self)
 
     @classmethod
     def from_bytes(cls, data: bytes) -> "SemanticVoxelMap":
-        from mapper import persistence
+        from matmap.mapper import persistence
         return persistence.map_from_bytes(data)
 
     def save(self, path: str | Path) -> None:
-        from mapper import persistence
+        from matmap.mapper import persistence
         persistence.save_map(self, path)
 
     @classmethod
     def load(cls, path: str | Path) -> "SemanticVoxelMap":
-        from mapper import persistence
+        from matmap.mapper import persistence
         return persistence.load_map(path)
 
     def export_ply(self, path: str | Path, *, color_by: str = "material", min_observations: int = 1,
                    palette=None) -> int:
         """Write a binary PLY point cloud (x, y, z, red, green, blue, label, confidence,
         observations, rgb_red/green/blue); returns the number of points."""
-        from mapper import ply
+        from matmap.mapper import ply
         return ply.export_map_ply(self, path, color_by=color_by, min_observations=min_observations,
                                   palette=palette)

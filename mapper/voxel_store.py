@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mapper.errors import OutOfRangeError
+from matmap.mapper.errors import OutOfRangeError
 
 YZ_BITS = 16
 YZ_OFFSET = 1 << (YZ_BITS - 1)  # y, z stored as unsigned offsets
@@ -60,7 +60,7 @@ def keys_to_coords(keys: np.ndarray) -> np.ndarray:
 def insert_rows(old: np.ndarray, pos: np.ndarray, new: np.ndarray) -> np.ndarray:
     """np.insert(old, pos, new, axis=0) for nondecreasing positions (compiled block copies,
     mapper.kernels.insert_rows; imported here lazily so loading a store needs no JIT)."""
-    from mapper.kernels import insert_rows as merge
+    from matmap.mapper.kernels import insert_rows as merge
     return merge(old, pos, new)
 
 

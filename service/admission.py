@@ -23,7 +23,7 @@ import threading
 from contextlib import contextmanager
 from typing import Iterator, Optional
 
-from service.errors import ResourceExhausted
+from matmap.service.errors import ResourceExhausted
 
 STREAM_RPCS = frozenset({"StreamSegment", "IntegrateFrames"})
 # Never limited by these quotas (cheap, and what operators and balancers need to see):
@@ -39,7 +39,7 @@ def peer_host(peer: str) -> str:
 
 def client_key(context, tokens: dict[str, str]) -> str:
     """Quota identity: the authenticated client (service.auth), else the peer's address."""
-    from service import auth
+    from matmap.service import auth
     if tokens:
         return "client:" + auth.identity(context, tokens)
     return "peer:" + peer_host(context.peer() or "")

@@ -44,7 +44,7 @@ def identity(context: grpc.ServicerContext, tokens: dict[str, str]) -> str:
         return ANONYMOUS
     client = lookup(tokens, _bearer(context.invocation_metadata()))
     if client is None:  # unreachable behind the interceptor; fail closed anyway
-        from service.errors import Unauthenticated
+        from matmap.service.errors import Unauthenticated
         raise Unauthenticated("missing or unknown bearer token")
     return client
 

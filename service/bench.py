@@ -34,7 +34,7 @@ from typing import Iterator, Optional
 import grpc
 import numpy as np
 
-from service.config import DEFAULT_MODEL_DIR, usable_cpus
+from matmap.service.config import DEFAULT_MODEL_DIR, usable_cpus
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 QHD_W, QHD_H = 960, 540
@@ -65,7 +65,7 @@ def rss_mb(pid: int) -> dict:
 def server_process(model_dir: Path, **flags) -> Iterator[tuple[str, int]]:
     """`matmap serve` on 127.0.0.1:<free port> as a subprocess; yields (address, pid)."""
     snapshot_dir = tempfile.mkdtemp(prefix="matmap-bench-")
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "0",
+    cmd = [sys.executable, "-m", "matmap.service.cli", "serve", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "0",
            "--model-dir", str(model_dir), "--snapshot-dir", snapshot_dir, "--log-json"]
     for key, value in flags.items():
         cmd += [f"--{key.replace('_', '-')}", str(value)]
@@ -133,7 +133,7 @@ def closed_loop(address: str, token: Optional[str], concurrency: int, *, total: 
                 accepted_target: Optional[int] = None, backoff_s: float = 0.005) -> dict:
     """`concurrency` clients, each its own channel, each sending Segment calls back to back.
     Stops after `total` calls, or once `accepted_target` calls succeeded."""
-    from service.client import MatmapClient
+    from matmap.service.client import MatmapClient
     image = test_image()
     lock = threading.Lock()
     state = {"sent": 0, "ok": 0}
@@ -180,10 +180,10 @@ def closed_loop(address: str, token: Optional[str], concurrency: int, *, total: 
 
 def qhd_frames(count: int) -> tuple[list, object]:
     """(list of (rgb, depth_mm, pose)) 540x960 views of the synthetic scene, and intrinsics."""
-    from mapper.geometry import Intrinsics
+    from matmap.mapper.geometry import Intrinsics
     intrinsics = Intrinsics(QHD_W, QHD_H, 700.0, 700.0, (QHD_W - 1) / 2, (QHD_H - 1) / 2)
     try:
-        from mapper import synthetic
+        from matmap.mapper import synthetic
         scene = synthetic.make_scene(seed=0)
         poses = synthetic.orbit_poses(count)
         out = []
@@ -220,7 +220,7 @@ def phase_stream(client, frames_count: int, pixel_stride: int = 1) -> dict:
 def phase_stream_window_1(model_dir: Path, frames_count: int) -> dict:
     """The same stream against a server with `--stream-window 1` (one frame segmented ahead
     on the all-thread sessions: the pipeline before stream windows), the baseline in this run."""
-    from service.client import MatmapClient
+    from matmap.service.client import MatmapClient
     with server_process(model_dir, stream_window=1) as (address, _pid):
         with MatmapClient(address, timeout_s=300) as client:
             client.wait_ready(120)
@@ -272,8 +272,8 @@ def merge_runs(parts: list[dict]) -> dict:
 
 def run(*, levels: list[int], server: Optional[str], token: Optional[str], model_dir: Optional[Path],
         requests_per_level: int = 20, stream_frames: int = 20) -> dict:
-    from service.client import MatmapClient
-    from service.inference import SegmenterEngine
+    from matmap.service.client import MatmapClient
+    from matmap.service.inference import SegmenterEngine
 
     model_dir = Path(model_dir or DEFAULT_MODEL_DIR)
     report: dict = {"machine": {"usable_cpus": usable_cpus(), "os_cpus": os.cpu_count()},

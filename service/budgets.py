@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Optional
 
 from matmap.v1 import types_pb2
-from service.errors import DeadlineExceeded, InvalidArgument, ResourceExhausted, Unavailable
+from matmap.service.errors import DeadlineExceeded, InvalidArgument, ResourceExhausted, Unavailable
 
 MIB = 1 << 20
 # mapper.SemanticVoxelMap.integrate_frame: 22-26 B per depth pixel (ray table, pixel keys) and
@@ -83,7 +83,7 @@ def image_pixels(image: types_pb2.Image, max_pixels: int) -> int:
     """Pixels an Image will decode to, from its declared size or its PNG/JPEG header (no decode).
     0 when unknown or over max_pixels: the decoder then refuses the image itself, with
     INVALID_ARGUMENT naming the field (a malformed image is not a budget question)."""
-    from service import frames
+    from matmap.service import frames
     if image.encoding in (types_pb2.PNG, types_pb2.JPEG):
         try:
             width, height = frames.compressed_size(bytes(image.data[:65536]), image.encoding, "image")

@@ -24,9 +24,9 @@ app.add_typer(bench_app, name="bench")
 
 
 def _register_all() -> None:
-    from service import commands
+    from matmap.service import commands
     commands.register(app, bench_app)
-    for module_name in ("export.cli", "export.train_cli", "mapper.cli"):
+    for module_name in ("matmap.export.cli", "matmap.export.train_cli", "matmap.mapper.cli"):
         try:
             module = __import__(module_name, fromlist=["register"])
         except ModuleNotFoundError as exc:  # a package still being written
@@ -52,7 +52,7 @@ def demo(
     """The main job end to end: server, synthetic RGB-D sequence, mapping, region answers."""
     from pathlib import Path
 
-    from service.demo import run_demo
+    from matmap.service.demo import run_demo
 
     run_demo(Path(out), frames=frames, width=width, height=height, voxel_size_m=voxel_size, seed=seed,
              server=server, model_dir=Path(model_dir) if model_dir else None)
@@ -82,7 +82,7 @@ def bench_all(
     combined: dict[str, object] = {}
     failed = []
     for name in BENCHES:
-        cmd = [sys.executable, "-m", "service.cli", "bench", name, "--json"]
+        cmd = [sys.executable, "-m", "matmap.service.cli", "bench", name, "--json"]
         if quick:
             cmd.append("--quick")
         typer.echo(f"== matmap bench {name}", err=True)

@@ -30,8 +30,8 @@ import numpy as np
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, segmentation_pb2, segmentation_pb2_grpc, types_pb2
-from service import frames
-from service.auth import SESSION_HEADER
+from matmap.service import frames
+from matmap.service.auth import SESSION_HEADER
 
 E = types_pb2.Encoding
 _POSE_SOURCES = {"client": mapping_pb2.CLIENT, "odometry": mapping_pb2.ODOMETRY}

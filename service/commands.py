@@ -66,8 +66,8 @@ def serve(
     """Run the gRPC server (flags > MATMAP_* environment > defaults)."""
     from pydantic import ValidationError
 
-    from service.config import Settings
-    from service.server import serve as run_server
+    from matmap.service.config import Settings
+    from matmap.service.server import serve as run_server
 
     try:
         settings = Settings.with_overrides(
@@ -99,7 +99,7 @@ def segment(
     no_crf: bool = typer.Option(False, "--no-crf", help="use fcn.onnx (the network without the CRF-RNN)"),
 ) -> None:
     """Label every pixel of IMAGE with a MINC material; prints the class table."""
-    from service import segment_cli
+    from matmap.service import segment_cli
     segment_cli.run(image, depth=depth, depth_scale=depth_scale, server=server, token=token,
                     model_dir=model_dir, out=out, with_crf=not no_crf)
 
@@ -115,7 +115,7 @@ def map_sequence(
     odometry: bool = typer.Option(False, help="let the server track the camera (ignore file poses)"),
 ) -> None:
     """Stream a recorded RGB-D sequence into a mapping session; write the PLY and a PNG view."""
-    from service import map_cli
+    from matmap.service import map_cli
     map_cli.run(folder, server=server, token=token, out=out, voxel_size_m=voxel_size, max_frames=max_frames,
                 model_dir=model_dir, odometry=odometry)
 
@@ -132,7 +132,7 @@ def bench_service(
     quick: bool = typer.Option(False, help="smoke run: 5 requests per level, 5 stream frames"),
 ) -> None:
     """perf_analyzer-style sweep + the issue's service targets (ratios from this run)."""
-    from service import bench
+    from matmap.service import bench
     if quick:
         requests, stream_frames = min(requests, 5), min(stream_frames, 5)
     report = bench.run(levels=_parse_levels(concurrency), server=server, token=token, model_dir=model_dir,

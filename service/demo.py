@@ -26,12 +26,12 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from mapper import render, synthetic
-from mapper.classes import IGNORE_INDEX
-from mapper.geometry import Intrinsics
-from service.client import MatmapClient
-from service.frames import decode_labels
-from service.overlay import blend, colorize, save_panels
+from matmap.mapper import render, synthetic
+from matmap.mapper.classes import IGNORE_INDEX
+from matmap.mapper.geometry import Intrinsics
+from matmap.service.client import MatmapClient
+from matmap.service.frames import decode_labels
+from matmap.service.overlay import blend, colorize, save_panels
 
 @dataclass
 class DemoResult:
@@ -59,7 +59,7 @@ def _free_port() -> int:
 def start_server(model_dir: Path | None, snapshot_dir: Path, log_path: Path) -> tuple[subprocess.Popen, str]:
     """Start `matmap serve` on a free loopback port; returns (process, address)."""
     port = _free_port()
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
+    cmd = [sys.executable, "-m", "matmap.service.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
            "--metrics-port", "0", "--snapshot-dir", str(snapshot_dir)]
     if model_dir is not None:
         cmd += ["--model-dir", str(model_dir)]

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import grpc
 
-from mapper import errors as mapper_errors
+from matmap.mapper import errors as mapper_errors
 
 
 class MatmapError(Exception):

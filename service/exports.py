@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from matmap.v1 import mapping_pb2
-from service.errors import FailedPrecondition
+from matmap.service.errors import FailedPrecondition
 
 
 def frozen_copy(voxel_map: Any) -> Any:

@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 
 from matmap.v1 import types_pb2
-from service.errors import InvalidArgument
+from matmap.service.errors import InvalidArgument
 
 E = types_pb2.Encoding
 _RAW_COLOR_CHANNELS = {E.RGB8: 3, E.BGR8: 3, E.MONO8: 1}

@@ -30,7 +30,7 @@ import threading
 import time
 from typing import Optional
 
-from service.budgets import process_rss_bytes
+from matmap.service.budgets import process_rss_bytes
 
 log = logging.getLogger(__name__)
 

@@ -31,7 +31,7 @@ import zlib
 from typing import Optional
 
 from matmap.v1 import mapping_pb2
-from service.errors import AlreadyExists, FailedPrecondition
+from matmap.service.errors import AlreadyExists, FailedPrecondition
 
 WINDOW = 256  # frames remembered per session (~250 B each)
 

@@ -22,8 +22,8 @@ import cv2
 import numpy as np
 import onnxruntime as ort
 
-from service.config import usable_cpus
-from service.model_knowledge import read_knowledge
+from matmap.service.config import usable_cpus
+from matmap.service.model_knowledge import read_knowledge
 
 log = logging.getLogger(__name__)
 

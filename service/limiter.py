@@ -13,9 +13,9 @@ import threading
 import time
 from contextlib import contextmanager
 
-from service.errors import DeadlineExceeded, ResourceExhausted, Unavailable
-from service.budgets import MemoryLedger
-from service.metrics import Metrics
+from matmap.service.errors import DeadlineExceeded, ResourceExhausted, Unavailable
+from matmap.service.budgets import MemoryLedger
+from matmap.service.metrics import Metrics
 
 
 class Limiter:

@@ -35,8 +35,8 @@ class TextFormatter(logging.Formatter):
 
 
 def configure(level: str = "INFO", json_lines: bool = True) -> None:
-    """Route the `service` loggers to stderr in the chosen format (idempotent)."""
-    logger = logging.getLogger("service")
+    """Route the `matmap` loggers to stderr in the chosen format (idempotent)."""
+    logger = logging.getLogger("matmap")
     logger.setLevel(level)
     for handler in list(logger.handlers):
         if getattr(handler, "_matmap", False):

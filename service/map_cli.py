@@ -25,8 +25,8 @@ from tqdm import tqdm
 @contextmanager
 def loopback_server(model_dir: Optional[Path], snapshot_dir: Path, **overrides) -> Iterator[str]:
     """A matmap server on 127.0.0.1:<free port> in this process; yields its address."""
-    from service.config import DEFAULT_MODEL_DIR, Settings
-    from service.server import create_server
+    from matmap.service.config import DEFAULT_MODEL_DIR, Settings
+    from matmap.service.server import create_server
 
     settings = Settings(host="127.0.0.1", port=0, metrics_port=0, model_dir=model_dir or DEFAULT_MODEL_DIR,
                         snapshot_dir=snapshot_dir, **overrides)
@@ -43,7 +43,7 @@ def loopback_server(model_dir: Optional[Path], snapshot_dir: Path, **overrides) 
 
 def run(folder: Path, *, server: Optional[str], token: Optional[str], out: Path, voxel_size_m: float,
         max_frames: int = 0, model_dir: Optional[Path] = None, odometry: bool = False) -> dict:
-    from mapper.sequences import open_sequence
+    from matmap.mapper.sequences import open_sequence
 
     console = Console(width=None if sys.stdout.isatty() else 110)
     sequence = open_sequence(folder)
@@ -60,7 +60,7 @@ def run(folder: Path, *, server: Optional[str], token: Optional[str], out: Path,
 
 def _map(console: Console, address: str, token: Optional[str], sequence, count: int, out: Path,
          voxel_size_m: float, use_odometry: bool) -> dict:
-    from service.client import MatmapClient
+    from matmap.service.client import MatmapClient
 
     with MatmapClient(address, token=token, timeout_s=None) as client:
         client.wait_ready(120)
@@ -89,7 +89,7 @@ def _map(console: Console, address: str, token: Optional[str], sequence, count: 
     palette = [(c.r, c.g, c.b) for c in info.palette]
     rendered = None
     if voxels["labels"].size:
-        from mapper.render import render_points_png
+        from matmap.mapper.render import render_points_png
         rendered = render_points_png(out / "map.png", voxels["centers"], voxels["labels"], class_names=list(info.classes),
                                      palette=palette, voxel_size_m=voxel_size_m,
                                      title=f"{sequence.root.name}: {voxels['labels'].size} voxels")

@@ -24,13 +24,13 @@ import cv2
 import numpy as np
 
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, types_pb2
-from service import auth, budgets, exports, frames, idempotency, streams, validation
-from service.errors import (DOMAIN_ERRORS, Cancelled, DeadlineExceeded, FailedPrecondition, InvalidArgument,
+from matmap.service import auth, budgets, exports, frames, idempotency, streams, validation
+from matmap.service.errors import (DOMAIN_ERRORS, Cancelled, DeadlineExceeded, FailedPrecondition, InvalidArgument,
                             MatmapError, NotFound, ResourceExhausted, domain_error)
-from service.inference import SegmentResult
-from service.servicers import (SegmentationServicer, ServiceState, _check_deadline, _rpc, _time_remaining,
+from matmap.service.inference import SegmentResult
+from matmap.service.servicers import (SegmentationServicer, ServiceState, _check_deadline, _rpc, _time_remaining,
                                _timings)
-from service.sessions import Session, valid_requested_id
+from matmap.service.sessions import Session, valid_requested_id
 
 MAX_QUERY_VOXELS = 500_000          # default of Settings.max_query_voxels (QueryRegion return_voxels cap)
 MIN_CHUNK_BYTES = 1024

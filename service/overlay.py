@@ -9,7 +9,7 @@ from typing import Sequence
 
 import numpy as np
 
-from mapper.classes import IGNORE_INDEX
+from matmap.mapper.classes import IGNORE_INDEX
 
 
 def colorize(labels: np.ndarray, palette: Sequence[Sequence[int]]) -> np.ndarray:

@@ -31,7 +31,7 @@ def run(image: Path, *, depth: Optional[Path], depth_scale: float, server: Optio
     t0 = time.perf_counter()
     if server:
         from matmap.v1 import types_pb2
-        from service.client import MatmapClient
+        from matmap.service.client import MatmapClient
         encoding = types_pb2.JPEG if image.suffix.lower() in (".jpg", ".jpeg") else types_pb2.PNG
         with MatmapClient(server, token=token) as client:
             info = client.model_info()
@@ -40,8 +40,8 @@ def run(image: Path, *, depth: Optional[Path], depth_scale: float, server: Optio
             labels = result.labels
         where = f"server {server}"
     else:
-        from service.config import DEFAULT_MODEL_DIR
-        from service.inference import SegmenterEngine
+        from matmap.service.config import DEFAULT_MODEL_DIR
+        from matmap.service.inference import SegmenterEngine
         engine = SegmenterEngine(model_dir or DEFAULT_MODEL_DIR)
         labels = engine.segment(rgb, with_crf=with_crf).labels
         classes, palette = engine.classes, engine.palette
@@ -76,7 +76,7 @@ def run(image: Path, *, depth: Optional[Path], depth_scale: float, server: Optio
         rows.append(row)
     console.print(table)
     if out is not None:
-        from service.overlay import blend, colorize, save_panels
+        from matmap.service.overlay import blend, colorize, save_panels
         save_panels(out, [("image", rgb), ("labels", colorize(labels, palette)),
                           ("overlay", blend(rgb, labels, palette))],
                     class_names=classes, palette=palette, legend_labels=[labels], title=image.name)

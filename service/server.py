@@ -31,18 +31,18 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from mapper.kernels import warm_up as warm_mapper_kernels
+from matmap.mapper.kernels import warm_up as warm_mapper_kernels
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, segmentation_pb2, segmentation_pb2_grpc
-from service import admission, budgets, heap, logs
-from service.auth import AuthInterceptor
-from service.config import Settings
-from service.inference import SegmenterEngine
-from service.limiter import Limiter
-from service.metrics import Metrics
-from service.mapping_servicer import MappingServicer
-from service.servicers import SegmentationServicer, ServiceState
-from service.sessions import SessionManager
-from service.snapshots import STALE_TMP_S, SnapshotLimits, clean_temp_files
+from matmap.service import admission, budgets, heap, logs
+from matmap.service.auth import AuthInterceptor
+from matmap.service.config import Settings
+from matmap.service.inference import SegmenterEngine
+from matmap.service.limiter import Limiter
+from matmap.service.metrics import Metrics
+from matmap.service.mapping_servicer import MappingServicer
+from matmap.service.servicers import SegmentationServicer, ServiceState
+from matmap.service.sessions import SessionManager
+from matmap.service.snapshots import STALE_TMP_S, SnapshotLimits, clean_temp_files
 
 log = logging.getLogger(__name__)
 

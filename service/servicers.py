@@ -25,15 +25,15 @@ import numpy as np
 import onnxruntime
 
 from matmap.v1 import segmentation_pb2, segmentation_pb2_grpc
-from service import admission, budgets, frames, streams, validation
-from service.config import Settings
-from service.errors import (Cancelled, DeadlineExceeded, FailedPrecondition, InvalidArgument, MatmapError,
+from matmap.service import admission, budgets, frames, streams, validation
+from matmap.service.config import Settings
+from matmap.service.errors import (Cancelled, DeadlineExceeded, FailedPrecondition, InvalidArgument, MatmapError,
                             domain_error,
                             Unavailable, status_of)
-from service.inference import SegmenterEngine, SegmentResult
-from service.limiter import Limiter
-from service.metrics import Metrics
-from service.sessions import SessionManager
+from matmap.service.inference import SegmenterEngine, SegmentResult
+from matmap.service.limiter import Limiter
+from matmap.service.metrics import Metrics
+from matmap.service.sessions import SessionManager
 
 log = logging.getLogger(__name__)
 SERVER_VERSION = "0.1.0"

@@ -28,11 +28,11 @@ import numpy as np
 from google.protobuf import json_format
 
 from matmap.v1 import mapping_pb2
-from service import snapshots
-from service.errors import AlreadyExists, FailedPrecondition, InvalidArgument, NotFound, ResourceExhausted
-from service.idempotency import FrameLedger
-from service.snapshots import SnapshotLimits
-from service.validation import SESSION_ID_RE
+from matmap.service import snapshots
+from matmap.service.errors import AlreadyExists, FailedPrecondition, InvalidArgument, NotFound, ResourceExhausted
+from matmap.service.idempotency import FrameLedger
+from matmap.service.snapshots import SnapshotLimits
+from matmap.service.validation import SESSION_ID_RE
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +52,7 @@ def _now_ns() -> int:
 
 def _mapper():
     """The mapper seam (imported lazily: mapper/ is a sibling package)."""
-    from mapper import geometry, voxel_map
+    from matmap.mapper import geometry, voxel_map
     return geometry, voxel_map
 
 
@@ -136,12 +136,12 @@ class SessionManager:
                 clearing_radius_m=config.clearing_radius_m or None)
         tracker = None
         if config.pose_source == mapping_pb2.ODOMETRY:
-            from mapper.odometry import OdometryTracker
+            from matmap.mapper.odometry import OdometryTracker
             tracker = OdometryTracker(intrinsics, initial_pose=initial_pose, min_depth=config.min_depth_m,
                                       max_depth=config.max_depth_m)
         tsdf = None
         if config.enable_tsdf:
-            from mapper.tsdf import DenseGeometry
+            from matmap.mapper.tsdf import DenseGeometry
             # 256 initial blocks (~21 MB) instead of Open3D's usual thousands (~330 MB per session);
             # the block hash map grows as the scene does.
             tsdf = DenseGeometry(config.voxel_size_m, initial_blocks=TSDF_INITIAL_BLOCKS, max_depth=config.max_depth_m)
@@ -311,7 +311,7 @@ class SessionManager:
         cost = self._reserve(config)  # the session's maximum size, before its map is read
         try:
             data = snapshots.read_map_bytes(map_path, meta, snapshot_id, limits)
-            from mapper.persistence import SnapshotError, map_from_bytes
+            from matmap.mapper.persistence import SnapshotError, map_from_bytes
             try:
                 voxel_map = map_from_bytes(data, max_voxels=int(config.max_voxels) or None)
             except SnapshotError as exc:

@@ -37,10 +37,10 @@ from typing import Any, Optional
 import numpy as np
 from google.protobuf import json_format
 
-from mapper.errors import SnapshotError
-from mapper.persistence import read_bounded
+from matmap.mapper.errors import SnapshotError
+from matmap.mapper.persistence import read_bounded
 from matmap.v1 import mapping_pb2
-from service.errors import FailedPrecondition, MatmapError, NotFound, Unavailable
+from matmap.service.errors import FailedPrecondition, MatmapError, NotFound, Unavailable
 
 log = logging.getLogger(__name__)
 
@@ -206,8 +206,8 @@ def read_meta(path: Path, snapshot_id: str) -> dict:
         if not (isinstance(pose, list) and len(pose) == 16
                 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in pose)):
             raise bad("last_pose", "null or 16 numbers")
-        from mapper.errors import BadGeometryError
-        from mapper.geometry import check_pose
+        from matmap.mapper.errors import BadGeometryError
+        from matmap.mapper.geometry import check_pose
         try:
             check_pose(np.asarray(pose, np.float64).reshape(4, 4), "last_pose")
         except BadGeometryError as exc:
@@ -235,7 +235,7 @@ def session_config(meta: dict, snapshot_id: str, class_names: list[str],
                    limits: SnapshotLimits) -> mapping_pb2.SessionConfig:
     """The saved SessionConfig, re-validated against this server's limits (a snapshot saved
     with a bigger voxel cap, or edited, is refused)."""
-    from service import validation
+    from matmap.service import validation
     what = f"snapshot_id {snapshot_id}"
     try:
         stored = json_format.ParseDict(meta["config"], mapping_pb2.SessionConfig())

@@ -17,7 +17,7 @@ from typing import Iterable, Iterator, TypeVar
 
 import grpc
 
-from service.errors import Cancelled, DeadlineExceeded
+from matmap.service.errors import Cancelled, DeadlineExceeded
 
 T = TypeVar("T")
 _END = object()

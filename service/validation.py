@@ -11,11 +11,11 @@ import re
 
 import numpy as np
 
-from mapper import geometry
-from mapper.geometry import ROTATION_TOLERANCE  # noqa: F401 (the one tolerance, shared with the mapper)
-from mapper.voxel_store import EXTENT_VOXELS
+from matmap.mapper import geometry
+from matmap.mapper.geometry import ROTATION_TOLERANCE  # noqa: F401 (the one tolerance, shared with the mapper)
+from matmap.mapper.voxel_store import EXTENT_VOXELS
 from matmap.v1 import mapping_pb2, segmentation_pb2, types_pb2
-from service.errors import InvalidArgument
+from matmap.service.errors import InvalidArgument
 
 SESSION_ID_RE = re.compile(r"^[0-9a-f]{32}$")
 

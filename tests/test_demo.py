@@ -18,7 +18,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 def test_demo_runs_end_to_end_and_writes_its_pictures(tmp_path, default_model_dir) -> None:
     out = tmp_path / "demo"
     result = subprocess.run(
-        [sys.executable, "-m", "service.cli", "demo", "--out", str(out), "--frames", "4",
+        [sys.executable, "-m", "matmap.service.cli", "demo", "--out", str(out), "--frames", "4",
          "--width", "320", "--height", "240", "--voxel-size", "0.04"],
         cwd=REPO_ROOT, capture_output=True, text=True, timeout=420)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]

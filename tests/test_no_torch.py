@@ -27,9 +27,8 @@ def test_no_runtime_module_imports_torch_or_export() -> None:
     for package in RUNTIME_PACKAGES:
         for path in sorted((REPO_ROOT / package).rglob("*.py")):
             for name in _imported_modules(path):
-                root = name.split(".")[0]
-                # export/ is the torch side; service/cli.py registers its commands by name.
-                if root in ("torch", "export"):
+                # matmap.export is the torch side.
+                if name.split(".")[0] == "torch" or name.startswith("matmap.export"):
                     offenders.append(f"{path.relative_to(REPO_ROOT)} imports {name}")
     assert not offenders, "run time must not import torch: " + "; ".join(offenders)
 
@@ -37,11 +36,11 @@ def test_no_runtime_module_imports_torch_or_export() -> None:
 def test_importing_the_runtime_and_cli_loads_no_torch() -> None:
     code = (
         "import sys, pkgutil, importlib\n"
-        "import service, mapper\n"
+        "from matmap import service, mapper\n"
         "for pkg in (service, mapper):\n"
         "    for m in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + '.'):\n"
         "        importlib.import_module(m.name)\n"
-        "import service.cli\n"
+        "import matmap.service.cli\n"
         "bad = sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.'))\n"
         "print('TORCH' if bad else 'CLEAN')\n"
     )

@@ -9,7 +9,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from export.data.labels import IGNORE_INDEX
+from matmap.export.data.labels import IGNORE_INDEX
 
 
 def rescale(rgb: np.ndarray, labels: np.ndarray | None, scale: float):

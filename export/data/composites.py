@@ -15,8 +15,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from export.data.labels import IGNORE_INDEX
-from export.data.textures import TEXTURES, texture_label, texture_rgb
+from matmap.export.data.labels import IGNORE_INDEX
+from matmap.export.data.textures import TEXTURES, texture_label, texture_rgb
 
 
 @dataclass
@@ -107,7 +107,7 @@ def make_heap(bank: ObjectBank, rng: np.random.Generator, *, size: int,
         raise ValueError("make_heap: the object bank is empty")
     if backgrounds and rng.random() >= texture_prob:
         bg_rgb, bg_lab = backgrounds[int(rng.integers(len(backgrounds)))]
-        from export.data.augment import random_crop, rescale
+        from matmap.export.data.augment import random_crop, rescale
         scale = size / min(bg_rgb.shape[:2]) * rng.uniform(1.0, 1.6)
         bg_rgb, bg_lab = rescale(bg_rgb, bg_lab, scale)
         rgb, labels = random_crop(bg_rgb, bg_lab, size, rng)

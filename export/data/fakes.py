@@ -110,7 +110,7 @@ def write_minc(root: str | Path, *, photo_size=(640, 480), seed: int = 0) -> dic
 
     Photo 'p0' (photo_size w x h): left half brick, right half wood, a glass square straddling
     the middle. Returns what was drawn (for tests)."""
-    from mapper.classes import MINC_CLASSES
+    from matmap.mapper.classes import MINC_CLASSES
 
     root = Path(root)
     (root / "photos").mkdir(parents=True, exist_ok=True)

@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from export.data.labels import MINC_CLASSES, to_minc_index
+from matmap.export.data.labels import MINC_CLASSES, to_minc_index
 
 SPLITS = ("train", "val", "calib", "all")
 MINC2500_EVERY = 7

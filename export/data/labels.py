@@ -5,7 +5,7 @@ metric and one confusion matrix serve all datasets.
 """
 from __future__ import annotations
 
-from mapper.classes import IGNORE_INDEX, MINC_CLASSES, NUM_CLASSES, class_index
+from matmap.mapper.classes import IGNORE_INDEX, MINC_CLASSES, NUM_CLASSES, class_index
 
 # The issue's mapping, one line per source name (TrashNet + SMDRA + texture backgrounds).
 SOURCE_TO_MINC: dict[str, str] = {

@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from export.data.labels import IGNORE_INDEX, to_minc_index
+from matmap.export.data.labels import IGNORE_INDEX, to_minc_index
 
 PHOTO_SIZE = 500
 PATCH_SIZES = (56, 156, 256, 356)

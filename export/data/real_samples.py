@@ -18,9 +18,9 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from export.data.augment import color_jitter, random_flip_turn, rescale
-from export.data.image_folders import KthTips, Minc2500Patches
-from export.data.labels import IGNORE_INDEX
+from matmap.export.data.augment import color_jitter, random_flip_turn, rescale
+from matmap.export.data.image_folders import KthTips, Minc2500Patches
+from matmap.export.data.labels import IGNORE_INDEX
 
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from export.data.labels import to_minc_index
+from matmap.export.data.labels import to_minc_index
 
 FLOOR_CLASS = "floor"
 DISH_CLASS = "plastic"

@@ -11,7 +11,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from export.data.labels import to_minc_index
+from matmap.export.data.labels import to_minc_index
 
 TEXTURES = {"brick": "brick", "grass": "foliage", "gravel": "stone"}  # skimage name -> MINC name
 # Plausible base tints (RGB multipliers) per texture; jitter is added on top.

@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from export.data.labels import to_minc_index
+from matmap.export.data.labels import to_minc_index
 
 TRASHNET_CLASSES = ("cardboard", "glass", "metal", "paper", "plastic", "trash")
 BOX_ZIP = "box_annotations_voc.zip"

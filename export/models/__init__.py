@@ -11,16 +11,16 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from export.models.crf_rnn import CrfRnn, manual_softmax
-from export.models.efficientnet_lite import EfficientNetLite0, load_imagenet_state_dict
-from export.models.segmenter import ARCHS, Classifier, Segmenter, parse_arch
-from export.models.vgg import VGG16Backbone
+from matmap.export.models.crf_rnn import CrfRnn, manual_softmax
+from matmap.export.models.efficientnet_lite import EfficientNetLite0, load_imagenet_state_dict
+from matmap.export.models.segmenter import ARCHS, Classifier, Segmenter, parse_arch
+from matmap.export.models.vgg import VGG16Backbone
 
 DEFAULT_ARCH = "effnet_lite0_fcn8s"
 DEFAULT_NUM_CLASSES = 23
 VGG16_WEIGHTS_ENV = "MATMAP_VGG16_WEIGHTS"  # optional path of a torchvision vgg16 .pth
 
-from export.models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint  # noqa: E402
+from matmap.export.models.checkpoint import Checkpoint, load_checkpoint, save_checkpoint  # noqa: E402
 
 __all__ = ["Checkpoint", "load_checkpoint", "save_checkpoint", "ARCHS", "DEFAULT_ARCH", "Classifier", "CrfRnn", "EfficientNetLite0", "Segmenter",
            "VGG16Backbone", "build_classifier", "build_segmenter", "manual_softmax", "parse_arch"]

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from export.models.segmenter import Classifier, Segmenter
+from matmap.export.models.segmenter import Classifier, Segmenter
 
 FORMAT = "matmap-checkpoint/1"
 
@@ -50,7 +50,7 @@ def save_checkpoint(path: str | Path, *, segmenter: Segmenter | None = None, cla
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
     """Rebuild the networks of a checkpoint (no ImageNet load: the weights come from the file)."""
-    from export.models import build_classifier, build_segmenter
+    from matmap.export.models import build_classifier, build_segmenter
 
     path = Path(path)
     if not path.is_file():

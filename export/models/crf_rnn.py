@@ -30,7 +30,7 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
-from export.models.crf_band import BandLayout
+from matmap.export.models.crf_band import BandLayout
 
 # CRF-RNN reference defaults (Caffe / crfasrnn_pytorch / crfasrnn_keras), 0..255 RGB features.
 DEFAULT_THETA_ALPHA = 160.0   # bilateral kernel, position (pixels)

@@ -98,7 +98,7 @@ def _load_backbone(backbone: nn.Module, convs: list, path: Path) -> list:
 
 def segmenter_from_onnx(path: str | Path, arch: str = "effnet_lite0_fcn8s"):
     """An FCN (T=0) Segmenter with the FCN weights of an exported fcn.onnx / segmenter.onnx."""
-    from export.models import build_segmenter
+    from matmap.export.models import build_segmenter
 
     path = Path(path)
     model = build_segmenter(arch, num_classes=23, backbone_weights=None, crf_iterations=0)
@@ -114,7 +114,7 @@ def segmenter_from_onnx(path: str | Path, arch: str = "effnet_lite0_fcn8s"):
 
 def classifier_from_onnx(path: str | Path):
     """A Classifier with the weights of an exported classifier.onnx."""
-    from export.models import build_classifier
+    from matmap.export.models import build_classifier
 
     path = Path(path)
     model = build_classifier(num_classes=23, pretrained=False)

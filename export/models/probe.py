@@ -11,7 +11,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from export.models.segmenter import Segmenter
+from matmap.export.models.segmenter import Segmenter
 
 
 def fit_score_layers(model: Segmenter, images: list[np.ndarray], labels: list[np.ndarray], *,

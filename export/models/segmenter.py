@@ -22,9 +22,9 @@ import torch
 from torch import nn
 import torch.nn.functional as F
 
-from export.models import efficientnet_lite as effnet
-from export.models import vgg
-from export.models.crf_rnn import CrfRnn, upsample_probs
+from matmap.export.models import efficientnet_lite as effnet
+from matmap.export.models import vgg
+from matmap.export.models.crf_rnn import CrfRnn, upsample_probs
 
 FCN_VARIANTS = {"fcn32s": 32, "fcn16s": 16, "fcn8s": 8}
 # Alignment at any input size. Coarser score maps are upsampled by exactly 2 (the stride ratio)

@@ -28,9 +28,9 @@ import cv2
 import numpy as np
 import torch
 
-from export.data.image_folders import KthTips, Minc2500Patches
-from export.data.labels import to_minc_index
-from export.metrics import expected_calibration_error
+from matmap.export.data.image_folders import KthTips, Minc2500Patches
+from matmap.export.data.labels import to_minc_index
+from matmap.export.metrics import expected_calibration_error
 
 TEMPERATURES = tuple(float(t) for t in np.geomspace(0.5, 6.0, 37))
 CONFIDENCES = tuple(float(c) for c in np.round(np.linspace(0.05, 1.0, 20), 3))
@@ -39,9 +39,9 @@ FUSION_FLOOR = 1e-3   # the map's default probability floor (mapper.voxel_map.Se
 
 def known_classes(data_root: Path) -> list[int]:
     """MINC indices with training examples in any source under data_root (sorted)."""
-    from export.data.smdra import SmdraDataset
-    from export.data.textures import TEXTURES
-    from export.data.trashnet import TrashnetDataset
+    from matmap.export.data.smdra import SmdraDataset
+    from matmap.export.data.textures import TEXTURES
+    from matmap.export.data.trashnet import TrashnetDataset
 
     root = Path(data_root)
     known = {to_minc_index("floor")} | {to_minc_index(v) for v in TEXTURES.values()}
@@ -97,7 +97,7 @@ class _GridCache:
     """The segmenter's final grid logits of each image, computed once (T and mask applied later)."""
 
     def __init__(self, segmenter, images: list[np.ndarray]):
-        from export.models.segmenter import pad_input
+        from matmap.export.models.segmenter import pad_input
 
         self.segmenter = segmenter
         self.items = []
@@ -108,7 +108,7 @@ class _GridCache:
                 self.items.append((grid, rgb.shape[:2]))
 
     def centre_probs(self, temperature: float, bias: torch.Tensor) -> np.ndarray:
-        from export.models.crf_rnn import upsample_probs
+        from matmap.export.models.crf_rnn import upsample_probs
 
         stride = self.segmenter.score_stride()
         with torch.no_grad():
@@ -144,7 +144,7 @@ def _augmented_view(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 def fused_posterior(view_probs: np.ndarray, confidence: float, floor: float = FUSION_FLOOR) -> np.ndarray:
     """[N,V,C] per-view probabilities -> [N,C] posterior of the map's fusion (uniform prior)."""
-    from mapper.fusion import measurement_log_likelihood
+    from matmap.mapper.fusion import measurement_log_likelihood
 
     n, v, c = view_probs.shape
     logs = measurement_log_likelihood(view_probs.reshape(n * v, c), confidence=confidence, floor=floor)

@@ -16,9 +16,9 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from export.train.common import (History, Timer, get_logger, load_checkpoint, optimizer_step, save_checkpoint,
+from matmap.export.train.common import (History, Timer, get_logger, load_checkpoint, optimizer_step, save_checkpoint,
                                   setup_torch, to_batch)
-from export.train.samples import ClassifierSamples, mixed_weights
+from matmap.export.train.samples import ClassifierSamples, mixed_weights
 
 STAGE = "classify"
 
@@ -66,7 +66,7 @@ def cosine_lr(base: float, step: int, total: int, warmup: int = 10) -> float:
 
 def train_classifier(cfg: ClassifierConfig):
     """Train (or resume) the classifier; returns the model (eval mode) and its checkpoint path."""
-    from export.models import build_classifier
+    from matmap.export.models import build_classifier
 
     rng = setup_torch(cfg.threads, cfg.seed)
     log = get_logger(cfg.out_dir)
@@ -136,7 +136,7 @@ def train_classifier(cfg: ClassifierConfig):
 
 
 def load_classifier(ckpt_path: Path):
-    from export.models import build_classifier
+    from matmap.export.models import build_classifier
 
     state = load_checkpoint(Path(ckpt_path))
     if state is None:

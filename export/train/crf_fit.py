@@ -28,8 +28,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from export.data.labels import IGNORE_INDEX
-from export.metrics import confusion_matrix, segmentation_metrics
+from matmap.export.data.labels import IGNORE_INDEX
+from matmap.export.metrics import confusion_matrix, segmentation_metrics
 
 FCN_STRIDE = 8     # FCN-8s score map: one cell per 8 px of the padded image; crop offsets stay aligned to it
 CROP_MULTIPLE = 32  # crop sides: a multiple of every pad multiple, so the model pads nothing
@@ -56,7 +56,7 @@ def fixed_unary(model, coarse: torch.Tensor):
 
 
 def _padded(model, x: torch.Tensor) -> torch.Tensor:
-    from export.models.segmenter import PAD_MULTIPLE, pad_input
+    from matmap.export.models.segmenter import PAD_MULTIPLE, pad_input
 
     return pad_input(x, getattr(model, "pad_multiple", PAD_MULTIPLE))
 

@@ -19,8 +19,8 @@ import cv2
 import numpy as np
 import torch
 
-from export.crf_reference import CrfParams, dense_crf
-from export.train.crf_fit import View, fold_miou, view_marginals
+from matmap.export.crf_reference import CrfParams, dense_crf
+from matmap.export.train.crf_fit import View, fold_miou, view_marginals
 
 _FLOOR = 1e-8  # marginals floored before the log: pydensecrf's unary is -log p
 
@@ -74,9 +74,9 @@ def main(argv=None) -> None:
     import json
     from pathlib import Path
 
-    from export.data.smdra import SmdraDataset
-    from export.train.crf_fit import cache_views
-    from export.train.segment import load_segmenter, validation_positions
+    from matmap.export.data.smdra import SmdraDataset
+    from matmap.export.train.crf_fit import cache_views
+    from matmap.export.train.segment import load_segmenter, validation_positions
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", required=True, type=Path, help="CRF stage checkpoint (crf.pt) fitted without the fold")

@@ -15,9 +15,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from export.train.classify import ClassifierConfig, train_classifier
-from export.train.common import get_logger
-from export.train.segment import (FCN_STAGES, SegmenterConfig, StageSchedule, default_schedules, load_segmenter,
+from matmap.export.train.classify import ClassifierConfig, train_classifier
+from matmap.export.train.common import get_logger
+from matmap.export.train.segment import (FCN_STAGES, SegmenterConfig, StageSchedule, default_schedules, load_segmenter,
                                   train_stage)
 
 REAL_CRF_VIEWS = 150   # MINC-2500 and KTH-TIPS train photos each, next to the SMDRA photos in the CRF fit
@@ -82,7 +82,7 @@ def _timer(out: Path):
 
 def run_all(cfg: RecipeConfig) -> Path:
     """Run (or resume) every stage; returns the path of final.ckpt."""
-    from export.models.checkpoint import save_checkpoint
+    from matmap.export.models.checkpoint import save_checkpoint
 
     if cfg.real and cfg.warm_start is not None:
         return run_real(cfg)
@@ -124,9 +124,9 @@ def run_real(cfg: RecipeConfig, *, classifier_init=None, fcn_init=None, start: s
     """The real-context stage: fine-tune classifier and FCN-8s (export/train/real.py), fit the CRF
     on the frozen FCN-8s (out/crf_real/crf.pt), calibrate (export/train/calibrate.py), write
     final.ckpt and calibration.json. Inits: the given models, else cfg.warm_start's ONNX files."""
-    from export.models.checkpoint import save_checkpoint
-    from export.train.calibrate import calibrate
-    from export.train.real import RealContextConfig, finetune_classifier, finetune_fcn
+    from matmap.export.models.checkpoint import save_checkpoint
+    from matmap.export.train.calibrate import calibrate
+    from matmap.export.train.real import RealContextConfig, finetune_classifier, finetune_fcn
 
     out = Path(cfg.out_dir)
     log = get_logger(out)
@@ -157,8 +157,8 @@ def run_real(cfg: RecipeConfig, *, classifier_init=None, fcn_init=None, start: s
 def stage_checkpoint_to_matmap(stage_ckpt: Path, out: Path, training: str) -> Path:
     """Wrap one stage checkpoint (e.g. fcn8s.pt, the FCN trained alone) as a matmap checkpoint,
     so `matmap export` can write its ONNX for the FCN-alone baseline."""
-    from export.models.checkpoint import save_checkpoint
-    from export.train.segment import load_segmenter
+    from matmap.export.models.checkpoint import save_checkpoint
+    from matmap.export.train.segment import load_segmenter
 
     return save_checkpoint(out, segmenter=load_segmenter(stage_ckpt), training=training)
 
@@ -166,8 +166,8 @@ def stage_checkpoint_to_matmap(stage_ckpt: Path, out: Path, training: str) -> Pa
 def calibration_folder(data_root: Path, run_dir: Path, per_source: int = 24) -> Path:
     """run_dir/calib: symlinks to training photos only (SMDRA train, TrashNet train), so int8
     calibration never sees a held-out image."""
-    from export.data.smdra import SmdraDataset
-    from export.data.trashnet import TrashnetDataset
+    from matmap.export.data.smdra import SmdraDataset
+    from matmap.export.data.trashnet import TrashnetDataset
 
     folder = Path(run_dir) / "calib"
     folder.mkdir(parents=True, exist_ok=True)
@@ -186,7 +186,7 @@ def export_recipe(run_dir: Path, export_dir: Path, *, int8_calib_dir: Path | Non
     """ONNX of final.ckpt into export_dir (segmenter with the T it was trained with, fcn, classifier;
     int8 if calib dir given), and the FCN-8s trained alone (before the CRF stage) into
     run_dir/fcn8s_alone/fcn.onnx."""
-    from export.onnx_export import export_all
+    from matmap.export.onnx_export import export_all
 
     run_dir, export_dir = Path(run_dir), Path(export_dir)
     written = export_all(export_dir, checkpoint=run_dir / "final.ckpt",  # the T it was trained with
@@ -203,9 +203,9 @@ def export_recipe(run_dir: Path, export_dir: Path, *, int8_calib_dir: Path | Non
 def export_uncalibrated(run_dir: Path) -> list[Path]:
     """final.ckpt without its calibration (temperature 1, every class allowed) into
     run_dir/uncalibrated/: the "before" of `matmap eval calibration`."""
-    from export.models import load_checkpoint
-    from export.models.checkpoint import save_checkpoint
-    from export.onnx_export import export_all
+    from matmap.export.models import load_checkpoint
+    from matmap.export.models.checkpoint import save_checkpoint
+    from matmap.export.onnx_export import export_all
 
     ckpt = load_checkpoint(Path(run_dir) / "final.ckpt")
     ckpt.segmenter.calibration.set(1.0, None)

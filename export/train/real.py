@@ -27,14 +27,14 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from export.data.augment import augment_segmentation, color_jitter, random_flip_turn
-from export.data.composites import make_heap
-from export.data.labels import IGNORE_INDEX
-from export.data.real_samples import (RealPhotos, dense_segmentation_sample, minc_classification_sample,
+from matmap.export.data.augment import augment_segmentation, color_jitter, random_flip_turn
+from matmap.export.data.composites import make_heap
+from matmap.export.data.labels import IGNORE_INDEX
+from matmap.export.data.real_samples import (RealPhotos, dense_segmentation_sample, minc_classification_sample,
                                       minc_segmentation_sample)
-from export.train.samples import TILE, ClassifierSamples, SegmentationSamples, balanced_weights
-from export.train.classify import cosine_lr, freeze_early
-from export.train.common import (History, Timer, get_logger, load_checkpoint, optimizer_step, save_checkpoint,
+from matmap.export.train.samples import TILE, ClassifierSamples, SegmentationSamples, balanced_weights
+from matmap.export.train.classify import cosine_lr, freeze_early
+from matmap.export.train.common import (History, Timer, get_logger, load_checkpoint, optimizer_step, save_checkpoint,
                                   setup_torch, to_batch)
 
 CLS_STAGE, FCN_STAGE = "cls_real", "fcn_real"
@@ -144,7 +144,7 @@ def _resume(path: Path, model, opt, rng, history: History, stage: str, iters: in
 def finetune_classifier(cfg: RealContextConfig, init=None):
     """Every classifier phase in turn; returns the result (eval mode). init: a Classifier to start
     from (the staged recipe's own); None: cfg.warm_start/classifier.onnx."""
-    from export.models.from_onnx import classifier_from_onnx
+    from matmap.export.models.from_onnx import classifier_from_onnx
 
     model = classifier_from_onnx(Path(cfg.warm_start) / "classifier.onnx") if init is None else init
     for k, phase in enumerate(cfg.cls_phases):
@@ -208,7 +208,7 @@ def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
 def finetune_fcn(cfg: RealContextConfig, init=None):
     """Every FCN phase in turn; returns the FCN-8s (T=0, eval mode). init: an FCN-8s Segmenter to
     start from; None: cfg.warm_start/fcn.onnx."""
-    from export.models.from_onnx import segmenter_from_onnx
+    from matmap.export.models.from_onnx import segmenter_from_onnx
 
     model = segmenter_from_onnx(Path(cfg.warm_start) / "fcn.onnx") if init is None else init
     for k, phase in enumerate(cfg.fcn_phases):

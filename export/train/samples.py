@@ -18,13 +18,13 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from export.data.augment import augment_classification, augment_segmentation, color_jitter, random_flip_turn
-from export.data.composites import ObjectBank, make_heap
-from export.data.labels import IGNORE_INDEX, to_minc_index
-from export.data.minc import PATCH_SIZES
-from export.data.smdra import SmdraDataset
-from export.data.textures import TEXTURES, texture_label, texture_rgb
-from export.data.trashnet import TrashnetDataset
+from matmap.export.data.augment import augment_classification, augment_segmentation, color_jitter, random_flip_turn
+from matmap.export.data.composites import ObjectBank, make_heap
+from matmap.export.data.labels import IGNORE_INDEX, to_minc_index
+from matmap.export.data.minc import PATCH_SIZES
+from matmap.export.data.smdra import SmdraDataset
+from matmap.export.data.textures import TEXTURES, texture_label, texture_rgb
+from matmap.export.data.trashnet import TrashnetDataset
 
 TILE = to_minc_index("floor")
 

@@ -32,11 +32,11 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from export.data.labels import IGNORE_INDEX
-from export.train.classify import cosine_lr, freeze_early
-from export.train.common import (History, Timer, get_logger, load_checkpoint, optimizer_step, save_checkpoint,
+from matmap.export.data.labels import IGNORE_INDEX
+from matmap.export.train.classify import cosine_lr, freeze_early
+from matmap.export.train.common import (History, Timer, get_logger, load_checkpoint, optimizer_step, save_checkpoint,
                                   setup_torch, to_batch)
-from export.train.samples import SegmentationSamples
+from matmap.export.train.samples import SegmentationSamples
 
 FCN_STAGES = ("fcn32s", "fcn16s", "fcn8s")
 ALL_STAGES = FCN_STAGES + ("crf",)
@@ -107,7 +107,7 @@ def crf_options(cfg: SegmenterConfig) -> dict:
 
 
 def _build(stage: str, cfg: SegmenterConfig):
-    from export.models import build_segmenter
+    from matmap.export.models import build_segmenter
 
     if stage != "crf":
         return build_segmenter(_arch(stage), num_classes=23, backbone_weights=None, crf_iterations=0)
@@ -117,7 +117,7 @@ def _build(stage: str, cfg: SegmenterConfig):
 
 def load_segmenter(ckpt_path: Path, crf_iterations: int | None = None):
     """Rebuild a segmenter from a stage checkpoint (eval mode)."""
-    from export.models import build_segmenter
+    from matmap.export.models import build_segmenter
 
     state = load_checkpoint(Path(ckpt_path))
     if state is None:
@@ -238,9 +238,9 @@ def validation_positions(count: int, every: int, offset: int = -1) -> list[int]:
 def _crf_views(cfg: SegmenterConfig, model, data: SegmentationSamples | None, rng: np.random.Generator):
     """(fit views, validation views, data): SMDRA training photos at the working size (minus the
     validation fold) plus `crf_heaps` composite heaps, each with the frozen FCN's unaries."""
-    from export.data.composites import make_heap
-    from export.data.smdra import SmdraDataset
-    from export.train.crf_fit import cache_views
+    from matmap.export.data.composites import make_heap
+    from matmap.export.data.smdra import SmdraDataset
+    from matmap.export.train.crf_fit import cache_views
 
     smdra = SmdraDataset(Path(cfg.data_root) / "smdra", "train", read_depth=False)
     count = len(smdra) if cfg.max_smdra is None else min(cfg.max_smdra, len(smdra))
@@ -266,7 +266,7 @@ def _real_views(cfg: SegmenterConfig, rng: np.random.Generator) -> list[tuple[np
     photos (dense), resized to crf_crop x crf_crop so every crop of a batch has one size."""
     import cv2
 
-    from export.data.real_samples import RealPhotos, centre_labels
+    from matmap.export.data.real_samples import RealPhotos, centre_labels
 
     real = RealPhotos.load(Path(cfg.data_root), max_per_source=cfg.crf_real_views)
     side = cfg.crf_crop
@@ -287,7 +287,7 @@ def _crf_summary(crf) -> str:
 def _train_crf_frozen(cfg: SegmenterConfig, init, data, rng: np.random.Generator, log, ckpt_path: Path):
     """crf_mode="frozen": the FCN-8s weights of `init` stay fixed; the CRF parameters are fitted
     on crops of cached views (export/train/crf_fit.py). Returns (model, ckpt_path, data)."""
-    from export.train.crf_fit import crf_step_loss, draw_crop, views_miou
+    from matmap.export.train.crf_fit import crf_step_loss, draw_crop, views_miou
 
     sched = cfg.schedules["crf"]
     model = _build("crf", cfg)

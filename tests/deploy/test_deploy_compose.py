@@ -42,7 +42,7 @@ def test_compose_matmap_service_is_hardened_and_builds_the_dockerfile():
     # all-interfaces bind is explicit (the server logs a warning while no token is set)
     assert "127.0.0.1:50051:50051" in svc["ports"] and "50051:50051" not in svc["ports"]
     assert svc["environment"]["MATMAP_ALLOW_INSECURE_REMOTE"] == "true"
-    from service.config import Settings
+    from matmap.service.config import Settings
 
     fields = Settings.model_fields
     drain_s = fields["drain_notice_s"].default + fields["drain_grace_s"].default

@@ -175,7 +175,7 @@ def test_mapping_snapshots_on_shared_rwx_volume():
 
 
 def test_gateway_routes_sessions_by_consistent_hash_on_the_client_header():
-    from service.auth import SESSION_HEADER  # the header the client library sends
+    from matmap.service.auth import SESSION_HEADER  # the header the client library sends
 
     config = _envoy_config()
     (listener,) = [l for l in config["static_resources"]["listeners"] if l["name"] == "grpc"]

@@ -6,11 +6,11 @@ import importlib.util
 import pytest
 import torch
 
-from export.models import build_segmenter
-from export.models import efficientnet_lite as effnet
-from export.models.crf_rnn import CrfRnn
-from export.models.efficientnet_lite import EfficientNetLite, EfficientNetLite0
-from export.models.segmenter import Segmenter
+from matmap.export.models import build_segmenter
+from matmap.export.models import efficientnet_lite as effnet
+from matmap.export.models.crf_rnn import CrfRnn
+from matmap.export.models.efficientnet_lite import EfficientNetLite, EfficientNetLite0
+from matmap.export.models.segmenter import Segmenter
 
 # documented in the efficientnet_lite module docstring (and docs/backbones.md)
 SKIPS = {"lite0": (40, 112, 1280), "lite1": (40, 112, 1280), "lite2": (48, 120, 1280)}

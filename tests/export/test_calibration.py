@@ -6,7 +6,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from export.metrics import calibration_bins, expected_calibration_error  # noqa: E402
+from matmap.export.metrics import calibration_bins, expected_calibration_error  # noqa: E402
 
 
 def test_ece_of_known_values():
@@ -21,7 +21,7 @@ def test_ece_of_known_values():
 
 
 def test_output_calibration_scales_and_masks():
-    from export.models.segmenter import OutputCalibration
+    from matmap.export.models.segmenter import OutputCalibration
 
     cal = OutputCalibration(4)
     logits = torch.tensor([[2.0, 1.0, 0.0, 5.0]])
@@ -51,9 +51,9 @@ def _randomise_batchnorm(model, seed=0):
 def test_weights_recovered_from_onnx_reproduce_the_export(tmp_path):
     import onnxruntime as ort
 
-    from export.models import build_classifier, build_segmenter
-    from export.models.from_onnx import classifier_from_onnx, segmenter_from_onnx
-    from export.onnx_export import contract_metadata, export_classifier, export_segmenter
+    from matmap.export.models import build_classifier, build_segmenter
+    from matmap.export.models.from_onnx import classifier_from_onnx, segmenter_from_onnx
+    from matmap.export.onnx_export import contract_metadata, export_classifier, export_segmenter
 
     torch.manual_seed(0)
     seg = build_segmenter(crf_iterations=0, backbone_weights=None)
@@ -83,9 +83,9 @@ def test_weights_recovered_from_onnx_reproduce_the_export(tmp_path):
 def test_calibrated_export_masks_unknown_classes_and_writes_metadata(tmp_path):
     import onnxruntime as ort
 
-    from export.models import build_classifier, build_segmenter, save_checkpoint
-    from export.onnx_export import export_all, read_metadata
-    from mapper.classes import MINC_CLASSES
+    from matmap.export.models import build_classifier, build_segmenter, save_checkpoint
+    from matmap.export.onnx_export import export_all, read_metadata
+    from matmap.mapper.classes import MINC_CLASSES
 
     torch.manual_seed(1)
     seg = build_segmenter(crf_iterations=2, backbone_weights=None, grid_stride=4, window=3)
@@ -113,7 +113,7 @@ def test_calibrated_export_masks_unknown_classes_and_writes_metadata(tmp_path):
 
 
 def test_fused_posterior_matches_the_map_and_confidence_tempers_it():
-    from export.train.calibrate import fused_posterior
+    from matmap.export.train.calibrate import fused_posterior
 
     p = np.full((1, 3, 23), 0.2 / 22)
     p[0, :, 5] = 0.8  # three agreeing views, 0.8 each
@@ -127,7 +127,7 @@ def test_fused_posterior_matches_the_map_and_confidence_tempers_it():
 def test_per_sample_loss_weighs_a_centre_labelled_patch_like_a_dense_crop():
     import torch.nn.functional as F
 
-    from export.train.real import per_sample_cross_entropy
+    from matmap.export.train.real import per_sample_cross_entropy
 
     scores = torch.zeros(2, 3, 6, 6)
     scores[:, 0] = 2.0                       # predicts class 0 everywhere

@@ -8,10 +8,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from export.crf_reference import (dense_crf, fcn_like_logits, log_softmax, mean_iou, params_from_crf_rnn,
+from matmap.export.crf_reference import (dense_crf, fcn_like_logits, log_softmax, mean_iou, params_from_crf_rnn,
                                   pixel_agreement, smdra_samples)
-from export.models import build_segmenter
-from export.models.crf_rnn import CrfRnn, gibbs_energy, manual_softmax, upsample_probs
+from matmap.export.models import build_segmenter
+from matmap.export.models.crf_rnn import CrfRnn, gibbs_energy, manual_softmax, upsample_probs
 
 
 def _three_region_image(height=48, width=64):
@@ -173,7 +173,7 @@ def test_band_mean_field_has_the_reference_gradients():
 
 
 def test_band_layout_round_trip_and_shifts():
-    from export.models.crf_band import BandLayout
+    from matmap.export.models.crf_band import BandLayout
 
     x = torch.arange(2 * 3 * 4 * 5, dtype=torch.float32).view(2, 3, 4, 5)
     band = BandLayout(4, 5, 2)

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from export.data.composites import ObjectBank, make_heap, paste, texture_background
-from export.data.labels import IGNORE_INDEX, to_minc_index
-from export.data.textures import TEXTURES, texture_label, texture_rgb
+from matmap.export.data.composites import ObjectBank, make_heap, paste, texture_background
+from matmap.export.data.labels import IGNORE_INDEX, to_minc_index
+from matmap.export.data.textures import TEXTURES, texture_label, texture_rgb
 
 RED, BLUE = (250, 0, 0), (0, 0, 250)
 

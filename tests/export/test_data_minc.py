@@ -3,10 +3,10 @@ segment merge with conflicts -> ignore."""
 import numpy as np
 import pytest
 
-from export.data.fakes import write_minc
-from export.data.minc import (PATCH_SIZES, MincPatches, MincSegments, load_photo, merge_segments, patch_box,
+from matmap.export.data.fakes import write_minc
+from matmap.export.data.minc import (PATCH_SIZES, MincPatches, MincSegments, load_photo, merge_segments, patch_box,
                               read_patch_list, read_categories)
-from mapper.classes import IGNORE_INDEX, MINC_CLASSES
+from matmap.mapper.classes import IGNORE_INDEX, MINC_CLASSES
 
 
 def test_patch_box_centred_and_never_crossing_the_border():

@@ -4,10 +4,10 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from export.data.fakes import KTH_COLOURS, MINC2500_COLOURS, write_kth_tips, write_minc2500
-from export.data.image_folders import KTH_TO_MINC, KthTips, Minc2500Patches, kth_split_of, minc2500_split_of
-from export.data.labels import IGNORE_INDEX, to_minc_index
-from export.data.real_samples import (centre_labels, dense_segmentation_sample, minc_classification_sample,
+from matmap.export.data.fakes import KTH_COLOURS, MINC2500_COLOURS, write_kth_tips, write_minc2500
+from matmap.export.data.image_folders import KTH_TO_MINC, KthTips, Minc2500Patches, kth_split_of, minc2500_split_of
+from matmap.export.data.labels import IGNORE_INDEX, to_minc_index
+from matmap.export.data.real_samples import (centre_labels, dense_segmentation_sample, minc_classification_sample,
                                       minc_segmentation_sample)
 
 

@@ -5,9 +5,9 @@ import cv2
 import numpy as np
 import pytest
 
-from export.data.fakes import write_smdra
-from export.data.labels import to_minc_index
-from export.data.smdra import SmdraDataset, rasterise
+from matmap.export.data.fakes import write_smdra
+from matmap.export.data.labels import to_minc_index
+from matmap.export.data.smdra import SmdraDataset, rasterise
 
 TILE, PLASTIC = to_minc_index("floor"), to_minc_index("plastic")
 

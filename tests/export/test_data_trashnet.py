@@ -5,9 +5,9 @@ import cv2
 import numpy as np
 import pytest
 
-from export.data.fakes import TRASHNET_H, TRASHNET_W, trashnet_box, write_trashnet
-from export.data.labels import to_minc_index
-from export.data.trashnet import TrashnetDataset, VocBox, object_mask, parse_voc, resolve_box
+from matmap.export.data.fakes import TRASHNET_H, TRASHNET_W, trashnet_box, write_trashnet
+from matmap.export.data.labels import to_minc_index
+from matmap.export.data.trashnet import TrashnetDataset, VocBox, object_mask, parse_voc, resolve_box
 
 
 @pytest.fixture(scope="module")

@@ -3,9 +3,9 @@ import json
 
 import numpy as np
 
-from export.evaluate import plot_confusion
-from export.metrics import segmentation_metrics
-from export.train.card import classification_table, main, segmentation_table
+from matmap.export.evaluate import plot_confusion
+from matmap.export.metrics import segmentation_metrics
+from matmap.export.train.card import classification_table, main, segmentation_table
 
 
 def _seg(t, cm):
@@ -40,7 +40,7 @@ def test_confusion_png(tmp_path):
 
 
 def test_real_photo_table_rows_and_per_class():
-    from export.train.card import real_photo_table
+    from matmap.export.train.card import real_photo_table
 
     r = {"dataset": "minc2500", "split": "val", "accuracy": 0.875, "mean_acc": 0.8, "ece": 0.0312,
          "mean_confidence": 0.861, "samples": 8, "per_class": {"brick": {"accuracy": 1.0, "samples": 4},

@@ -3,7 +3,7 @@ import re
 
 import pytest
 
-from export.evaluate import evaluate
+from matmap.export.evaluate import evaluate
 
 pytestmark = [pytest.mark.shared_data, pytest.mark.slow]
 
@@ -52,8 +52,8 @@ def test_500px_numbers_reproduce_and_match_512px(shared_data, default_model_dir)
 ])
 def test_real_photo_numbers_reproduce(shared_data, default_model_dir, row, dataset, sub, model):
     """The card's MINC-2500 / KTH-TIPS val rows (accuracy, ECE) are what `matmap eval` gives."""
-    from export.evaluate import OnnxModel
-    from export.evaluate_real import evaluate_real
+    from matmap.export.evaluate import OnnxModel
+    from matmap.export.evaluate_real import evaluate_real
 
     card = (default_model_dir / "MODEL_CARD.md").read_text()
     _, split, accuracy, mean_acc, ece, mean_conf, samples = _card_row(card, row)
@@ -71,8 +71,8 @@ def test_shipped_model_says_what_it_knows(default_model_dir):
     import numpy as np
     import onnxruntime as ort
 
-    from mapper.classes import MINC_CLASSES
-    from service.model_knowledge import read_knowledge
+    from matmap.mapper.classes import MINC_CLASSES
+    from matmap.service.model_knowledge import read_knowledge
 
     session = ort.InferenceSession(str(default_model_dir / "segmenter.onnx"), providers=["CPUExecutionProvider"])
     meta = dict(session.get_modelmeta().custom_metadata_map)

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from export.metrics import classification_metrics, confusion_matrix, segmentation_metrics
+from matmap.export.metrics import classification_metrics, confusion_matrix, segmentation_metrics
 
 NAMES = ("a", "b", "c")
 

@@ -7,8 +7,8 @@ import pytest
 import skimage.data
 import torch
 
-from export.models import ARCHS, build_classifier, build_segmenter, load_checkpoint, save_checkpoint
-from export.models.vgg import VGG16Backbone
+from matmap.export.models import ARCHS, build_classifier, build_segmenter, load_checkpoint, save_checkpoint
+from matmap.export.models.vgg import VGG16Backbone
 
 CAT_CLASSES = {281, 282, 285}          # ImageNet: tabby, tiger cat, Egyptian cat
 COFFEE_CLASSES = {504, 967, 968}       # coffee mug, espresso, cup
@@ -152,8 +152,8 @@ def test_checkpoint_round_trip(tmp_path):
 def test_upsampling_keeps_cells_in_place_at_unaligned_sizes():
     """A hot grid cell i (stride 8) lands on pixels 8i..8i+7 at any output size: the upsampling
     factor is exactly the stride and the result is cropped (no stretching to the size)."""
-    from export.models.crf_rnn import upsample_probs
-    from export.models.segmenter import _upsample2_to
+    from matmap.export.models.crf_rnn import upsample_probs
+    from matmap.export.models.segmenter import _upsample2_to
 
     grid = torch.zeros(1, 2, 5, 6)
     grid[0, 1, 2, 3] = 8.0
@@ -174,7 +174,7 @@ def test_upsampling_keeps_cells_in_place_at_unaligned_sizes():
 
 def test_pad_multiples():
     """Lite0 (ceil(H/s) maps at every stride) pads to 8, VGG (floor max-pools) to 32; outputs keep the input size."""
-    from export.models.segmenter import pad_input
+    from matmap.export.models.segmenter import pad_input
 
     lite0 = build_segmenter(crf_iterations=1, backbone_weights=None).eval()
     vgg = build_segmenter("vgg16_fcn8s", crf_iterations=0, backbone_weights=None).eval()

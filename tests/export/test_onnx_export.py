@@ -8,11 +8,11 @@ import onnx
 import pytest
 import torch
 
-from export.models import build_classifier, build_segmenter
-from export.onnx_export import (OPSET, SegmenterContract, contract_metadata, export_all, export_classifier,
+from matmap.export.models import build_classifier, build_segmenter
+from matmap.export.onnx_export import (OPSET, SegmenterContract, contract_metadata, export_all, export_classifier,
                                 export_segmenter, read_metadata)
-from export.quantize import ort_session
-from mapper.classes import MINC_CLASSES, MINC_PALETTE
+from matmap.export.quantize import ort_session
+from matmap.mapper.classes import MINC_CLASSES, MINC_PALETTE
 
 SIZES = [(96, 128), (150, 113)]  # two sizes, one not a multiple of the strides
 
@@ -156,7 +156,7 @@ def _slice_graph(extra_consumer: bool):
 def test_merge_chained_slices_gives_one_slice_with_the_same_values():
     import onnxruntime as ort
 
-    from export.onnx_export import merge_chained_slices
+    from matmap.export.onnx_export import merge_chained_slices
 
     model = _slice_graph(extra_consumer=False)
     x = np.random.default_rng(0).normal(size=(1, 2, 6, 7)).astype(np.float32)
@@ -200,7 +200,7 @@ def test_symbolic_shape_inference_for_int8_preprocessing(tmp_path, arch, grid_st
 
 
 def test_bench_compare_models_runs_files_alternately(segmenter_and_file):
-    from export.bench_model import compare_models
+    from matmap.export.bench_model import compare_models
 
     _, path = segmenter_and_file
     report = compare_models([path, path], size=(64, 96), repeats=2, threads=1)

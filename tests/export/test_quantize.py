@@ -7,11 +7,11 @@ import onnx
 import pytest
 import torch
 
-from export.crf_reference import smdra_samples
-from export.models import build_segmenter
-from export.models.probe import fit_score_layers
-from export.onnx_export import contract_metadata, export_segmenter, read_metadata
-from export.quantize import calibration_images, quantize_model, ort_session
+from matmap.export.crf_reference import smdra_samples
+from matmap.export.models import build_segmenter
+from matmap.export.models.probe import fit_score_layers
+from matmap.export.onnx_export import contract_metadata, export_segmenter, read_metadata
+from matmap.export.quantize import calibration_images, quantize_model, ort_session
 
 
 @pytest.fixture(scope="module")

@@ -4,13 +4,13 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from export.data.fakes import write_smdra, write_trashnet  # noqa: E402
-from export.train.crf_fit import (FCN_STRIDE, View, cache_views, crf_step_loss, draw_crop, fixed_unary,  # noqa: E402
+from matmap.export.data.fakes import write_smdra, write_trashnet  # noqa: E402
+from matmap.export.train.crf_fit import (FCN_STRIDE, View, cache_views, crf_step_loss, draw_crop, fixed_unary,  # noqa: E402
                                   predict_labels, views_miou)
 
 
 def _segmenter(t=5, **crf):
-    from export.models import build_segmenter
+    from matmap.export.models import build_segmenter
 
     torch.manual_seed(0)
     model = build_segmenter(crf_iterations=t, backbone_weights=None, **crf).eval()
@@ -118,8 +118,8 @@ def test_views_miou_switches_the_crf_off_and_restores_it():
 def test_frozen_crf_stage_keeps_the_fcn_and_saves_its_grid(tmp_path):
     """train_stage('crf') in frozen mode on generated data: FCN weights unchanged, CRF fitted,
     the stage checkpoint and final.ckpt rebuild the stride-4 CRF."""
-    from export.models import load_checkpoint, save_checkpoint
-    from export.train.segment import SegmenterConfig, StageSchedule, default_schedules, load_segmenter, train_stage
+    from matmap.export.models import load_checkpoint, save_checkpoint
+    from matmap.export.train.segment import SegmenterConfig, StageSchedule, default_schedules, load_segmenter, train_stage
 
     data = tmp_path / "data"
     write_smdra(data / "smdra", n_images=10)
@@ -151,7 +151,7 @@ def test_frozen_crf_stage_keeps_the_fcn_and_saves_its_grid(tmp_path):
 
 
 def test_crf_mode_must_be_known(tmp_path):
-    from export.train.segment import SegmenterConfig, train_stage
+    from matmap.export.train.segment import SegmenterConfig, train_stage
 
     with pytest.raises(ValueError, match="crf_mode"):
         train_stage("crf", SegmenterConfig(data_root=tmp_path, out_dir=tmp_path, crf_mode="both"), None)
@@ -159,7 +159,7 @@ def test_crf_mode_must_be_known(tmp_path):
 
 def test_boundary_error_profile_puts_a_shifted_edge_next_to_the_boundary():
     """A prediction that is the truth shifted by 2 px errs only within 2 px of the boundary."""
-    from export.train.crf_fit import boundary_error_profile
+    from matmap.export.train.crf_fit import boundary_error_profile
 
     truth = np.full((64, 64), 19, np.uint8)
     truth[:, 32:] = 22
@@ -182,7 +182,7 @@ def test_boundary_error_profile_puts_a_shifted_edge_next_to_the_boundary():
 
 
 def test_validation_positions_pick_one_fold_of_the_training_photos():
-    from export.train.segment import validation_positions
+    from matmap.export.train.segment import validation_positions
 
     assert validation_positions(12, 5) == [2, 7]            # the recipe's fold: from k // 2
     assert validation_positions(12, 5, 4) == [4, 9]         # a second, disjoint fold

@@ -5,9 +5,9 @@ import pytest
 pytest.importorskip("pydensecrf")
 torch = pytest.importorskip("torch")
 
-from export.crf_reference import CrfParams  # noqa: E402
-from export.train.crf_fit import View  # noqa: E402
-from export.train.crf_probe import dense_refine, fold_miou, parse_config, view_probs  # noqa: E402
+from matmap.export.crf_reference import CrfParams  # noqa: E402
+from matmap.export.train.crf_fit import View  # noqa: E402
+from matmap.export.train.crf_probe import dense_refine, fold_miou, parse_config, view_probs  # noqa: E402
 
 
 def _edge_scene(width=64, edge=32, fcn_edge=27):
@@ -60,8 +60,8 @@ def test_parse_config_and_its_errors():
 
 
 def test_view_probs_runs_the_crf_at_the_asked_t_and_restores_it():
-    from export.models import build_segmenter
-    from export.train.crf_fit import cache_views
+    from matmap.export.models import build_segmenter
+    from matmap.export.train.crf_fit import cache_views
 
     torch.manual_seed(0)
     model = build_segmenter(crf_iterations=3, backbone_weights=None, grid_stride=4, window=3).eval()

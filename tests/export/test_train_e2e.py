@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from export.data.fakes import write_kth_tips, write_minc2500, write_smdra, write_trashnet
+from matmap.export.data.fakes import write_kth_tips, write_minc2500, write_smdra, write_trashnet
 
 pytest.importorskip("torch")
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
-    from service.cli import app
+    from matmap.service.cli import app
 
     tmp = tmp_path_factory.mktemp("e2e")
     data = tmp / "data"
@@ -101,8 +101,8 @@ def test_recipe_crf_stage_keeps_the_fcn_trained_alone(run):
     stride-4 CRF (T=3) fitted on it, with the calibration fitted after."""
     import torch
 
-    from export.models import load_checkpoint
-    from export.train.segment import load_segmenter
+    from matmap.export.models import load_checkpoint
+    from matmap.export.train.segment import load_segmenter
 
     _, _, out, _ = run
     final = load_checkpoint(out / "final.ckpt").segmenter
@@ -127,8 +127,8 @@ def test_recipe_ships_the_polished_real_context_classifier(run):
     """final.ckpt's classifier = cls_real_polish/classifier.pt, which differs from the phase before."""
     import torch
 
-    from export.models import load_checkpoint
-    from export.train.classify import load_classifier
+    from matmap.export.models import load_checkpoint
+    from matmap.export.train.classify import load_classifier
 
     _, _, out, _ = run
     final = load_checkpoint(out / "final.ckpt").classifier.state_dict()
@@ -141,8 +141,8 @@ def test_recipe_ships_the_polished_real_context_classifier(run):
 def test_warm_start_runs_only_the_real_context_stage(run, tmp_path):
     import onnxruntime as ort
 
-    from export.onnx_export import read_metadata
-    from mapper.classes import MINC_CLASSES
+    from matmap.export.onnx_export import read_metadata
+    from matmap.mapper.classes import MINC_CLASSES
 
     app, data, _, onnx_dir = run
     out, export = tmp_path / "warm", tmp_path / "warm_onnx"

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from export.data.augment import augment_segmentation, color_jitter, random_crop
-from export.data.labels import IGNORE_INDEX
-from export.train.samples import balanced_weights, centred_patch, mixed_weights, smdra_points
+from matmap.export.data.augment import augment_segmentation, color_jitter, random_crop
+from matmap.export.data.labels import IGNORE_INDEX
+from matmap.export.train.samples import balanced_weights, centred_patch, mixed_weights, smdra_points
 
 
 def test_points_lie_inside_their_class_and_away_from_the_border():
@@ -67,9 +67,9 @@ def test_color_jitter_is_seeded():
 
 def test_segmentation_samples_exclude_a_fold_from_photos_and_heap_bank(tmp_path):
     """A validation fold (`exclude`) appears neither as a photo nor as a pasted heap sample."""
-    from export.data.fakes import write_smdra, write_trashnet
-    from export.data.smdra import SmdraDataset
-    from export.train.samples import SegmentationSamples
+    from matmap.export.data.fakes import write_smdra, write_trashnet
+    from matmap.export.data.smdra import SmdraDataset
+    from matmap.export.train.samples import SegmentationSamples
 
     write_smdra(tmp_path / "smdra", n_images=10)
     write_trashnet(tmp_path / "trashnet", per_class=2)

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from hypothesis import strategies as st
 
-from mapper.classes import MINC_PALETTE
+from matmap.mapper.classes import MINC_PALETTE
 from matmap.v1 import mapping_pb2, segmentation_pb2, types_pb2
 
 E = types_pb2

@@ -129,7 +129,7 @@ class ServerProcess:
 
     def __init__(self, model_dir: Path, snapshot_dir: Path, env: dict[str, str] | None = None,
                  args: list[str] | None = None) -> None:
-        cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", "0",
+        cmd = [sys.executable, "-m", "matmap.service.cli", "serve", "--host", "127.0.0.1", "--port", "0",
                "--metrics-port", "0", "--model-dir", str(model_dir), "--snapshot-dir", str(snapshot_dir),
                "--drain-grace-s", "2", "--drain-notice-s", "0", "--log-json", *(args or [])]
         base = {k: v for k, v in os.environ.items() if not k.startswith("MATMAP_")}
@@ -186,7 +186,7 @@ class ServerProcess:
 
 
 def segment_request(width: int, height: int, working: tuple[int, int] | None = None):
-    from service.client import MatmapClient
+    from matmap.service.client import MatmapClient
     return MatmapClient.segment_request(palette_image(0, height, width), working_size=working)
 
 

@@ -11,11 +11,11 @@ import pytest
 from seam_helpers import INTRINSICS, build_model_dir, info, internal_failures, make_settings, start_server, \
     translation, voxels, wall_frame
 
-from mapper import errors as mapper_errors
-from mapper.geometry import ROTATION_TOLERANCE
+from matmap.mapper import errors as mapper_errors
+from matmap.mapper.geometry import ROTATION_TOLERANCE
 from matmap.v1 import mapping_pb2
-from service.client import MatmapClient, intrinsics_message
-from service.errors import status_of
+from matmap.service.client import MatmapClient, intrinsics_message
+from matmap.service.errors import status_of
 
 
 @pytest.fixture(scope="module")

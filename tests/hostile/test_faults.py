@@ -17,7 +17,7 @@ import pytest
 from seam_helpers import INTRINSICS, ServeProcess, build_model_dir, info, make_settings, start_server, \
     translation, voxels, wall_frame
 
-from service.client import MatmapClient
+from matmap.service.client import MatmapClient
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,7 @@ def fresh_server(model_dir, folder):
 HANG_PATCH = """
 import os, time
 from pathlib import Path
-from service import snapshots
+from matmap.service import snapshots
 _write = snapshots._write_file
 def _write_file(tmp, data):
     trigger = Path(tmp).parent.parent / "hang-saves"
@@ -137,7 +137,7 @@ def test_a_full_disk_refuses_saves_clearly_and_a_sigterm_that_cannot_save_exits_
 MANIFEST_PATCH = """
 import errno, os
 from pathlib import Path
-from service import snapshots
+from matmap.service import snapshots
 _write = snapshots._write_file
 def _write_file(tmp, data):
     if Path(tmp).name.startswith(".shutdown-"):

@@ -20,9 +20,9 @@ import pytest
 from seam_helpers import INTRINSICS, build_model_dir, internal_failures, make_settings, start_server, \
     translation, wall_frame
 
-from mapper.geometry import Intrinsics
-from mapper.tsdf import DenseGeometry
-from service.client import MatmapClient
+from matmap.mapper.geometry import Intrinsics
+from matmap.mapper.tsdf import DenseGeometry
+from matmap.service.client import MatmapClient
 
 W, H = INTRINSICS["width"], INTRINSICS["height"]
 

@@ -52,7 +52,7 @@ from svc_helpers import make_settings, start_server
 from svc_tiny_model import build_model_dir
 
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, segmentation_pb2, segmentation_pb2_grpc
-from service.client import MatmapClient, intrinsics_message
+from matmap.service.client import MatmapClient, intrinsics_message
 
 SC = grpc.StatusCode
 FUZZ_REQUESTS = int(os.environ.get("MATMAP_FUZZ_REQUESTS", "10000"))
@@ -143,7 +143,7 @@ class Harness:
         self.slowest: dict[str, list] = defaultdict(list)   # the 3 slowest calls per RPC, with MATMAP_FUZZ_SURVEY
         self._fresh = 0
         self.tracebacks = _Tracebacks()
-        logging.getLogger("service").addHandler(self.tracebacks)
+        logging.getLogger("matmap").addHandler(self.tracebacks)
         for tenant in ("a", "b"):
             for kind in POOL:
                 self._replace(tenant, kind)
@@ -307,7 +307,7 @@ def harness(tmp_path_factory, snapshot_dir):
     if SURVEY:
         print("\n".join(f"{n:6d} {rpc} {code} {reason}" for (rpc, code, reason), n in sorted(h.reasons.items())))
         print("\n".join(f"[slow] {rpc} {s:.2f} s {what}" for rpc, calls in h.slowest.items() for s, what in calls))
-    logging.getLogger("service").removeHandler(h.tracebacks)
+    logging.getLogger("matmap").removeHandler(h.tracebacks)
     h.channel.close()
     server.stop()
 

@@ -20,9 +20,9 @@ from hostile_helpers import (INTRINSICS, health, palette_image, server_factory, 
                              translation, wait_for, wall_frame)  # noqa: F401 (fixtures)
 
 from matmap.v1 import mapping_pb2, segmentation_pb2, types_pb2
-from service import budgets, exports
-from service.client import MatmapClient
-from service.inference import SegmenterEngine
+from matmap.service import budgets, exports
+from matmap.service.client import MatmapClient
+from matmap.service.inference import SegmenterEngine
 
 BRICK = 1
 RE = grpc.StatusCode.RESOURCE_EXHAUSTED
@@ -96,7 +96,7 @@ def fine_map(server_factory):
 
 def test_a_voxel_list_over_the_cap_is_counted_before_it_is_built(fine_map, monkeypatch):
     server, port, client, sid = fine_map
-    from mapper.voxel_map import SemanticVoxelMap
+    from matmap.mapper.voxel_map import SemanticVoxelMap
     built = []
     original = SemanticVoxelMap.voxel_arrays
     monkeypatch.setattr(SemanticVoxelMap, "voxel_arrays",

@@ -16,9 +16,9 @@ import pytest
 from hostile_helpers import ServerProcess, translation
 
 from matmap.v1 import mapping_pb2, types_pb2
-from service import budgets
-from service.client import MatmapClient
-from service.config import DEFAULT_MODEL_DIR, Settings
+from matmap.service import budgets
+from matmap.service.client import MatmapClient
+from matmap.service.config import DEFAULT_MODEL_DIR, Settings
 
 MIB = 1 << 20
 REFUSED_MAX = 32 * MIB          # what a refused request may cost: parsing it, a log line

@@ -18,9 +18,9 @@ from hostile_helpers import (INTRINSICS, REPO, IdleStreams, health, idle_stream_
                              server_factory, status_of, tiny_model_dir, translation, wait_for,
                              wall_frame)  # noqa: F401 (fixtures)
 
-from service.client import MatmapClient
-from service.config import Settings
-from service.server import warn_if_insecure
+from matmap.service.client import MatmapClient
+from matmap.service.config import Settings
+from matmap.service.server import warn_if_insecure
 
 BRICK, METAL = 1, 11
 RE = grpc.StatusCode.RESOURCE_EXHAUSTED
@@ -35,7 +35,7 @@ def test_no_credentials_means_loopback_only(tmp_path, caplog):
         assert field in str(err.value)
     assert not Settings(host="0.0.0.0", metrics_host="0.0.0.0", auth_tokens=TOKENS).insecure_remote
     insecure = Settings(host="0.0.0.0", allow_insecure_remote=True)
-    with caplog.at_level(logging.WARNING, logger="service.server"):
+    with caplog.at_level(logging.WARNING, logger="matmap.service.server"):
         assert warn_if_insecure(insecure)
         assert not warn_if_insecure(Settings())
     assert [r.getMessage() for r in caplog.records] == ["insecure remote access"]
@@ -43,7 +43,7 @@ def test_no_credentials_means_loopback_only(tmp_path, caplog):
 
 def test_matmap_serve_refuses_a_remote_bind_without_credentials(tmp_path):
     env = {"PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
-    result = subprocess.run([sys.executable, "-m", "service.cli", "serve", "--host", "0.0.0.0", "--port", "0"],
+    result = subprocess.run([sys.executable, "-m", "matmap.service.cli", "serve", "--host", "0.0.0.0", "--port", "0"],
                             cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert result.returncode == 2 and "--allow-insecure-remote" in result.stderr, result.stderr[-2000:]
 

@@ -12,9 +12,9 @@ import pytest
 from seam_helpers import INTRINSICS, build_model_dir, info, internal_failures, make_settings, start_server, \
     translation, voxels, wall_frame
 
-from service import idempotency
-from service.client import MatmapClient
-from service.mapping_servicer import MappingServicer
+from matmap.service import idempotency
+from matmap.service.client import MatmapClient
+from matmap.service.mapping_servicer import MappingServicer
 from matmap.v1 import mapping_pb2
 
 

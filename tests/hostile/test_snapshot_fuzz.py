@@ -12,12 +12,12 @@ import numpy as np
 
 from seam_helpers import INTRINSICS  # noqa: F401 (puts tests/service on the path)
 
-from mapper.classes import MINC_CLASSES
+from matmap.mapper.classes import MINC_CLASSES
 from matmap.v1 import mapping_pb2
-from service import validation
-from service.client import intrinsics_message
-from service.errors import domain_error
-from service.sessions import SessionManager
+from matmap.service import validation
+from matmap.service.client import intrinsics_message
+from matmap.service.errors import domain_error
+from matmap.service.sessions import SessionManager
 
 VALUES = [None, True, -1, 0, 1, 2 ** 70, 1e308, float("nan"), "", "x" * 300, "../../etc/passwd", [], [1, 2],
           {}, {"a": 1}, [[[[]]]], "0" * 64, "0" * 32]

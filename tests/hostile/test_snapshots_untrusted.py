@@ -20,9 +20,9 @@ import pytest
 from seam_helpers import INTRINSICS, build_model_dir, info, internal_failures, make_settings, start_server, \
     translation, voxels, wall_frame
 
-from mapper import persistence
-from service import snapshots
-from service.client import MatmapClient
+from matmap.mapper import persistence
+from matmap.service import snapshots
+from matmap.service.client import MatmapClient
 
 
 @pytest.fixture(scope="module")

@@ -36,8 +36,8 @@ import pytest
 from hostile_helpers import (INTRINSICS, ServerProcess, build_model_dir, palette_image, server_factory,  # noqa: F401
                              tiny_model_dir, wait_for)
 
-from service import heap
-from service.client import MatmapClient
+from matmap.service import heap
+from matmap.service.client import MatmapClient
 
 SOAK_SECONDS = float(os.environ.get("MATMAP_SOAK_S", "120"))
 WARM_UP_S = 30.0            # the same traffic, before the baseline (see the module docstring)

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from mapper.geometry import Intrinsics
+from matmap.mapper.geometry import Intrinsics
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -20,7 +20,7 @@ def redwood_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def scene():
-    from mapper.synthetic import make_scene
+    from matmap.mapper.synthetic import make_scene
     return make_scene(0)
 
 

@@ -4,7 +4,7 @@ import json
 import numpy as np
 import pytest
 
-from mapper.geometry import Intrinsics, back_project, depth_to_metres, project, transform_points
+from matmap.mapper.geometry import Intrinsics, back_project, depth_to_metres, project, transform_points
 
 
 def test_back_project_matches_hand_computed_points_with_skew():

@@ -5,10 +5,10 @@ log-probabilities within 1e-5 (float32 log/exp: libm there, numpy's SIMD routine
 import numpy as np
 import pytest
 
-from mapper import kernels
-from mapper.fusion import softmax_rows
-from mapper.geometry import Intrinsics
-from mapper.voxel_map import SemanticVoxelMap
+from matmap.mapper import kernels
+from matmap.mapper.fusion import softmax_rows
+from matmap.mapper.geometry import Intrinsics
+from matmap.mapper.voxel_map import SemanticVoxelMap
 from mapper_test_frames import C, random_frame
 
 NAMES = [f"c{i}" for i in range(C)]
@@ -112,9 +112,9 @@ def test_point_outside_the_key_range_raises_like_the_reference():
     """A pose whose view leaves the map's extent is refused up front (the same typed
     OutOfRangeError on both backends, nothing changed); the per-point range checks of the two
     key paths, the last line behind it, still agree with each other."""
-    from mapper.errors import OutOfRangeError
-    from mapper.geometry import ray_table
-    from mapper.voxel_map import _world_voxel_keys
+    from matmap.mapper.errors import OutOfRangeError
+    from matmap.mapper.geometry import ray_table
+    from matmap.mapper.voxel_map import _world_voxel_keys
     rng = np.random.default_rng(51)
     depth, probs, color, pose = random_frame(rng)
     pose[1, 3] = 700.0   # 700 m: beyond +-655 m of y at 2 cm
@@ -254,7 +254,7 @@ def test_sorted_key_search_agrees_with_the_store(chunks):
     """_find_sorted (chunks of _find_range: slab cached, yz search from the previous key)
     gives VoxelStore.find's index and insert position for present keys, absent keys in
     present slabs, and keys in absent slabs before, between and after the stored ones."""
-    from mapper.voxel_store import sort_keys
+    from matmap.mapper.voxel_store import sort_keys
     rng = np.random.default_rng(5)
     m = SemanticVoxelMap(("a", "b"), 0.1, backend="numpy")
     pts = rng.integers(-40, 40, (3000, 3)).astype(np.float32) * 0.1 + 0.05

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from mapper.geometry import Intrinsics
-from mapper.voxel_map import SemanticVoxelMap
+from matmap.mapper.geometry import Intrinsics
+from matmap.mapper.voxel_map import SemanticVoxelMap
 
 C = 5
 NAMES = [f"c{i}" for i in range(C)]
@@ -104,8 +104,8 @@ def test_probs_at_another_resolution_use_nearest_pixel():
 
 
 def test_compact_storage_argmax_agrees_with_float32(scene):
-    from mapper.classes import MINC_CLASSES
-    from mapper.synthetic import corrupt_probabilities, orbit_poses
+    from matmap.mapper.classes import MINC_CLASSES
+    from matmap.mapper.synthetic import corrupt_probabilities, orbit_poses
     k = Intrinsics(160, 120, 131.25, 131.25, 79.5, 59.5)
     rng = np.random.default_rng(3)
     q = SemanticVoxelMap(MINC_CLASSES, 0.03)
@@ -132,7 +132,7 @@ def test_stride_reads_the_same_pixels_as_a_subsampled_frame():
     a = SemanticVoxelMap(NAMES, 0.01, log_storage="float32")
     a.integrate_frame(depth, probs, k, np.eye(4), color=color, stride=2)
     # the same pixels as an explicit point set
-    from mapper.geometry import back_project
+    from matmap.mapper.geometry import back_project
     pts, pix = back_project(depth, k, stride=2)
     b = SemanticVoxelMap(NAMES, 0.01, log_storage="float32")
     b.integrate_points(pts, probs[:, pix[:, 0], pix[:, 1]].T.copy(), color[pix[:, 0], pix[:, 1]])

@@ -4,11 +4,11 @@ float64) and exactly the same uint8 store as the row-major path it replaced."""
 import numpy as np
 import pytest
 
-from mapper.fusion import (LogCodec, _sorted_segments, _stable_argsort, aggregate_frame,
+from matmap.mapper.fusion import (LogCodec, _sorted_segments, _stable_argsort, aggregate_frame,
                            aggregate_frame_planes, measurement_log_likelihood)
-from mapper.geometry import Intrinsics, valid_pixels
-from mapper.voxel_map import SemanticVoxelMap, camera_columns, world_voxel_keys
-from mapper.voxel_store import keys_to_coords, sort_keys
+from matmap.mapper.geometry import Intrinsics, valid_pixels
+from matmap.mapper.voxel_map import SemanticVoxelMap, camera_columns, world_voxel_keys
+from matmap.mapper.voxel_store import keys_to_coords, sort_keys
 from mapper_test_frames import C, random_frame
 
 NAMES = [f"c{i}" for i in range(C)]

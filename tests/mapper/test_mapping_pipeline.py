@@ -2,10 +2,10 @@
 import cv2
 import numpy as np
 
-from mapper.classes import MINC_CLASSES, class_index
-from mapper.pipeline import map_sequence
-from mapper.synthetic import orbit_poses
-from mapper.voxel_map import SemanticVoxelMap
+from matmap.mapper.classes import MINC_CLASSES, class_index
+from matmap.mapper.pipeline import map_sequence
+from matmap.mapper.synthetic import orbit_poses
+from matmap.mapper.voxel_map import SemanticVoxelMap
 
 
 class Frames(list):
@@ -23,8 +23,8 @@ def oracle(labels_by_id, c=23, p=0.8):
 
 
 def test_map_sequence_with_poses_tsdf_mesh_and_render(scene, small_k, tmp_path):
-    from mapper.render import render_map_png
-    from mapper.tsdf import DenseGeometry
+    from matmap.mapper.render import render_map_png
+    from matmap.mapper.tsdf import DenseGeometry
     frames = Frames(scene.render(p, small_k) for p in orbit_poses(4))
     frames.intrinsics = small_k
     by_id = {id(f.rgb): f.labels for f in frames}
@@ -48,7 +48,7 @@ def test_map_sequence_with_poses_tsdf_mesh_and_render(scene, small_k, tmp_path):
 
 
 def test_map_sequence_with_odometry_and_keyframes(scene, small_k):
-    from mapper.odometry import OdometryTracker
+    from matmap.mapper.odometry import OdometryTracker
     poses = orbit_poses(6, arc_deg=15)
     frames = Frames(scene.render(p, small_k) for p in poses)
     for f in frames:
@@ -70,7 +70,7 @@ def test_map_sequence_with_odometry_and_keyframes(scene, small_k):
 def test_bench_map_command_is_registered():
     import typer
     from typer.testing import CliRunner
-    from mapper.cli import register
+    from matmap.mapper.cli import register
     app, bench = typer.Typer(), typer.Typer()
     app.add_typer(bench, name="bench")
     register(app, bench)
@@ -80,7 +80,7 @@ def test_bench_map_command_is_registered():
 
 def test_bench_pieces_run_at_small_size(tmp_path):
     """The benchmark code paths (timings are not asserted: benchmarks measure, tests check)."""
-    from mapper import bench
+    from matmap.mapper import bench
     q = bench.bench_query(repeats=3, n_side=100)
     assert q["map_voxels"] == 10000 and q["aabb_1m"]["mean_voxels_answered"] == 2500
     assert q["point"]["runs"] == 3

@@ -1,9 +1,9 @@
 """RGB-D odometry recovers a known synthetic motion; drift metrics; failure flag."""
 import numpy as np
 
-from mapper.geometry import Intrinsics
-from mapper.odometry import OdometryTracker, rotation_angle_deg, trajectory_errors
-from mapper.synthetic import look_at
+from matmap.mapper.geometry import Intrinsics
+from matmap.mapper.odometry import OdometryTracker, rotation_angle_deg, trajectory_errors
+from matmap.mapper.synthetic import look_at
 
 
 def test_recovers_known_synthetic_motion(scene):

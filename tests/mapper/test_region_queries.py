@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from mapper.voxel_map import SemanticVoxelMap
+from matmap.mapper.voxel_map import SemanticVoxelMap
 
 C = 4
 NAMES = ["brick", "metal", "wood", "glass"]

@@ -3,7 +3,7 @@ import cv2
 import numpy as np
 import pytest
 
-from mapper.sequences import open_sequence, quaternion_to_matrix, read_log_trajectory, write_log_trajectory
+from matmap.mapper.sequences import open_sequence, quaternion_to_matrix, read_log_trajectory, write_log_trajectory
 
 
 def test_redwood_folder(redwood_dir):

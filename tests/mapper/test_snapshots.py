@@ -4,9 +4,9 @@ import struct
 import numpy as np
 import pytest
 
-from mapper.classes import MINC_CLASSES
-from mapper.persistence import MAGIC, SnapshotError
-from mapper.voxel_map import SemanticVoxelMap
+from matmap.mapper.classes import MINC_CLASSES
+from matmap.mapper.persistence import MAGIC, SnapshotError
+from matmap.mapper.voxel_map import SemanticVoxelMap
 
 
 @pytest.fixture(params=["uint8", "float32"])
@@ -71,7 +71,7 @@ def test_failed_save_keeps_previous_snapshot(filled_map, tmp_path, monkeypatch):
     path = tmp_path / "a.map"
     filled_map.save(path)
     before = path.read_bytes()
-    import mapper.persistence as persistence
+    import matmap.mapper.persistence as persistence
 
     def boom(*a, **k):
         raise OSError("disk full")
@@ -98,5 +98,5 @@ def test_export_ply_has_label_confidence_and_colour(filled_map, tmp_path):
     np.testing.assert_array_equal(pc.point.label.numpy().ravel()[gorder], v.labels[order])
     np.testing.assert_allclose(pc.point.confidence.numpy().ravel()[gorder], v.confidence[order], atol=1e-6)
     np.testing.assert_array_equal(pc.point.rgb_red.numpy().ravel()[gorder], v.colors[order, 0])
-    from mapper.classes import MINC_PALETTE
+    from matmap.mapper.classes import MINC_PALETTE
     np.testing.assert_array_equal(pc.point.colors.numpy()[gorder], np.array(MINC_PALETTE, np.uint8)[v.labels[order]])

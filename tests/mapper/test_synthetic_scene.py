@@ -1,9 +1,9 @@
 """The synthetic ray-cast scene and the structured prediction noise."""
 import numpy as np
 
-from mapper.classes import IGNORE_INDEX, class_index
-from mapper.geometry import back_project, transform_points
-from mapper.synthetic import corrupt_probabilities, look_at, orbit_poses
+from matmap.mapper.classes import IGNORE_INDEX, class_index
+from matmap.mapper.geometry import back_project, transform_points
+from matmap.mapper.synthetic import corrupt_probabilities, look_at, orbit_poses
 
 
 def test_render_is_consistent_with_geometry(scene, small_k):

@@ -10,11 +10,11 @@ import struct
 import numpy as np
 import pytest
 
-from mapper import persistence
-from mapper.errors import BadGeometryError, MapperError, OutOfRangeError, SnapshotError
-from mapper.geometry import ROTATION_TOLERANCE, Intrinsics, check_pose, check_rotation, max_ray_norm, ray_table
-from mapper.voxel_map import SemanticVoxelMap
-from mapper.voxel_store import EXTENT_VOXELS
+from matmap.mapper import persistence
+from matmap.mapper.errors import BadGeometryError, MapperError, OutOfRangeError, SnapshotError
+from matmap.mapper.geometry import ROTATION_TOLERANCE, Intrinsics, check_pose, check_rotation, max_ray_norm, ray_table
+from matmap.mapper.voxel_map import SemanticVoxelMap
+from matmap.mapper.voxel_store import EXTENT_VOXELS
 
 NAMES = ["wood", "metal", "glass"]
 K = Intrinsics(40, 30, 30.0, 30.0, 19.5, 14.5)

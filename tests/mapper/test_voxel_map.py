@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-from mapper.classes import MINC_CLASSES
-from mapper.geometry import Intrinsics
-from mapper.voxel_map import SemanticVoxelMap
-from mapper.voxel_store import VoxelStore, sort_keys
+from matmap.mapper.classes import MINC_CLASSES
+from matmap.mapper.geometry import Intrinsics
+from matmap.mapper.voxel_map import SemanticVoxelMap
+from matmap.mapper.voxel_store import VoxelStore, sort_keys
 
 NAMES = ["a", "b", "c"]
 

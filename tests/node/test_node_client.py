@@ -16,9 +16,9 @@ sys.path.insert(0, str(REPO / "tests" / "service"))
 
 from svc_tiny_model import build_model_dir  # noqa: E402
 
-from mapper.classes import MINC_CLASSES  # noqa: E402
-from service.config import Settings  # noqa: E402
-from service.server import create_server  # noqa: E402
+from matmap.mapper.classes import MINC_CLASSES  # noqa: E402
+from matmap.service.config import Settings  # noqa: E402
+from matmap.service.server import create_server  # noqa: E402
 
 
 @pytest.fixture(scope="module")

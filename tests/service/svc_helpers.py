@@ -6,8 +6,8 @@ import socket
 import numpy as np
 
 from svc_tiny_model import palette_image
-from service.config import Settings
-from service.server import create_server
+from matmap.service.config import Settings
+from matmap.service.server import create_server
 
 WIDTH, HEIGHT = 80, 60
 INTRINSICS = {"width": WIDTH, "height": HEIGHT, "fx": 70.0, "fy": 70.0, "cx": 39.5, "cy": 29.5}

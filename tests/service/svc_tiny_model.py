@@ -15,7 +15,7 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from mapper.classes import MINC_CLASSES, MINC_PALETTE
+from matmap.mapper.classes import MINC_CLASSES, MINC_PALETTE
 
 
 def build_segmenter(path: Path, sigma: float, crf_iterations: int, extra_metadata: dict | None = None) -> Path:

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 from svc_fixtures import running, tiny_model_dir  # noqa: F401 (fixtures)
 from svc_tiny_model import palette_image
 
-from service.cli import app
+from matmap.service.cli import app
 
 SHARED = Path(__file__).resolve().parents[3] / "shared" / "data"
 

@@ -11,9 +11,9 @@ from svc_fixtures import tiny_model_dir  # noqa: F401 (fixture)
 from svc_tiny_model import palette_image
 
 from matmap.v1 import types_pb2
-from service import frames, validation
-from service.errors import InvalidArgument, status_of
-from service.inference import ModelError, SegmenterEngine
+from matmap.service import frames, validation
+from matmap.service.errors import InvalidArgument, status_of
+from matmap.service.inference import ModelError, SegmenterEngine
 
 E = types_pb2
 RNG = np.random.default_rng(0)
@@ -125,7 +125,7 @@ def test_engine_stream_sessions_use_their_own_thread_count(tiny_model_dir):
 
 
 def test_stream_window_settings(monkeypatch, tmp_path):
-    from service import config
+    from matmap.service import config
     monkeypatch.setattr(config, "usable_cpus", lambda: 2)
     auto = config.Settings(snapshot_dir=tmp_path)
     assert auto.stream_frames_in_flight() == 2 and auto.stream_inference_threads() == 1

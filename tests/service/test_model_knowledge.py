@@ -8,10 +8,10 @@ import pytest
 from svc_helpers import make_settings, start_server
 from svc_tiny_model import build_model_dir
 
-from mapper.classes import MINC_CLASSES
-from mapper.geometry import Intrinsics
-from service.client import MatmapClient
-from service.model_knowledge import read_knowledge
+from matmap.mapper.classes import MINC_CLASSES
+from matmap.mapper.geometry import Intrinsics
+from matmap.service.client import MatmapClient
+from matmap.service.model_knowledge import read_knowledge
 
 KNOWN = ["brick", "carpet", "metal", "wood"]
 META = {"known_classes": json.dumps(KNOWN), "temperature": "1.75", "measurement_confidence": "0.35",

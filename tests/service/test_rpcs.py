@@ -11,9 +11,9 @@ from svc_fixtures import client, running, tiny_model_dir  # noqa: F401 (fixtures
 from svc_helpers import HEIGHT, INTRINSICS, WIDTH, translation, wall_frame
 from svc_tiny_model import palette_image
 
-from mapper.classes import MINC_CLASSES, MINC_PALETTE
+from matmap.mapper.classes import MINC_CLASSES, MINC_PALETTE
 from matmap.v1 import mapping_pb2, segmentation_pb2, types_pb2
-from service import frames
+from matmap.service import frames
 
 BRICK, WOOD, METAL = MINC_CLASSES.index("brick"), MINC_CLASSES.index("wood"), MINC_CLASSES.index("metal")
 
@@ -215,8 +215,8 @@ def test_stream_segment_reports_bad_message_index(client):
 
 def test_odometry_session_tracks_synthetic_frames(client):
     """pose_source ODOMETRY: the server tracks the camera (mapper.odometry) from RGB-D alone."""
-    synthetic = pytest.importorskip("mapper.synthetic")
-    from mapper.geometry import Intrinsics
+    synthetic = pytest.importorskip("matmap.mapper.synthetic")
+    from matmap.mapper.geometry import Intrinsics
 
     intrinsics = Intrinsics(160, 120, 140.0, 140.0, 79.5, 59.5)
     scene = synthetic.make_scene(seed=0)
@@ -246,8 +246,8 @@ def test_odometry_refuses_skewed_intrinsics(client):
 
 def test_tsdf_session_exports_a_material_mesh(client, tmp_path):
     """enable_tsdf: ExportMap MESH_PLY streams a TSDF mesh coloured by material (mapper.tsdf)."""
-    synthetic = pytest.importorskip("mapper.synthetic")
-    from mapper.geometry import Intrinsics
+    synthetic = pytest.importorskip("matmap.mapper.synthetic")
+    from matmap.mapper.geometry import Intrinsics
 
     intrinsics = Intrinsics(160, 120, 140.0, 140.0, 79.5, 59.5)
     scene = synthetic.make_scene(seed=0)
@@ -270,7 +270,7 @@ def test_stream_window_keeps_frame_order_and_the_same_map(tiny_model_dir, tmp_pa
     """IntegrateFrames segments up to stream_window frames at once but fuses them in order:
     the map equals that of the same frames sent one by one with IntegrateFrame."""
     from svc_helpers import make_settings, start_server
-    from service.client import MatmapClient
+    from matmap.service.client import MatmapClient
     materials = [BRICK, WOOD, METAL, WOOD, BRICK, METAL, BRICK]
     frames_in = [(*wall_frame(m, depth_m=1.0 + 0.02 * i), translation(x=0.01 * i)) for i, m in enumerate(materials)]
     server, port = start_server(make_settings(tiny_model_dir, tmp_path, stream_window=3, intra_op_threads=3))

@@ -17,13 +17,13 @@ import pytest
 from svc_fixtures import tiny_model_dir  # noqa: F401 (fixtures)
 from svc_helpers import INTRINSICS, make_settings, start_server, translation, wall_frame
 
-from service.client import MatmapClient
+from matmap.service.client import MatmapClient
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 def _start(model_dir: Path, snapshot_dir: Path) -> tuple[subprocess.Popen, int, list[dict]]:
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "0",
+    cmd = [sys.executable, "-m", "matmap.service.cli", "serve", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "0",
            "--model-dir", str(model_dir), "--snapshot-dir", str(snapshot_dir), "--working-width", "64",
            "--working-height", "48", "--drain-grace-s", "20", "--drain-notice-s", "0.2", "--log-json"]
     env = {k: v for k, v in os.environ.items() if not k.startswith("MATMAP_")}
