@@ -32,9 +32,12 @@ RUN /opt/matmap/venv/bin/pip check
 # the GL/EGL loaders and X11 client libraries (tests/deploy checks every wheel with ldd);
 # libgomp1 (OpenMP, ~0.3 MB) is linked by no locked wheel today, kept for OpenMP builds.
 FROM python:3.11-slim-bookworm AS runtime
+# apt pins: the versions python:3.11-slim-bookworm's Debian 12 archive carries (apt-cache policy on
+# bookworm + bookworm-updates + bookworm-security; deploy/README.md says how to re-pin).
 RUN apt-get update \
     && apt-get install -y --no-install-recommends \
-        libusb-1.0-0 libudev1 libgomp1 libgl1 libegl1 libx11-6 \
+        libusb-1.0-0=2:1.0.26-1 libudev1=252.39-1~deb12u2 libgomp1=12.2.0-14+deb12u1 \
+        libgl1=1.6.0-1 libegl1=1.6.0-1 libx11-6=2:1.8.4-2+deb12u2 \
     && rm -rf /var/lib/apt/lists/*
 RUN groupadd --system --gid 10001 matmap \
     && useradd --system --uid 10001 --gid 10001 --no-create-home \

@@ -244,7 +244,8 @@ def _runtime_apt_packages() -> list[str]:
     for inst in stages[-1].instructions:
         if inst.keyword == "RUN" and "apt-get install" in inst.args:
             after = inst.args.split("apt-get install", 1)[1].split("&&", 1)[0]
-            packages += [t for t in after.split() if not t.startswith("-")]
+            # "name=version" pins (hadolint DL3008): the package name is before the "="
+            packages += [t.strip("'\"").split("=", 1)[0] for t in after.split() if not t.startswith("-")]
     return packages
 
 
