@@ -120,7 +120,7 @@ def test_fresh_venv_has_the_locked_set_and_no_torch(image):
     assert set(installed) - set(locked) == {"matmap", "pip"}
     assert {k: installed[k] for k in locked} == locked
     # matmap came from the wheel built in the image, not from the repository checkout.
-    where = subprocess.run([str(python), "-c", "import service, mapper, matmap.v1; print(service.__file__)"],
+    where = subprocess.run([str(python), "-c", "from matmap import service, mapper, v1; print(service.__file__)"],
                            capture_output=True, text=True, env=image.env, cwd=image.cwd)
     assert where.returncode == 0, where.stderr
     assert where.stdout.strip().startswith(str(_venv(image))), where.stdout

@@ -54,7 +54,7 @@ class ServeProcess:
         args = ["serve", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "0", "--model-dir", str(model_dir),
                 "--snapshot-dir", str(snapshot_dir), "--working-width", "64", "--working-height", "48",
                 "--drain-grace-s", str(drain_grace_s), "--drain-notice-s", "0.1", "--log-json", *extra_args]
-        code = f"{patch}\nimport sys\nfrom service.cli import app\nsys.argv = ['matmap', *{args!r}]\napp()\n"
+        code = f"{patch}\nimport sys\nfrom matmap.service.cli import app\nsys.argv = ['matmap', *{args!r}]\napp()\n"
         env = {k: v for k, v in os.environ.items() if not k.startswith("MATMAP_")}
         self.proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, env=env, stderr=subprocess.PIPE,
                                      stdout=subprocess.DEVNULL, text=True, preexec_fn=preexec)
