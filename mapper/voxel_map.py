@@ -27,6 +27,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from matmap.mapper.config import MAP_DEFAULTS as _D
+from matmap.mapper.config import MapConfig
 from matmap.mapper.fusion import (LogCodec, aggregate_frame, aggregate_frame_planes, measurement_log_likelihood,
                            measurement_log_likelihood_cm, softmax_rows)
 from matmap.mapper.errors import OutOfRangeError
@@ -159,12 +161,14 @@ def probs_to_rows(probs: np.ndarray, extra: np.ndarray | None = None) -> np.ndar
 class SemanticVoxelMap:
     """Sparse semantic voxel map (see module docstring). Coordinates in metres, world frame."""
 
-    def __init__(self, class_names, voxel_size_m: float = 0.02, *, probability_floor: float = 1e-3,
-                 measurement_confidence: float = 1.0, max_voxels: int | None = None,
-                 eviction: str = "farthest", eviction_low_water: float = 0.9,
-                 clearing_radius_m: float | None = None,
-                 log_storage: str = "uint8", log_range: float = 40.0,
+    def __init__(self, class_names, voxel_size_m: float = _D.voxel_size_m, *,
+                 probability_floor: float = _D.probability_floor,
+                 measurement_confidence: float = _D.measurement_confidence, max_voxels: int | None = _D.max_voxels,
+                 eviction: str = _D.eviction, eviction_low_water: float = _D.eviction_low_water,
+                 clearing_radius_m: float | None = _D.clearing_radius_m,
+                 log_storage: str = _D.log_storage, log_range: float = _D.log_range,
                  backend: str = "numba", threads: int | None = None) -> None:
+        """Defaults: mapper.config.MapConfig (also `from_config`)."""
         self.class_names = tuple(str(c) for c in class_names)
         if len(self.class_names) < 2:
             raise ValueError(f"class_names needs at least 2 classes, got {len(self.class_names)}")
@@ -202,6 +206,20 @@ class SemanticVoxelMap:
         # been faster for this frame geometry (kernels.mapper_threads, kernels.ThreadChooser)
         self.backend = backend
         self.threads = None if threads is None else int(threads)
+
+    @classmethod
+    def from_config(cls, class_names, config: MapConfig = _D, *, backend: str = "numba",
+                    threads: int | None = None) -> "SemanticVoxelMap":
+        return cls(class_names, backend=backend, threads=threads, **config.to_dict())
+
+    @property
+    def config(self) -> MapConfig:
+        """This map's settings (what a snapshot saves)."""
+        return MapConfig(voxel_size_m=self.voxel_size_m, probability_floor=self.probability_floor,
+                         measurement_confidence=self.measurement_confidence, max_voxels=self.max_voxels,
+                         eviction=self.eviction, eviction_low_water=self.eviction_low_water,
+                         clearing_radius_m=self.clearing_radius_m, log_storage=self.codec.kind,
+                         log_range=self.codec.log_range)
 
     @property
     def num_classes(self) -> int:

@@ -20,13 +20,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
-import cv2
 import numpy as np
 
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, types_pb2
 from matmap.service import auth, budgets, exports, frames, idempotency, streams, validation
 from matmap.service.errors import (DOMAIN_ERRORS, Cancelled, DeadlineExceeded, FailedPrecondition, InvalidArgument,
                             MatmapError, NotFound, ResourceExhausted, domain_error)
+from matmap.mapper.errors import OverBudgetError
+from matmap.mapper.frame_pipeline import FrameResult, Tracking
 from matmap.service.inference import SegmentResult
 from matmap.service.servicers import (SegmentationServicer, ServiceState, _check_deadline, _rpc, _time_remaining,
                                _timings)
@@ -98,8 +99,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                 raise InvalidArgument(f"{prefix}camera_to_world", "required: this session's pose_source is CLIENT")
             camera_to_world = validation.pose(request.camera_to_world, f"{prefix}camera_to_world")
             # bounded translation: everything the camera can see must fit the map (OUT_OF_RANGE)
-            session.voxel_map.check_camera(camera_to_world, session.intrinsics, session.config.max_depth_m,
-                                           f"{prefix}camera_to_world.matrix")
+            session.pipeline.check_camera(camera_to_world, f"{prefix}camera_to_world.matrix")
         prepared = _PreparedFrame(session, camera_to_world, request, prefix)
         if request.frame.sequence:
             # early answer for a retry of a processed frame (no slot, no inference); _fuse re-checks
@@ -138,21 +138,17 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             prepared.rgb = frames.decode_color(frame.color, f"{prefix}frame.color", max_pixels)
 
     def _segment_frame(self, prepared: _PreparedFrame, context, timings: dict[str, float], *, stream: bool = False
-                       ) -> tuple[SegmentResult, np.ndarray]:
-        """Decode + segment (caller holds an admission slot): (result, colour at depth size).
-        stream: on the engine's stream sessions (one of several frames segmented at once)."""
+                       ) -> SegmentResult:
+        """Decode + segment (caller holds an admission slot). stream: on the engine's stream
+        sessions (one of several frames segmented at once)."""
         options = prepared.request.segment_options
         self._decode(prepared, timings)
         _check_deadline(context, "inference")
         with self.state.metrics.time_stage("inference", timings):
-            result = self.state.engine.segment(prepared.rgb, working_size=self.segmentation.working_size(options),
-                                               with_crf=not options.disable_crf, stream=stream)
-        depth_h, depth_w = prepared.depth_m.shape
-        rgb_at_depth = prepared.rgb if prepared.rgb.shape[:2] == (depth_h, depth_w) else \
-            cv2.resize(prepared.rgb, (depth_w, depth_h), interpolation=cv2.INTER_AREA)
-        return result, rgb_at_depth
+            return self.state.engine.segment(prepared.rgb, working_size=self.segmentation.working_size(options),
+                                             with_crf=not options.disable_crf, stream=stream)
 
-    def _fuse(self, prepared: _PreparedFrame, result: SegmentResult, rgb_at_depth: np.ndarray, context,
+    def _fuse(self, prepared: _PreparedFrame, result: SegmentResult, context,
               timings: dict[str, float], t0: float) -> mapping_pb2.IntegrateFrameResponse:
         """Integrate one segmented frame under the session lock; the response."""
         request, session = prepared.request, prepared.session
@@ -168,7 +164,15 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                 return duplicate
             _check_active(context)  # a call that is gone is not fused (its retry will be)
             with self.state.metrics.time_stage("integration", timings):
-                self._integrate_locked(session, prepared, result, rgb_at_depth, context, response)
+                try:  # the session's mapper.frame_pipeline.FramePipeline: track, keyframe, fuse, TSDF
+                    frame = session.pipeline.process(prepared.rgb, prepared.depth_m, result.probs,
+                                                     prepared.camera_to_world,
+                                                     before_change=lambda: _check_deadline(context, "integration"))
+                except OverBudgetError as exc:
+                    raise ResourceExhausted(f"{prepared.prefix}{exc}") from None
+            if frame.integrated:
+                session.touch()
+            _frame_response(frame, response)
             response.stats.CopyFrom(session.stats())
             session.ledger.record(sequence, prepared.fingerprint, response)
         if request.return_labels:
@@ -182,57 +186,6 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                                      what=f"{prepared.prefix}frame"):
             return self._segment_frame(prepared, context, timings, stream=stream)
 
-    def _integrate_locked(self, session: Session, prepared: _PreparedFrame, result: SegmentResult,
-                          rgb_at_depth: np.ndarray, context, response: mapping_pb2.IntegrateFrameResponse) -> None:
-        config = session.config
-        camera_to_world = prepared.camera_to_world
-        keyframe = True
-        if session.tracker is not None:
-            track = session.tracker.track(rgb_at_depth, prepared.depth_m)
-            camera_to_world = np.asarray(track.camera_to_world, np.float64)
-            response.tracking = mapping_pb2.TRACKING_OK if track.success else mapping_pb2.TRACKING_LOST
-            keyframe = bool(track.is_keyframe)
-            tracked = bool(track.success)
-        else:
-            response.tracking = mapping_pb2.TRACKING_CLIENT_POSE
-            keyframe = session.is_keyframe(camera_to_world)
-            tracked = True
-        response.camera_to_world.CopyFrom(validation.pose_message(camera_to_world))
-        session.frames_received += 1
-        if not tracked or (config.keyframes_only and not keyframe):
-            response.integrated = False
-            return
-        tsdf_plan = self._tsdf_plan(session, prepared, camera_to_world)  # refused before any map changes
-        # Last point of no return: a call whose deadline passed leaves the map as it was.
-        _check_deadline(context, "integration")
-        stats = session.voxel_map.integrate_frame(
-            prepared.depth_m, result.probs, session.intrinsics, camera_to_world, color=rgb_at_depth,
-            min_depth=config.min_depth_m, max_depth=config.max_depth_m, stride=int(config.pixel_stride))
-        if session.tsdf is not None:
-            session.tsdf.integrate(prepared.depth_m, rgb_at_depth, session.intrinsics, camera_to_world, plan=tsdf_plan)
-        session.frames_integrated += 1
-        session.last_keyframe_pose = camera_to_world
-        session.touch()
-        response.integrated = True
-        response.points_integrated = int(stats.points)
-        response.voxels_updated = int(stats.voxels_updated)
-
-    def _tsdf_plan(self, session: Session, prepared: _PreparedFrame, camera_to_world: np.ndarray):
-        """The frame's TSDF blocks, refused (RESOURCE_EXHAUSTED) when the session would pass
-        max_tsdf_blocks: a moving camera must not grow the dense grid by gigabytes."""
-        if session.tsdf is None:
-            return None
-        plan = session.tsdf.plan(prepared.depth_m, session.intrinsics, camera_to_world)
-        if plan.coords is None:  # no valid depth pixel: the frame touches no block, the grid cannot grow
-            return plan
-        held, cap = session.tsdf.blocks, self.state.settings.max_tsdf_blocks
-        if held + plan.new_blocks > cap or plan.capacity_after > budgets.tsdf_capacity_limit(cap):
-            raise ResourceExhausted(
-                f"{prepared.prefix}frame: would add {plan.new_blocks} TSDF blocks to the {held} this session holds "
-                f"(touching {int(plan.coords.shape[0])}), over max_tsdf_blocks={cap} (MATMAP_MAX_TSDF_BLOCKS, "
-                f"~85 KiB each); nothing was integrated. Lower config.max_depth_m, or export the mesh and "
-                f"continue in a new session")
-        return plan
 
     # --------------------------------------------------------------------------- RPCs
     @_rpc("CreateSession")
@@ -265,8 +218,8 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         _check_deadline(context, "decode")
         with self.state.limiter.slot(_time_remaining(context), cost_bytes=prepared.cost,
                                      what="this frame"):  # one slot: decode, inference, fusion
-            result, rgb_at_depth = self._segment_frame(prepared, context, timings)
-            response = self._fuse(prepared, result, rgb_at_depth, context, timings, t0)
+            result = self._segment_frame(prepared, context, timings)
+            response = self._fuse(prepared, result, context, timings, t0)
         self._refresh_gauges()
         return response
 
@@ -288,8 +241,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                 if future is None:  # a retry of a processed frame (found by _prepare)
                     response = prepared.duplicate
                 else:
-                    result, rgb_at_depth = future.result()
-                    response = self._fuse(prepared, result, rgb_at_depth, context, timings, t0)
+                    response = self._fuse(prepared, future.result(), context, timings, t0)
             except DOMAIN_ERRORS as exc:
                 raise self._stream_error(exc, index, request, summary) from None
             summary.frames_received += 1
@@ -431,6 +383,20 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
     def ListSessions(self, request, context):
         sessions = self.state.require_sessions()
         return mapping_pb2.ListSessionsResponse(sessions=[s.info() for s in sessions.list(self._owner(context))])
+
+
+_TRACKING = {Tracking.CLIENT_POSE: mapping_pb2.TRACKING_CLIENT_POSE, Tracking.OK: mapping_pb2.TRACKING_OK,
+             Tracking.LOST: mapping_pb2.TRACKING_LOST}
+
+
+def _frame_response(frame: FrameResult, response: mapping_pb2.IntegrateFrameResponse) -> None:
+    """mapper FrameResult -> the IntegrateFrameResponse fields it answers."""
+    response.tracking = _TRACKING.get(frame.tracking, mapping_pb2.TRACKING_UNSPECIFIED)
+    if frame.camera_to_world is not None:
+        response.camera_to_world.CopyFrom(validation.pose_message(frame.camera_to_world))
+    response.integrated = frame.integrated
+    response.points_integrated = frame.points
+    response.voxels_updated = frame.voxels_updated
 
 
 def _check_active(context) -> None:

@@ -199,7 +199,8 @@ class MatmapServer:
             price=self._session_price, on_change=self._sessions_changed,
             snapshot_limits=SnapshotLimits(max_bytes=self.settings.max_snapshot_bytes,
                                            max_voxels=self.settings.default_max_voxels,
-                                           max_pixels=self.settings.max_pixels))
+                                           max_pixels=self.settings.max_pixels),
+            max_tsdf_blocks=self.settings.max_tsdf_blocks)
         self.state.engine = engine
         self.state.ready.set()
         self.metrics.model_ready.set(1)

@@ -36,9 +36,6 @@ from matmap.service.validation import SESSION_ID_RE
 
 log = logging.getLogger(__name__)
 
-KEYFRAME_TRANSLATION_M = 0.10   # keyframes_only with client poses: integrate after this motion
-KEYFRAME_ROTATION_DEG = 10.0    # ... or this rotation since the last integrated frame
-TSDF_INITIAL_BLOCKS = 256       # Open3D VoxelBlockGrid capacity at start (16^3 voxels per block)
 
 
 def new_id() -> str:
@@ -50,10 +47,20 @@ def _now_ns() -> int:
     return time.time_ns()
 
 
-def _mapper():
-    """The mapper seam (imported lazily: mapper/ is a sibling package)."""
-    from matmap.mapper import geometry, voxel_map
-    return geometry, voxel_map
+def map_config(config: mapping_pb2.SessionConfig):
+    """mapper.config.MapConfig of a validated SessionConfig (the proto's zero = the default)."""
+    from matmap.mapper.config import MapConfig
+    return MapConfig(voxel_size_m=config.voxel_size_m, probability_floor=config.probability_floor,
+                     measurement_confidence=config.measurement_confidence, max_voxels=int(config.max_voxels) or None,
+                     clearing_radius_m=config.clearing_radius_m or None)
+
+
+def frame_config(config: mapping_pb2.SessionConfig, max_tsdf_blocks: int | None = None):
+    """mapper.config.FrameConfig of a validated SessionConfig."""
+    from matmap.mapper.config import FrameConfig
+    return FrameConfig(min_depth_m=config.min_depth_m, max_depth_m=config.max_depth_m,
+                       pixel_stride=int(config.pixel_stride or 1), keyframes_only=bool(config.keyframes_only),
+                       max_tsdf_blocks=max_tsdf_blocks)
 
 
 @dataclass
@@ -61,21 +68,24 @@ class Session:
     session_id: str
     owner: str
     config: mapping_pb2.SessionConfig
-    voxel_map: Any                      # mapper.voxel_map.SemanticVoxelMap
-    intrinsics: Any                     # mapper.geometry.Intrinsics of the depth image
-    tracker: Any = None                 # mapper.odometry.OdometryTracker when pose_source ODOMETRY
-    tsdf: Any = None                    # mapper.tsdf.DenseGeometry when enable_tsdf (not in snapshots)
+    pipeline: Any                       # mapper.frame_pipeline.FramePipeline: map, tracker, TSDF, counters
     created_ns: int = field(default_factory=_now_ns)
     last_used_ns: int = field(default_factory=_now_ns)
-    frames_received: int = 0
-    frames_integrated: int = 0
-    last_keyframe_pose: Optional[np.ndarray] = None
     lock: threading.Lock = field(default_factory=threading.Lock)
     closed: bool = False
     quota_key: str = ""                 # whose per-client session quota it counts against
     reserved_bytes: int = 0             # its memory reservation in the server's MemoryLedger
     ledger: FrameLedger = field(default_factory=FrameLedger)  # processed frame sequences (idempotency)
     last_snapshot: tuple = ()           # (snapshot id, bytes, sha256) of its latest save
+
+    # the pipeline owns the map and the frame counters; these read through to it
+    voxel_map = property(lambda self: self.pipeline.voxel_map)      # mapper.voxel_map.SemanticVoxelMap
+    intrinsics = property(lambda self: self.pipeline.intrinsics)    # of the depth image
+    tracker = property(lambda self: self.pipeline.tracker)          # OdometryTracker when pose_source ODOMETRY
+    tsdf = property(lambda self: self.pipeline.tsdf)                # DenseGeometry when enable_tsdf (not saved)
+    frames_received = property(lambda self: self.pipeline.frames_received)
+    frames_integrated = property(lambda self: self.pipeline.frames_integrated)
+    last_keyframe_pose = property(lambda self: self.pipeline.last_keyframe_pose)
 
     def touch(self) -> None:
         self.last_used_ns = _now_ns()
@@ -91,15 +101,6 @@ class Session:
         return mapping_pb2.SessionInfo(session_id=self.session_id, config=self.config, stats=self.stats(),
                                        created_unix_ns=self.created_ns, last_used_unix_ns=self.last_used_ns)
 
-    def is_keyframe(self, camera_to_world: np.ndarray) -> bool:
-        """Client-pose keyframe test against the last integrated pose (motion thresholds)."""
-        if self.last_keyframe_pose is None:
-            return True
-        delta = np.linalg.inv(self.last_keyframe_pose) @ camera_to_world
-        translation = float(np.linalg.norm(delta[:3, 3]))
-        angle = float(np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1))))
-        return translation >= KEYFRAME_TRANSLATION_M or angle >= KEYFRAME_ROTATION_DEG
-
 
 class SessionManager:
     """All sessions of one server; thread-safe."""
@@ -108,8 +109,9 @@ class SessionManager:
                  snapshot_dir: Path, snapshot_on_evict: bool = True,
                  on_change: Callable[[], None] | None = None, max_sessions_per_client: int | None = None,
                  memory: Any = None, price: Callable[[mapping_pb2.SessionConfig], int] | None = None,
-                 snapshot_limits: SnapshotLimits | None = None) -> None:
+                 snapshot_limits: SnapshotLimits | None = None, max_tsdf_blocks: int | None = None) -> None:
         self.class_names = list(class_names)
+        self.max_tsdf_blocks = max_tsdf_blocks  # FrameConfig.max_tsdf_blocks of every session
         self.max_sessions = max_sessions
         self.max_sessions_per_client = max_sessions_per_client or max_sessions
         self.memory = memory                # service.budgets.MemoryLedger | None
@@ -124,28 +126,17 @@ class SessionManager:
         self.shutdown_failures: dict[str, str] = {}   # snapshot_all: session id (or "manifest") -> why
 
     # ------------------------------------------------------------------ lifecycle
-    def _build(self, config: mapping_pb2.SessionConfig, voxel_map: Any = None,
-               initial_pose: Optional[np.ndarray] = None) -> tuple[Any, Any, Any, Any]:
-        geometry, voxel_map_mod = _mapper()
+    def _build(self, config: mapping_pb2.SessionConfig, voxel_map: Any = None, **counters) -> Any:
+        """The session's mapper.frame_pipeline.FramePipeline (map, tracker, TSDF) from its config;
+        counters (frames_received, frames_integrated, last_keyframe_pose) when resumed."""
+        from matmap.mapper.frame_pipeline import FramePipeline
+        from matmap.mapper.geometry import Intrinsics
         k = config.intrinsics
-        intrinsics = geometry.Intrinsics(k.width, k.height, k.fx, k.fy, k.cx, k.cy, k.skew)
-        if voxel_map is None:
-            voxel_map = voxel_map_mod.SemanticVoxelMap(
-                self.class_names, config.voxel_size_m, probability_floor=config.probability_floor,
-                measurement_confidence=config.measurement_confidence, max_voxels=int(config.max_voxels),
-                clearing_radius_m=config.clearing_radius_m or None)
-        tracker = None
-        if config.pose_source == mapping_pb2.ODOMETRY:
-            from matmap.mapper.odometry import OdometryTracker
-            tracker = OdometryTracker(intrinsics, initial_pose=initial_pose, min_depth=config.min_depth_m,
-                                      max_depth=config.max_depth_m)
-        tsdf = None
-        if config.enable_tsdf:
-            from matmap.mapper.tsdf import DenseGeometry
-            # 256 initial blocks (~21 MB) instead of Open3D's usual thousands (~330 MB per session);
-            # the block hash map grows as the scene does.
-            tsdf = DenseGeometry(config.voxel_size_m, initial_blocks=TSDF_INITIAL_BLOCKS, max_depth=config.max_depth_m)
-        return voxel_map, intrinsics, tracker, tsdf
+        return FramePipeline.from_map_config(
+            self.class_names, Intrinsics(k.width, k.height, k.fx, k.fy, k.cx, k.cy, k.skew), map_config(config),
+            frame_config(config, self.max_tsdf_blocks), odometry=config.pose_source == mapping_pb2.ODOMETRY,
+            tsdf=bool(config.enable_tsdf), voxel_map=voxel_map,
+            initial_pose=counters.get("last_keyframe_pose"), **counters)
 
     def _insert(self, session: Session) -> Session:
         with self._lock:
@@ -201,9 +192,7 @@ class SessionManager:
         self._check_capacity(owner, requested_id, quota_key)
 
         def build() -> Session:
-            voxel_map, intrinsics, tracker, tsdf = self._build(config)
-            return Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker, tsdf,
-                           quota_key=quota_key)
+            return Session(requested_id or new_id(), owner, config, self._build(config), quota_key=quota_key)
         return self._admit(build, config)
 
     def get(self, session_id: str, owner: str) -> Session:
@@ -320,11 +309,10 @@ class SessionManager:
             snapshots.check_map_matches(voxel_map, config, snapshot_id, self.class_names)
             last_pose = None if meta.get("last_pose") is None else np.asarray(meta["last_pose"], np.float64).reshape(4, 4)
             # Odometry resumes from the last integrated pose, so new frames land in the same frame.
-            _, intrinsics, tracker, tsdf = self._build(config, voxel_map, last_pose)
-            session = Session(requested_id or new_id(), owner, config, voxel_map, intrinsics, tracker, tsdf,
-                              frames_integrated=int(meta.get("frames_integrated", 0)),
-                              frames_received=int(meta.get("frames_received", 0)), last_keyframe_pose=last_pose,
-                              quota_key=quota_key, ledger=ledger, reserved_bytes=cost)
+            pipeline = self._build(config, voxel_map, frames_integrated=int(meta.get("frames_integrated", 0)),
+                                   frames_received=int(meta.get("frames_received", 0)), last_keyframe_pose=last_pose)
+            session = Session(requested_id or new_id(), owner, config, pipeline, quota_key=quota_key, ledger=ledger,
+                              reserved_bytes=cost)
             return self._insert(session)
         except BaseException:
             self._unreserve(cost)
