@@ -34,7 +34,7 @@ $(STAMP_RUNTIME): pyproject.toml $(LOCK) | $(BIN)/python sysdeps
 
 $(STAMP_DEV): pyproject.toml $(LOCK) | $(BIN)/python sysdeps
 	$(BIN)/pip install -q $(TORCH_PIN)
-	$(BIN)/pip install -q -c $(LOCK) -e '.[train,dev]'
+	$(BIN)/pip install -q -c $(LOCK) -e '.[devkit,train,dev]'
 	touch $@
 
 $(STAMP_TOOLS): deploy/requirements-tools.txt
@@ -54,7 +54,7 @@ bench: sysdeps $(STAMP_DEV)
 
 # Regenerate the Python stubs from protos/ (tests/test_protos.py fails if they drift).
 protos: $(STAMP_DEV)
-	$(BIN)/python -m matmap.service.protogen
+	$(BIN)/python -m matmap.devkit.protogen
 
 # Re-pin the runtime image's dependency set from .venv (tests fail when the lock is stale).
 lock: $(STAMP_DEV)

@@ -23,6 +23,7 @@ COPY matmap matmap
 COPY service service
 COPY mapper mapper
 COPY export export
+COPY devkit devkit
 # setuptools comes pinned from the lock, so the build needs no isolation download.
 RUN /opt/matmap/venv/bin/pip install --no-deps --no-build-isolation .
 RUN /opt/matmap/venv/bin/pip check

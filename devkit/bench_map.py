@@ -61,7 +61,7 @@ def _test_frame():
         seq = open_sequence(data / REDWOOD)
         f = seq[0]
         return f.rgb, f.depth_m, seq.intrinsics, "redwood_livingroom frame 0"
-    from matmap.mapper.synthetic import make_scene, orbit_poses
+    from matmap.devkit.synthetic import make_scene, orbit_poses
     k = Intrinsics(640, 480, 525.0, 525.0, 319.5, 239.5)
     f = make_scene(0).render(orbit_poses(1)[0], k)
     return f.rgb, f.depth_m, k, "synthetic scene (shared data absent)"
@@ -205,7 +205,7 @@ def fusion_view_png(path, vmap, gt_labels: np.ndarray, title: str) -> Path:
     """Side by side: fused voxel labels | ground-truth voxel labels | legend."""
     import cv2
     from matmap.mapper.ply import palette_array
-    from matmap.mapper.render import default_view, legend, splat
+    from matmap.devkit.render import default_view, legend, splat
     v = vmap.voxel_arrays()
     pal = palette_array(None, vmap.num_classes)
     pose, k = default_view(v.centers, 640, 480)
@@ -228,7 +228,7 @@ def bench_fusion(frames: int = 24, width: int = 320, height: int = 240, seed: in
                  view_png: Path | None = None) -> dict:
     """Synthetic multi-view run: single-frame accuracy vs fused, and uint8 vs float32 storage."""
     from matmap.mapper.geometry import Intrinsics
-    from matmap.mapper.synthetic import corrupt_probabilities, make_scene, orbit_poses
+    from matmap.devkit.synthetic import corrupt_probabilities, make_scene, orbit_poses
     from matmap.mapper.voxel_map import SemanticVoxelMap
     k = Intrinsics(width, height, 0.82 * width, 0.82 * width, width / 2 - 0.5, height / 2 - 0.5)
     scene = make_scene(seed)
@@ -303,7 +303,7 @@ def bench_odometry_synthetic(frames: int = 12, width: int = 320, height: int = 2
     """Drift of frame-to-keyframe odometry along a synthetic orbit (exact ground-truth poses)."""
     from matmap.mapper.geometry import Intrinsics
     from matmap.mapper.odometry import OdometryTracker, trajectory_errors
-    from matmap.mapper.synthetic import make_scene, orbit_poses
+    from matmap.devkit.synthetic import make_scene, orbit_poses
     k = Intrinsics(width, height, 0.82 * width, 0.82 * width, width / 2 - 0.5, height / 2 - 0.5)
     scene = make_scene(0)
     poses = orbit_poses(frames, arc_deg=40.0)

@@ -183,7 +183,7 @@ def qhd_frames(count: int) -> tuple[list, object]:
     from matmap.mapper.geometry import Intrinsics
     intrinsics = Intrinsics(QHD_W, QHD_H, 700.0, 700.0, (QHD_W - 1) / 2, (QHD_H - 1) / 2)
     try:
-        from matmap.mapper import synthetic
+        from matmap.devkit import synthetic
         scene = synthetic.make_scene(seed=0)
         poses = synthetic.orbit_poses(count)
         out = []

@@ -1,34 +1,168 @@
-"""Mapper commands for the `matmap` CLI: `matmap bench map`."""
+"""Tool commands of the `matmap` CLI: `demo`, `segment`, `map`, `bench service|map|all`.
+
+Registered by matmap.service.cli when the devkit extra is installed (`pip install
+'matmap[devkit]'`); the runtime image has no devkit dependencies, so these commands are
+absent there. Heavy imports happen inside the command bodies so `matmap --help` stays fast.
+"""
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
+from typing import Optional
+
+import matplotlib  # noqa: F401  (the devkit extra: without it the tool commands are not offered)
+import typer
 
 
-def register(app, bench_app) -> None:
-    import typer
+def _parse_levels(text: str) -> list[int]:
+    try:
+        levels = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"--concurrency must be a comma list of integers, got {text!r}") from None
+    if not levels or min(levels) < 1:
+        raise typer.BadParameter("--concurrency levels must be >= 1")
+    return levels
 
-    @bench_app.command("map")
-    def bench_map(
-        json_out: bool = typer.Option(False, "--json", help="Print the results as JSON."),
-        out: Path = typer.Option(None, "--out", help="Write the JSON here (a file, or a folder -> bench_map.json); "
-                                                     "fusion_map_view.png goes beside it."),
-        quick: bool = typer.Option(False, "--quick", help="Fewer repeats and frames (a smoke run)."),
-    ) -> None:
-        """Mapper targets: integrate vs Open3D TSDF, 1M-voxel queries, bytes/voxel, fusion gain, odometry drift."""
-        from matmap.mapper.bench import run
-        path = None
-        if out is not None:
-            path = out / "bench_map.json" if (out.is_dir() or str(out).endswith("/")) else out
-            path.parent.mkdir(parents=True, exist_ok=True)
-        result = run(progress=not json_out, quick=quick, artifacts_dir=None if path is None else path.parent)
-        text = json.dumps(result, indent=2)
-        if path is not None:
-            path.write_text(text + "\n")
-        if json_out:
-            print(text)
-        else:
-            _print_summary(result)
+
+def demo(
+    out: str = typer.Option("out/demo", help="Folder for overlay.png, map.ply, map_view.png, summary.json."),
+    frames: int = typer.Option(24, min=2, help="Frames in the synthetic orbit."),
+    width: int = typer.Option(640, min=64, help="Frame width in pixels."),
+    height: int = typer.Option(480, min=48, help="Frame height in pixels."),
+    voxel_size: float = typer.Option(0.02, min=0.005, help="Voxel edge in metres."),
+    seed: int = typer.Option(0, help="Scene seed."),
+    server: str = typer.Option(None, help="Use a running server (host:port) instead of starting one."),
+    model_dir: str = typer.Option(None, help="Model folder (default: the embedded deploy/models/default)."),
+) -> None:
+    """The main job end to end: server, synthetic RGB-D sequence, mapping, region answers."""
+    from matmap.devkit.demo import run_demo
+
+    run_demo(Path(out), frames=frames, width=width, height=height, voxel_size_m=voxel_size, seed=seed,
+             server=server, model_dir=Path(model_dir) if model_dir else None)
+
+
+def segment(
+    image: Path = typer.Argument(..., exists=True, dir_okay=False, help="colour image (PNG/JPEG/PPM)"),
+    depth: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="registered 16-bit depth PNG"),
+    depth_scale: float = typer.Option(1000.0, help="depth units per metre (1000 = mm, 5000 = TUM)"),
+    server: Optional[str] = typer.Option(None, help="host:port of a matmap server; local onnxruntime if absent"),
+    token: Optional[str] = typer.Option(None, envvar="MATMAP_TOKEN", help="bearer token for --server"),
+    model_dir: Optional[Path] = typer.Option(None, help="model folder for local runs"),
+    out: Optional[Path] = typer.Option(None, help="write a label overlay PNG with a legend here"),
+    no_crf: bool = typer.Option(False, "--no-crf", help="use fcn.onnx (the network without the CRF-RNN)"),
+) -> None:
+    """Label every pixel of IMAGE with a MINC material; prints the class table."""
+    from matmap.devkit import segment_cli
+    segment_cli.run(image, depth=depth, depth_scale=depth_scale, server=server, token=token,
+                    model_dir=model_dir, out=out, with_crf=not no_crf)
+
+
+def map_sequence(
+    folder: Path = typer.Argument(..., exists=True, file_okay=False, help="TUM RGB-D or Redwood/Open3D folder"),
+    server: Optional[str] = typer.Option(None, help="host:port; a loopback server is started if absent"),
+    token: Optional[str] = typer.Option(None, envvar="MATMAP_TOKEN"),
+    out: Path = typer.Option(Path("out/map"), help="output folder (map.ply, map.png, summary.json)"),
+    voxel_size: float = typer.Option(0.02, help="voxel edge in metres"),
+    max_frames: int = typer.Option(0, help="stop after this many frames (0 = all)"),
+    model_dir: Optional[Path] = typer.Option(None, help="model folder for the loopback server"),
+    odometry: bool = typer.Option(False, help="let the server track the camera (ignore file poses)"),
+) -> None:
+    """Stream a recorded RGB-D sequence into a mapping session; write the PLY and a PNG view."""
+    from matmap.devkit import map_cli
+    map_cli.run(folder, server=server, token=token, out=out, voxel_size_m=voxel_size, max_frames=max_frames,
+                model_dir=model_dir, odometry=odometry)
+
+
+def bench_service(
+    concurrency: str = typer.Option("1,2,4,8", help="comma list of client concurrency levels"),
+    server: Optional[str] = typer.Option(None, help="host:port; a loopback server is started if absent"),
+    token: Optional[str] = typer.Option(None, envvar="MATMAP_TOKEN"),
+    model_dir: Optional[Path] = typer.Option(None, help="model folder for the loopback server"),
+    requests: int = typer.Option(20, help="requests per concurrency level"),
+    stream_frames: int = typer.Option(20, help="540x960 RGB-D frames for the streaming test"),
+    json_out: bool = typer.Option(False, "--json", help="print the report as JSON"),
+    out: Optional[Path] = typer.Option(None, help="also write the JSON report to this file/folder"),
+    quick: bool = typer.Option(False, help="smoke run: 5 requests per level, 5 stream frames"),
+) -> None:
+    """perf_analyzer-style sweep + the issue's service targets (ratios from this run)."""
+    from matmap.devkit import bench_service as bench
+    if quick:
+        requests, stream_frames = min(requests, 5), min(stream_frames, 5)
+    report = bench.run(levels=_parse_levels(concurrency), server=server, token=token, model_dir=model_dir,
+                       requests_per_level=requests, stream_frames=stream_frames)
+    text = json.dumps(report, indent=2)
+    if out is not None:
+        path = out / "service.json" if out.suffix != ".json" else out
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    if json_out:
+        sys.stdout.write(text + "\n")
+    else:
+        bench.print_table(report)
+
+
+def bench_map(
+    json_out: bool = typer.Option(False, "--json", help="Print the results as JSON."),
+    out: Path = typer.Option(None, "--out", help="Write the JSON here (a file, or a folder -> bench_map.json); "
+                                                 "fusion_map_view.png goes beside it."),
+    quick: bool = typer.Option(False, "--quick", help="Fewer repeats and frames (a smoke run)."),
+) -> None:
+    """Mapper targets: integrate vs Open3D TSDF, 1M-voxel queries, bytes/voxel, fusion gain, odometry drift."""
+    from matmap.devkit.bench_map import run
+    path = None
+    if out is not None:
+        path = out / "bench_map.json" if (out.is_dir() or str(out).endswith("/")) else out
+        path.parent.mkdir(parents=True, exist_ok=True)
+    result = run(progress=not json_out, quick=quick, artifacts_dir=None if path is None else path.parent)
+    text = json.dumps(result, indent=2)
+    if path is not None:
+        path.write_text(text + "\n")
+    if json_out:
+        print(text)
+    else:
+        _print_summary(result)
+
+
+BENCHES = ("model", "map", "service")
+
+
+def bench_all(
+    json_output: bool = typer.Option(True, "--json/--no-json", help="Print the combined JSON."),
+    out: str = typer.Option("out/bench", help="Folder for one JSON file per benchmark."),
+    quick: bool = typer.Option(False, help="Fewer repeats (smoke run)."),
+) -> None:
+    """Run every benchmark in turn (`bench model`, `bench map`, `bench service`).
+
+    Each runs in its own process so that one's threads and memory do not disturb the next;
+    each prints ratios against the baseline it measured in the same run.
+    """
+    import subprocess
+
+    out_dir = Path(out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    combined: dict[str, object] = {}
+    failed = []
+    for name in BENCHES:
+        cmd = [sys.executable, "-m", "matmap.service.cli", "bench", name, "--json"]
+        if quick:
+            cmd.append("--quick")
+        typer.echo(f"== matmap bench {name}", err=True)
+        result = subprocess.run(cmd, stdout=subprocess.PIPE, text=True)
+        text = result.stdout.strip()
+        try:
+            combined[name] = json.loads(text[text.index("{"):]) if "{" in text else {}
+        except json.JSONDecodeError:
+            combined[name] = {"error": "output was not JSON", "stdout_tail": text[-2000:]}
+        if result.returncode != 0:
+            failed.append(name)
+            combined[name] = {"error": f"exit code {result.returncode}", "result": combined[name]}
+        (out_dir / f"{name}.json").write_text(json.dumps(combined[name], indent=2) + "\n")
+    (out_dir / "all.json").write_text(json.dumps(combined, indent=2) + "\n")
+    if json_output:
+        typer.echo(json.dumps(combined, indent=2))
+    if failed:
+        raise typer.Exit(code=1)
 
 
 def _print_summary(r: dict) -> None:
@@ -62,3 +196,12 @@ def _print_summary(r: dict) -> None:
         t.add_row("synthetic-orbit odometry ATE final (m) / rot (deg)",
                   f"{s['ate_final_m']:.4f} / {s['rot_final_deg']:.3f}", "report")
     Console().print(t)
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    app.command("demo")(demo)
+    app.command("segment")(segment)
+    app.command("map")(map_sequence)
+    bench_app.command("service")(bench_service)
+    bench_app.command("map")(bench_map)
+    bench_app.command("all")(bench_all)

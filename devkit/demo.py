@@ -26,12 +26,12 @@ from rich.console import Console
 from rich.progress import Progress
 from rich.table import Table
 
-from matmap.mapper import render, synthetic
+from matmap.devkit import render, synthetic
 from matmap.mapper.classes import IGNORE_INDEX
 from matmap.mapper.geometry import Intrinsics
 from matmap.service.client import MatmapClient
 from matmap.service.frames import decode_labels
-from matmap.service.overlay import blend, colorize, save_panels
+from matmap.devkit.overlay import blend, colorize, save_panels
 
 @dataclass
 class DemoResult:

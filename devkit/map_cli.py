@@ -89,7 +89,7 @@ def _map(console: Console, address: str, token: Optional[str], sequence, count: 
     palette = [(c.r, c.g, c.b) for c in info.palette]
     rendered = None
     if voxels["labels"].size:
-        from matmap.mapper.render import render_points_png
+        from matmap.devkit.render import render_points_png
         rendered = render_points_png(out / "map.png", voxels["centers"], voxels["labels"], class_names=list(info.classes),
                                      palette=palette, voxel_size_m=voxel_size_m,
                                      title=f"{sequence.root.name}: {voxels['labels'].size} voxels")

@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from matmap.devkit.camera import look_at
 from matmap.mapper.geometry import Intrinsics
 from matmap.mapper.ply import palette_array
 
@@ -19,7 +20,6 @@ def default_view(centers: np.ndarray, width: int, height: int,
     """A view that frames all points: behind and above the recording cameras when their
     camera-to-world poses are given (up = the cameras' mean -y axis, so any world convention
     works), else an elevated three-quarter view of a z-up world."""
-    from matmap.mapper.synthetic import look_at
     lo, hi = np.percentile(centers, 1, axis=0), np.percentile(centers, 99, axis=0)
     c = (lo + hi) / 2
     diag = float(np.linalg.norm(hi - lo)) or 1.0

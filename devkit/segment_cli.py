@@ -76,7 +76,7 @@ def run(image: Path, *, depth: Optional[Path], depth_scale: float, server: Optio
         rows.append(row)
     console.print(table)
     if out is not None:
-        from matmap.service.overlay import blend, colorize, save_panels
+        from matmap.devkit.overlay import blend, colorize, save_panels
         save_panels(out, [("image", rgb), ("labels", colorize(labels, palette)),
                           ("overlay", blend(rgb, labels, palette))],
                     class_names=classes, palette=palette, legend_labels=[labels], title=image.name)

@@ -20,6 +20,7 @@ import numpy as np
 
 from matmap.mapper.classes import IGNORE_INDEX, MINC_CLASSES, class_index
 from matmap.mapper.geometry import Intrinsics, ray_table
+from matmap.devkit.camera import look_at
 
 # pairs a segmenter plausibly confuses (symmetric)
 CONFUSABLE = {
@@ -210,21 +211,6 @@ class SyntheticScene:
 
 def make_scene(seed: int = 0) -> SyntheticScene:
     return SyntheticScene(seed=seed)
-
-
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """Camera-to-world pose at `eye` looking at `target` (camera x right, y down, z forward)."""
-    eye, target, up = (np.asarray(a, np.float64) for a in (eye, target, up))
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, up)
-    if np.linalg.norm(x) < 1e-9:
-        raise ValueError("look_at: viewing direction is parallel to up")
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    pose = np.eye(4)
-    pose[:3, 0], pose[:3, 1], pose[:3, 2], pose[:3, 3] = x, y, z, eye
-    return pose
 
 
 def orbit_poses(n: int, *, radius_m: float = 1.6, height_m: float = 1.3, target=(0.0, 0.2, 0.35),

@@ -53,7 +53,7 @@ def write_frame_panel(model_path: str | Path, rgbd_root: str | Path, out: str | 
     import matplotlib.pyplot as plt
     from matplotlib.patches import Patch
 
-    from matmap.service.overlay import blend
+    from matmap.devkit.overlay import blend
 
     model = OnnxModel(model_path)
     if model.kind != "segmenter":

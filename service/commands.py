@@ -1,26 +1,14 @@
-"""CLI commands of the service package: `serve`, `segment`, `map`, `bench service`.
+"""The runtime's CLI command: `matmap serve` (the tools' commands live in matmap.devkit.commands).
 
 Registered by service/cli.py through `register(app, bench_app)`. Heavy imports happen inside
 the command bodies so `matmap --help` stays fast; nothing here imports torch.
 """
 from __future__ import annotations
 
-import json
-import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
-
-
-def _parse_levels(text: str) -> list[int]:
-    try:
-        levels = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise typer.BadParameter(f"--concurrency must be a comma list of integers, got {text!r}") from None
-    if not levels or min(levels) < 1:
-        raise typer.BadParameter("--concurrency levels must be >= 1")
-    return levels
 
 
 def serve(
@@ -88,68 +76,5 @@ def serve(
     raise typer.Exit(run_server(settings))
 
 
-def segment(
-    image: Path = typer.Argument(..., exists=True, dir_okay=False, help="colour image (PNG/JPEG/PPM)"),
-    depth: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="registered 16-bit depth PNG"),
-    depth_scale: float = typer.Option(1000.0, help="depth units per metre (1000 = mm, 5000 = TUM)"),
-    server: Optional[str] = typer.Option(None, help="host:port of a matmap server; local onnxruntime if absent"),
-    token: Optional[str] = typer.Option(None, envvar="MATMAP_TOKEN", help="bearer token for --server"),
-    model_dir: Optional[Path] = typer.Option(None, help="model folder for local runs"),
-    out: Optional[Path] = typer.Option(None, help="write a label overlay PNG with a legend here"),
-    no_crf: bool = typer.Option(False, "--no-crf", help="use fcn.onnx (the network without the CRF-RNN)"),
-) -> None:
-    """Label every pixel of IMAGE with a MINC material; prints the class table."""
-    from matmap.service import segment_cli
-    segment_cli.run(image, depth=depth, depth_scale=depth_scale, server=server, token=token,
-                    model_dir=model_dir, out=out, with_crf=not no_crf)
-
-
-def map_sequence(
-    folder: Path = typer.Argument(..., exists=True, file_okay=False, help="TUM RGB-D or Redwood/Open3D folder"),
-    server: Optional[str] = typer.Option(None, help="host:port; a loopback server is started if absent"),
-    token: Optional[str] = typer.Option(None, envvar="MATMAP_TOKEN"),
-    out: Path = typer.Option(Path("out/map"), help="output folder (map.ply, map.png, summary.json)"),
-    voxel_size: float = typer.Option(0.02, help="voxel edge in metres"),
-    max_frames: int = typer.Option(0, help="stop after this many frames (0 = all)"),
-    model_dir: Optional[Path] = typer.Option(None, help="model folder for the loopback server"),
-    odometry: bool = typer.Option(False, help="let the server track the camera (ignore file poses)"),
-) -> None:
-    """Stream a recorded RGB-D sequence into a mapping session; write the PLY and a PNG view."""
-    from matmap.service import map_cli
-    map_cli.run(folder, server=server, token=token, out=out, voxel_size_m=voxel_size, max_frames=max_frames,
-                model_dir=model_dir, odometry=odometry)
-
-
-def bench_service(
-    concurrency: str = typer.Option("1,2,4,8", help="comma list of client concurrency levels"),
-    server: Optional[str] = typer.Option(None, help="host:port; a loopback server is started if absent"),
-    token: Optional[str] = typer.Option(None, envvar="MATMAP_TOKEN"),
-    model_dir: Optional[Path] = typer.Option(None, help="model folder for the loopback server"),
-    requests: int = typer.Option(20, help="requests per concurrency level"),
-    stream_frames: int = typer.Option(20, help="540x960 RGB-D frames for the streaming test"),
-    json_out: bool = typer.Option(False, "--json", help="print the report as JSON"),
-    out: Optional[Path] = typer.Option(None, help="also write the JSON report to this file/folder"),
-    quick: bool = typer.Option(False, help="smoke run: 5 requests per level, 5 stream frames"),
-) -> None:
-    """perf_analyzer-style sweep + the issue's service targets (ratios from this run)."""
-    from matmap.service import bench
-    if quick:
-        requests, stream_frames = min(requests, 5), min(stream_frames, 5)
-    report = bench.run(levels=_parse_levels(concurrency), server=server, token=token, model_dir=model_dir,
-                       requests_per_level=requests, stream_frames=stream_frames)
-    text = json.dumps(report, indent=2)
-    if out is not None:
-        path = out / "service.json" if out.suffix != ".json" else out
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(text)
-    if json_out:
-        sys.stdout.write(text + "\n")
-    else:
-        bench.print_table(report)
-
-
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     app.command("serve")(serve)
-    app.command("segment")(segment)
-    app.command("map")(map_sequence)
-    bench_app.command("service")(bench_service)

@@ -26,6 +26,8 @@ def test_no_runtime_module_imports_torch_or_export() -> None:
     offenders = []
     for package in RUNTIME_PACKAGES:
         for path in sorted((REPO_ROOT / package).rglob("*.py")):
+            if path == REPO_ROOT / "service" / "cli.py":  # the CLI's ImportError-guarded optional groups
+                continue
             for name in _imported_modules(path):
                 # matmap.export is the torch side.
                 if name.split(".")[0] == "torch" or name.startswith("matmap.export"):

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from matmap.service import protogen
+from matmap.devkit import protogen
 
 pytest.importorskip("grpc_tools", reason="grpcio-tools (dev extra) regenerates the stubs")
 

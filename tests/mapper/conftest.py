@@ -20,7 +20,7 @@ def redwood_dir() -> Path:
 
 @pytest.fixture(scope="session")
 def scene():
-    from matmap.mapper.synthetic import make_scene
+    from matmap.devkit.synthetic import make_scene
     return make_scene(0)
 
 

@@ -105,7 +105,7 @@ def test_probs_at_another_resolution_use_nearest_pixel():
 
 def test_compact_storage_argmax_agrees_with_float32(scene):
     from matmap.mapper.classes import MINC_CLASSES
-    from matmap.mapper.synthetic import corrupt_probabilities, orbit_poses
+    from matmap.devkit.synthetic import corrupt_probabilities, orbit_poses
     k = Intrinsics(160, 120, 131.25, 131.25, 79.5, 59.5)
     rng = np.random.default_rng(3)
     q = SemanticVoxelMap(MINC_CLASSES, 0.03)

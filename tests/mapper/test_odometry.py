@@ -3,7 +3,7 @@ import numpy as np
 
 from matmap.mapper.geometry import Intrinsics
 from matmap.mapper.odometry import OdometryTracker, rotation_angle_deg, trajectory_errors
-from matmap.mapper.synthetic import look_at
+from matmap.devkit.synthetic import look_at
 
 
 def test_recovers_known_synthetic_motion(scene):

@@ -3,7 +3,7 @@ import numpy as np
 
 from matmap.mapper.classes import IGNORE_INDEX, class_index
 from matmap.mapper.geometry import back_project, transform_points
-from matmap.mapper.synthetic import corrupt_probabilities, look_at, orbit_poses
+from matmap.devkit.synthetic import corrupt_probabilities, look_at, orbit_poses
 
 
 def test_render_is_consistent_with_geometry(scene, small_k):

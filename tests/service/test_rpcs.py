@@ -215,7 +215,7 @@ def test_stream_segment_reports_bad_message_index(client):
 
 def test_odometry_session_tracks_synthetic_frames(client):
     """pose_source ODOMETRY: the server tracks the camera (mapper.odometry) from RGB-D alone."""
-    synthetic = pytest.importorskip("matmap.mapper.synthetic")
+    synthetic = pytest.importorskip("matmap.devkit.synthetic")
     from matmap.mapper.geometry import Intrinsics
 
     intrinsics = Intrinsics(160, 120, 140.0, 140.0, 79.5, 59.5)
@@ -246,7 +246,7 @@ def test_odometry_refuses_skewed_intrinsics(client):
 
 def test_tsdf_session_exports_a_material_mesh(client, tmp_path):
     """enable_tsdf: ExportMap MESH_PLY streams a TSDF mesh coloured by material (mapper.tsdf)."""
-    synthetic = pytest.importorskip("matmap.mapper.synthetic")
+    synthetic = pytest.importorskip("matmap.devkit.synthetic")
     from matmap.mapper.geometry import Intrinsics
 
     intrinsics = Intrinsics(160, 120, 140.0, 140.0, 79.5, 59.5)
