@@ -7,13 +7,3 @@ metadata:
   labels:
     app.kubernetes.io/part-of: matmap
 automountServiceAccountToken: false
----
-apiVersion: v1
-kind: ServiceAccount
-metadata:
-  name: matmap-gateway
-  namespace: matmap
-  labels:
-    app.kubernetes.io/part-of: matmap
-    app.kubernetes.io/component: gateway
-automountServiceAccountToken: false

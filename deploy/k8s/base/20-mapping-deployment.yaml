@@ -1,37 +1,38 @@
-# Stateless segmentation replicas: Segment, StreamSegment, GetModelInfo, health and reflection.
-# Any replica answers any call, so the gateway balances them by least requests and the
-# autoscaler may add and remove them freely. They hold no sessions (the gateway never sends
-# Mapping calls here), so their snapshot directory is a throw-away emptyDir.
+# Sticky mapping replicas: each holds the in-memory voxel maps of its sessions. The gateway
+# (overlays/cluster/40-gateway-envoy.yaml) sends every call of one session to the same replica by a consistent
+# hash of the `x-matmap-session` header; SIGTERM drains and snapshots every session to the
+# shared ReadWriteMany volume, so the replica a session moves to can LoadSession it.
 apiVersion: apps/v1
 kind: Deployment
 metadata:
-  name: matmap-segmentation
+  name: matmap-mapping
   namespace: matmap
   labels:
     app.kubernetes.io/name: matmap
-    app.kubernetes.io/component: segmentation
+    app.kubernetes.io/component: mapping
     app.kubernetes.io/part-of: matmap
     app.kubernetes.io/version: "0.1.0"
   annotations:
     checkov.io/skip1: CKV_K8S_43=The image is pinned by an immutable release tag here; the release step replaces it with the registry digest (kubectl set image ...@sha256, see deploy/README.md), a digest cannot be known before the image is built.
     checkov.io/skip2: CKV_K8S_35=The server reads MATMAP_AUTH_TOKENS through pydantic-settings environment variables only; the Secret is optional and never logged. Mount-as-file needs a settings source in service/config.py (noted for the service owner).
+    checkov.io/skip3: CKV_K8S_15=IfNotPresent on purpose, robots and edge nodes are often offline, and the tag is an immutable release tag (the release step pins the digest), so a cached image is the same image; Always would make every restart depend on the registry.
 spec:
   # No `replicas`: the HorizontalPodAutoscaler owns it (re-applying would reset it).
   revisionHistoryLimit: 5
   selector:
     matchLabels:
       app.kubernetes.io/name: matmap
-      app.kubernetes.io/component: segmentation
+      app.kubernetes.io/component: mapping
   strategy:
     type: RollingUpdate
     rollingUpdate:
       maxSurge: 1
-      maxUnavailable: 0
+      maxUnavailable: 0   # one session-holding replica at a time
   template:
     metadata:
       labels:
         app.kubernetes.io/name: matmap
-        app.kubernetes.io/component: segmentation
+        app.kubernetes.io/component: mapping
         app.kubernetes.io/part-of: matmap
         app.kubernetes.io/version: "0.1.0"
       annotations:
@@ -41,8 +42,8 @@ spec:
     spec:
       serviceAccountName: matmap
       automountServiceAccountToken: false
-      # Drain (MATMAP_DRAIN_GRACE_S) of in-flight Segment calls.
-      terminationGracePeriodSeconds: 45
+      # Drain (MATMAP_DRAIN_GRACE_S) + snapshot of up to MATMAP_MAX_SESSIONS maps to the volume.
+      terminationGracePeriodSeconds: 90
       securityContext:
         runAsNonRoot: true
         runAsUser: 10001
@@ -58,11 +59,11 @@ spec:
           labelSelector:
             matchLabels:
               app.kubernetes.io/name: matmap
-              app.kubernetes.io/component: segmentation
+              app.kubernetes.io/component: mapping
       containers:
         - name: matmap
           image: registry.example.com/matmap/matmap:0.1.0
-          imagePullPolicy: Always
+          imagePullPolicy: IfNotPresent
           args: ["--port", "50051", "--metrics-port", "9100"]
           ports:
             - name: grpc
@@ -83,9 +84,14 @@ spec:
               value: "2"
             - name: MATMAP_MAX_QUEUE
               value: "8"
-            # Sessions never reach this pool; keep the cap minimal in case one is misrouted.
+            # Memory: ~100 B per voxel (23 log-probabilities + index); 16 sessions at the
+            # 2 M-voxel cap need ~3.2 GiB, within the 6 GiB limit with the model and buffers.
             - name: MATMAP_MAX_SESSIONS
-              value: "1"
+              value: "16"
+            - name: MATMAP_DEFAULT_MAX_VOXELS
+              value: "2000000"
+            - name: MATMAP_SESSION_TTL_S
+              value: "3600"
             # SIGTERM: NOT_SERVING but still serving for 10 s (the gateway's health check,
             # 2 x 5 s, and the readiness probe drop the pod), then 20 s for in-flight calls.
             - name: MATMAP_DRAIN_NOTICE_S
@@ -112,11 +118,11 @@ spec:
             # get whole cores.
             requests:
               cpu: "2"
-              memory: 3Gi
+              memory: 6Gi
               ephemeral-storage: 256Mi
             limits:
               cpu: "2"
-              memory: 3Gi
+              memory: 6Gi
               ephemeral-storage: 512Mi
           # Native gRPC probes (grpc.health.v1, numeric port; no TLS: TLS ends at the gateway).
           # NOT_SERVING until the model is loaded and warmed: the startup probe allows 5 min.
@@ -165,5 +171,5 @@ spec:
           emptyDir:
             sizeLimit: 256Mi
         - name: snapshots
-          emptyDir:
-            sizeLimit: 64Mi
+          persistentVolumeClaim:
+            claimName: matmap-snapshots

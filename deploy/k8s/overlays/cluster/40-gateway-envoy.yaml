@@ -154,7 +154,9 @@ data:
                   - endpoint:
                       address:
                         socket_address:
-                          address: matmap-mapping-headless.matmap.svc.cluster.local
+                          # Short names: resolved in the pod's own namespace (DNS search path), so
+                          # kustomize `namespace:` alone moves the whole deployment.
+                          address: matmap-mapping-headless
                           port_value: 50051
         - name: segmentation
           type: STRICT_DNS
@@ -184,7 +186,7 @@ data:
                   - endpoint:
                       address:
                         socket_address:
-                          address: matmap-segmentation-headless.matmap.svc.cluster.local
+                          address: matmap-segmentation-headless
                           port_value: 50051
         - name: admin
           type: STATIC
@@ -208,6 +210,7 @@ metadata:
     app.kubernetes.io/part-of: matmap
   annotations:
     checkov.io/skip1: CKV_K8S_43=Envoy is pinned by its immutable release tag; pin the digest of your mirror at release (deploy/README.md), it is not knowable offline.
+    checkov.io/skip3: CKV_K8S_15=IfNotPresent on purpose, robots and edge nodes are often offline, and the tag is an immutable release tag (the release step pins the digest), so a cached image is the same image; Always would make every restart depend on the registry.
 spec:
   replicas: 2
   revisionHistoryLimit: 5
@@ -245,7 +248,7 @@ spec:
       containers:
         - name: envoy
           image: envoyproxy/envoy:distroless-v1.37.2
-          imagePullPolicy: Always
+          imagePullPolicy: IfNotPresent
           command: ["/usr/local/bin/envoy"]
           args: ["-c", "/etc/envoy/envoy.yaml", "--log-level", "info", "--drain-time-s", "20"]
           ports:
