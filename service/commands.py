@@ -16,7 +16,7 @@ def serve(
                                        "address needs auth tokens / mTLS or --allow-insecure-remote]"),
     port: Optional[int] = typer.Option(None, help="gRPC port, 0 = any free [MATMAP_PORT; 50051]"),
     metrics_port: Optional[int] = typer.Option(None, help="Prometheus /metrics port, 0 disables [MATMAP_METRICS_PORT; 9100]"),
-    model_dir: Optional[Path] = typer.Option(None, help="folder with segmenter.onnx (+ fcn.onnx) [MATMAP_MODEL_DIR; deploy/models/default]"),
+    model_dir: Optional[Path] = typer.Option(None, help="folder with segmenter.onnx (+ fcn.onnx) [MATMAP_MODEL_DIR; in a checkout deploy/models/default, else required]"),
     snapshot_dir: Optional[Path] = typer.Option(None, help="where session snapshots go [MATMAP_SNAPSHOT_DIR; ./snapshots]"),
     working_width: Optional[int] = typer.Option(None, help="model working width [MATMAP_WORKING_WIDTH; 500]"),
     working_height: Optional[int] = typer.Option(None, help="model working height [MATMAP_WORKING_HEIGHT; 500]"),
@@ -73,7 +73,25 @@ def serve(
     except ValidationError as exc:
         typer.echo(f"invalid configuration:\n{exc}", err=True)
         raise typer.Exit(2)
+    problem = model_dir_problem(settings.model_dir)
+    if problem:  # a server without its model would stay NOT_SERVING forever: say so and stop
+        typer.echo(f"matmap serve: {problem}", err=True)
+        raise typer.Exit(2)
     raise typer.Exit(run_server(settings))
+
+
+def model_dir_problem(model_dir: Optional[Path]) -> Optional[str]:
+    """Why `model_dir` cannot be served (one line), or None. Loading errors of a model that is
+    there (a corrupt file) end `matmap serve` with exit 1 after the load (server.serve)."""
+    from matmap.service.config import MODEL_DIR_HELP
+
+    if model_dir is None:
+        return f"no model folder: {MODEL_DIR_HELP}"
+    path = Path(model_dir)
+    segmenter = path / "segmenter.onnx" if path.is_dir() else path
+    if not segmenter.is_file():
+        return f"no model at {path} (no {segmenter.name} there): {MODEL_DIR_HELP}"
+    return None
 
 
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:

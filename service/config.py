@@ -17,7 +17,14 @@ from pydantic import Field, PrivateAttr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-DEFAULT_MODEL_DIR = REPO_ROOT / "deploy" / "models" / "default"
+# The default model ships with the repository checkout (editable installs), not in the wheel: the
+# image copies it to /opt/matmap/models/default and sets MATMAP_MODEL_DIR, clusters mount a newer
+# one. A non-editable install has no default: `matmap serve` then asks for --model-dir or
+# MATMAP_MODEL_DIR in one line and exits 2 (commands.serve; docs/service.md).
+_CHECKOUT_MODEL_DIR = REPO_ROOT / "deploy" / "models" / "default"
+DEFAULT_MODEL_DIR: Optional[Path] = _CHECKOUT_MODEL_DIR if _CHECKOUT_MODEL_DIR.is_dir() else None
+MODEL_DIR_HELP = ("pass --model-dir or set MATMAP_MODEL_DIR to a folder with segmenter.onnx "
+                  "(only a repository checkout has a default, deploy/models/default)")
 
 
 class Settings(BaseSettings):
@@ -35,7 +42,8 @@ class Settings(BaseSettings):
     max_message_bytes: int = Field(64 * 1024 * 1024, gt=0,
                                    description="gRPC max send/receive message size (default 4 MiB is too small)")
     # Model
-    model_dir: Path = DEFAULT_MODEL_DIR
+    model_dir: Optional[Path] = Field(DEFAULT_MODEL_DIR, description="folder with segmenter.onnx (+ fcn.onnx); "
+                                      "None outside a repository checkout: then it must be given")
     working_width: int = Field(500, gt=0, le=4096)
     working_height: int = Field(500, gt=0, le=4096)
     max_pixels: int = Field(4096 * 4096, gt=0, description="largest accepted image, width*height")
@@ -114,6 +122,21 @@ class Settings(BaseSettings):
     malloc_arena_max: int = Field(1, ge=0, description="glibc malloc arenas for `matmap serve` (mallopt "
                                   "M_ARENA_MAX at start-up; 0 = glibc's default of 8 per core; an explicit "
                                   "MALLOC_ARENA_MAX environment variable wins)")
+    # Fleet: replicas behind a consistent-hash balancer share snapshot_dir (service.handoff, docs/fleet.md)
+    fleet: bool = Field(False, description="session leases with fencing epochs on snapshot_dir, write-behind, "
+                        "and a call for a session this replica does not hold loads it from the shared folder")
+    replica_id: str = Field("", description="this replica's name in lease records; '' = hostname-pid-random")
+    lease_ttl_s: float = Field(10.0, gt=0, description="a lease not renewed for this long may be claimed by "
+                               "another replica (its holder stops 25%% earlier)")
+    handoff_wait_s: float = Field(5.0, ge=0, description="a call for a session a live replica holds waits this "
+                                  "long for it to be handed over, then UNAVAILABLE")
+    fleet_poll_s: float = Field(0.25, gt=0, description="how often a replica renews leases, answers handoff "
+                                "requests and writes sessions behind")
+    write_behind_frames: int = Field(8, gt=0, description="save a session after this many unsaved frames (in "
+                                     "the background; at twice as many the frame path saves inline)")
+    write_behind_s: float = Field(2.0, gt=0, description="... or when its oldest unsaved frame is this old")
+    readiness_port: int = Field(0, ge=0, le=65535, description="HTTP GET /readyz on metrics_host: 200 when "
+                                "serving, 503 while loading or draining (balancer health checks); 0 = off")
     # Operations
     log_level: str = "INFO"
     log_json: bool = True

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import signal
+import sys
 import threading
 import time
 from concurrent import futures
@@ -347,5 +348,9 @@ def serve(settings: Settings) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     while not server.stopped.wait(0.5):
-        pass
+        if server.state.load_error:  # without its model the server would stay NOT_SERVING forever
+            print(f"matmap serve: cannot load the model from {settings.model_dir}: {server.state.load_error}",
+                  file=sys.stderr, flush=True)
+            server.stop()
+            return 1
     return server.exit_code
