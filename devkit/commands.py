@@ -59,7 +59,8 @@ def segment(
 
 
 def map_sequence(
-    folder: Path = typer.Argument(..., exists=True, file_okay=False, help="TUM RGB-D or Redwood/Open3D folder"),
+    folder: Path = typer.Argument(..., exists=True, help="TUM RGB-D or Redwood/Open3D folder, or a ROS 2 bag "
+                                  "(.mcap, .db3 or rosbag2 folder)"),
     server: Optional[str] = typer.Option(None, help="host:port; a loopback server is started if absent"),
     token: Optional[str] = typer.Option(None, envvar="MATMAP_TOKEN"),
     out: Path = typer.Option(Path("out/map"), help="output folder (map.ply, map.png, summary.json)"),
@@ -67,11 +68,19 @@ def map_sequence(
     max_frames: int = typer.Option(0, help="stop after this many frames (0 = all)"),
     model_dir: Optional[Path] = typer.Option(None, help="model folder for the loopback server"),
     odometry: bool = typer.Option(False, help="let the server track the camera (ignore file poses)"),
+    color_topic: Optional[str] = typer.Option(None, help="bag: colour Image topic (default: the only colour one)"),
+    depth_topic: Optional[str] = typer.Option(None, help="bag: depth Image topic (default: the only 16UC1/32FC1 one)"),
+    camera_info_topic: Optional[str] = typer.Option(None, help="bag: CameraInfo topic (default: beside the depth)"),
+    world_frame: Optional[str] = typer.Option(None, help="bag: TF world frame (default: the camera tree's root)"),
+    camera_frame: Optional[str] = typer.Option(None, help="bag: camera optical frame (default: depth frame_id)"),
+    sync_tolerance: float = typer.Option(0.02, help="bag: max colour/depth/TF stamp gap in seconds"),
 ) -> None:
-    """Stream a recorded RGB-D sequence into a mapping session; write the PLY and a PNG view."""
+    """Stream a recorded RGB-D sequence or ROS 2 bag into a mapping session; write the PLY and a PNG view."""
     from matmap.devkit import map_cli
     map_cli.run(folder, server=server, token=token, out=out, voxel_size_m=voxel_size, max_frames=max_frames,
-                model_dir=model_dir, odometry=odometry)
+                model_dir=model_dir, odometry=odometry,
+                bag_options=dict(color_topic=color_topic, depth_topic=depth_topic, camera_info_topic=camera_info_topic,
+                                 world_frame=world_frame, camera_frame=camera_frame, tolerance_s=sync_tolerance))
 
 
 def bench_service(
@@ -202,6 +211,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     app.command("demo")(demo)
     app.command("segment")(segment)
     app.command("map")(map_sequence)
+    from matmap.devkit import bag_export  # ROS 2 bag out (issue 15)
+    app.command("export-bag")(bag_export.command)
     bench_app.command("service")(bench_service)
     bench_app.command("map")(bench_map)
     bench_app.command("all")(bench_all)

@@ -1,7 +1,7 @@
-"""`matmap map DIR [--server ADDR] [--out DIR] [--voxel-size 0.02]`.
+"""`matmap map DIR|BAG [--server ADDR] [--out DIR] [--voxel-size 0.02]`.
 
 Streams a recorded RGB-D sequence (TUM RGB-D or Redwood/Open3D folder, read with
-mapper.sequences) into one mapping session over gRPC (IntegrateFrames, client streaming) with
+mapper.sequences, or a ROS 2 bag read with mapper.ros_bags) into one mapping session over gRPC (IntegrateFrames, client streaming) with
 a progress bar, then writes `map.ply` (ExportMap POINTS_PLY), `map.png` (a rendered view
 coloured by material, mapper.render) and `summary.json`. Without --server it starts a
 loopback server in this process. Frames without a file pose use server-side odometry.
@@ -42,11 +42,12 @@ def loopback_server(model_dir: Optional[Path], snapshot_dir: Path, **overrides) 
 
 
 def run(folder: Path, *, server: Optional[str], token: Optional[str], out: Path, voxel_size_m: float,
-        max_frames: int = 0, model_dir: Optional[Path] = None, odometry: bool = False) -> dict:
-    from matmap.mapper.sequences import open_sequence
+        max_frames: int = 0, model_dir: Optional[Path] = None, odometry: bool = False,
+        bag_options: Optional[dict] = None) -> dict:
+    from matmap.mapper.ros_bags import open_recording  # a ROS 2 bag, or a TUM/Redwood folder
 
     console = Console(width=None if sys.stdout.isatty() else 110)
-    sequence = open_sequence(folder)
+    sequence = open_recording(folder, **(bag_options or {}))
     count = len(sequence) if not max_frames else min(max_frames, len(sequence))
     if count == 0:
         raise SystemExit(f"error: no frames in {folder}")

@@ -64,6 +64,10 @@ class BagWriter:
     def write(self, topic: str, msgtype: str, msg, stamp_ns: int) -> None:
         self._writer.write(self._conn(topic, msgtype), int(stamp_ns), self.store.serialize_cdr(msg, msgtype))
 
+    def custom_data(self, key: str, value: str) -> None:
+        """A key/value string in the bag's metadata.yaml (custom_data)."""
+        self._writer.set_custom_data(key, value)
+
     def close(self) -> None:
         self._writer.close()
 

@@ -145,6 +145,10 @@ class BagSequence:
     def has_poses(self) -> bool:
         return bool(self.poses) and all(p is not None for p in self.poses)
 
+    def stamp_ns(self, i: int) -> int:
+        """Frame i's depth header stamp, exact (SequenceFrame.timestamp is float seconds)."""
+        return self.entries[i][1].stamp
+
     def _message(self, conn, entry: _Entry):
         for rank, (c, _, raw) in enumerate(self._reader.messages(connections=[conn], start=entry.log_time,
                                                                  stop=entry.log_time + 1)):
