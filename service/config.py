@@ -127,7 +127,7 @@ class Settings(BaseSettings):
                         "and a call for a session this replica does not hold loads it from the shared folder")
     replica_id: str = Field("", description="this replica's name in lease records; '' = hostname-pid-random")
     lease_ttl_s: float = Field(10.0, gt=0, description="a lease not renewed for this long may be claimed by "
-                               "another replica (its holder stops 25%% earlier)")
+                               "another replica (its holder stops 25% earlier)")
     handoff_wait_s: float = Field(5.0, ge=0, description="a call for a session a live replica holds waits this "
                                   "long for it to be handed over, then UNAVAILABLE")
     fleet_poll_s: float = Field(0.25, gt=0, description="how often a replica renews leases, answers handoff "

@@ -25,7 +25,7 @@ import numpy as np
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, types_pb2
 from matmap.service import auth, budgets, exports, frames, idempotency, streams, validation
 from matmap.service.errors import (DOMAIN_ERRORS, Cancelled, DeadlineExceeded, FailedPrecondition, InvalidArgument,
-                            MatmapError, NotFound, ResourceExhausted, domain_error)
+                            MatmapError, ResourceExhausted, domain_error)
 from matmap.mapper.errors import OverBudgetError
 from matmap.mapper.frame_pipeline import FrameResult, Tracking
 from matmap.service.inference import SegmentResult
@@ -66,7 +66,8 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         if header is not None and header != session_id:
             raise InvalidArgument(field, f"disagrees with the {auth.SESSION_HEADER} header ({header!r}); "
                                          "the balancer routes on that header")
-        return self.state.require_sessions().get(session_id, self._owner(context))
+        return self.state.require_sessions().get_or_load(session_id, self._owner(context),
+                                                         quota_key=self.state.client_key(context))
 
     def _map_slot(self, context, cost: int = 0, what: str = "this call"):
         """A slot of the map-call limiter (max_concurrent_map_requests + max_map_queue) holding the
@@ -157,8 +158,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                                                       sequence=request.frame.sequence)
         sequence = request.frame.sequence
         with session.lock:
-            if session.closed:
-                raise NotFound(f"session_id {session.session_id}: closed while this frame was processed")
+            session.check_open()  # closed: NOT_FOUND; moved to another replica: UNAVAILABLE (fleet mode)
             duplicate = session.ledger.lookup(sequence, prepared.fingerprint, f"{prepared.prefix}frame.sequence")
             if duplicate is not None:
                 return duplicate

@@ -34,9 +34,10 @@ from grpc_reflection.v1alpha import reflection
 
 from matmap.mapper.kernels import warm_up as warm_mapper_kernels
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, segmentation_pb2, segmentation_pb2_grpc
-from matmap.service import admission, budgets, heap, logs
+from matmap.service import admission, budgets, heap, logs, readiness
 from matmap.service.auth import AuthInterceptor
 from matmap.service.config import Settings
+from matmap.service.handoff import FleetSettings
 from matmap.service.inference import SegmenterEngine
 from matmap.service.limiter import Limiter
 from matmap.service.metrics import Metrics
@@ -158,6 +159,8 @@ class MatmapServer:
         self.grpc_server.start()
         if self.settings.metrics_port:
             self.metrics_port = self.metrics.serve_http(self.settings.metrics_host, self.settings.metrics_port)
+        # /readyz for HAProxy-style health checks (service.readiness; None when readiness_port is 0)
+        self.readiness = readiness.serve(self.settings.metrics_host, self.settings.readiness_port, self.state)
         log.info("listening", extra={"fields": {"host": self.settings.host, "port": self.port,
                                                 "metrics_host": self.settings.metrics_host,
                                                 "metrics_port": self.metrics_port,
@@ -201,7 +204,7 @@ class MatmapServer:
             snapshot_limits=SnapshotLimits(max_bytes=self.settings.max_snapshot_bytes,
                                            max_voxels=self.settings.default_max_voxels,
                                            max_pixels=self.settings.max_pixels),
-            max_tsdf_blocks=self.settings.max_tsdf_blocks)
+            max_tsdf_blocks=self.settings.max_tsdf_blocks, fleet=FleetSettings.from_settings(self.settings))
         self.state.engine = engine
         self.state.ready.set()
         self.metrics.model_ready.set(1)
@@ -325,6 +328,9 @@ class MatmapServer:
         self.grpc_server.stop(grace_s).wait()
         self._sweeper_stop.set()
         self.metrics.stop_http()
+        if self.state.sessions is not None:
+            self.state.sessions.stop()  # fleet agent (its leases expire)
+        readiness.stop(getattr(self, "readiness", None))
         self.stopped.set()
 
 

@@ -10,7 +10,10 @@
 * a per-session lock makes frames of one session integrate one at a time, in order;
 * idle sessions older than `session_ttl_s` are snapshotted (if configured) and evicted;
 * snapshots are `<snapshot_dir>/<snapshot_id>.map` (the mapper's `to_bytes()`) plus a
-  `.json` side file (owner, config, counters, sha256), written atomically (tmp + rename).
+  `.json` side file (owner, config, counters, sha256), written atomically (tmp + rename);
+* fleet mode (`fleet=FleetSettings`, service.handoff): sessions hold leases with fencing
+  epochs on the shared folder, are written behind, and `get_or_load` takes over a session
+  this replica does not hold (docs/fleet.md).
 """
 from __future__ import annotations
 
@@ -29,7 +32,8 @@ from google.protobuf import json_format
 
 from matmap.v1 import mapping_pb2
 from matmap.service import snapshots
-from matmap.service.errors import AlreadyExists, FailedPrecondition, InvalidArgument, NotFound, ResourceExhausted
+from matmap.service.errors import (AlreadyExists, FailedPrecondition, InvalidArgument, NotFound, ResourceExhausted,
+                                   Unavailable)
 from matmap.service.idempotency import FrameLedger
 from matmap.service.snapshots import SnapshotLimits
 from matmap.service.validation import SESSION_ID_RE
@@ -77,6 +81,17 @@ class Session:
     reserved_bytes: int = 0             # its memory reservation in the server's MemoryLedger
     ledger: FrameLedger = field(default_factory=FrameLedger)  # processed frame sequences (idempotency)
     last_snapshot: tuple = ()           # (snapshot id, bytes, sha256) of its latest save
+    # fleet mode (service.handoff): the lease, its local validity, write-behind state
+    lease: Any = None                   # service.lease.LeaseRecord this replica holds
+    lease_folder: Optional[Path] = None
+    lease_valid_until: float = float("inf")   # time.monotonic() after which frames are refused
+    lease_renewed: float = 0.0
+    record_lock: threading.Lock = field(default_factory=threading.Lock)
+    guard: Optional[Callable[["Session"], None]] = None
+    moved: bool = False                 # handed over / lease lost: calls get UNAVAILABLE (retry elsewhere)
+    saved_frames: int = 0               # frames_received at the latest save
+    saved_mono: float = field(default_factory=time.monotonic)
+    auto_snapshot: str = ""             # latest write-behind snapshot, deleted when superseded
 
     # the pipeline owns the map and the frame counters; these read through to it
     voxel_map = property(lambda self: self.pipeline.voxel_map)      # mapper.voxel_map.SemanticVoxelMap
@@ -89,6 +104,17 @@ class Session:
 
     def touch(self) -> None:
         self.last_used_ns = _now_ns()
+
+    def check_open(self) -> None:
+        """Right before a frame is fused (caller holds self.lock): closed is NOT_FOUND; moved to
+        another replica, or a lapsed lease, is UNAVAILABLE so that the client retries there."""
+        if self.moved:
+            raise Unavailable(f"session_id {self.session_id}: moved to another replica; the frame was not fused; "
+                              "retry (the balancer routes the retry to its new owner)")
+        if self.closed:
+            raise NotFound(f"session_id {self.session_id}: closed while this frame was processed")
+        if self.guard is not None:
+            self.guard(self)
 
     def stats(self) -> mapping_pb2.MapStatistics:
         """Map statistics (the mapper's stats() is O(1), so every response carries them whole)."""
@@ -109,7 +135,8 @@ class SessionManager:
                  snapshot_dir: Path, snapshot_on_evict: bool = True,
                  on_change: Callable[[], None] | None = None, max_sessions_per_client: int | None = None,
                  memory: Any = None, price: Callable[[mapping_pb2.SessionConfig], int] | None = None,
-                 snapshot_limits: SnapshotLimits | None = None, max_tsdf_blocks: int | None = None) -> None:
+                 snapshot_limits: SnapshotLimits | None = None, max_tsdf_blocks: int | None = None,
+                 fleet: Any = None) -> None:
         self.class_names = list(class_names)
         self.max_tsdf_blocks = max_tsdf_blocks  # FrameConfig.max_tsdf_blocks of every session
         self.max_sessions = max_sessions
@@ -124,6 +151,16 @@ class SessionManager:
         self._on_change = on_change or (lambda: None)
         self.snapshot_limits = snapshot_limits or SnapshotLimits()
         self.shutdown_failures: dict[str, str] = {}   # snapshot_all: session id (or "manifest") -> why
+        self.fleet = None                   # service.handoff.Fleet when replicas share snapshot_dir
+        if fleet is not None:
+            from matmap.service.handoff import Fleet
+            self.fleet = Fleet(self, fleet)
+            self.fleet.agent.start()
+
+    def stop(self) -> None:
+        """Stop the fleet agent (leases then expire unless snapshot_all released them)."""
+        if self.fleet is not None:
+            self.fleet.agent.stop()
 
     # ------------------------------------------------------------------ lifecycle
     def _build(self, config: mapping_pb2.SessionConfig, voxel_map: Any = None, **counters) -> Any:
@@ -190,10 +227,97 @@ class SessionManager:
                quota_key: str = "") -> Session:
         """`config` must already be validated (service.validation.session_config)."""
         self._check_capacity(owner, requested_id, quota_key)
+        session_id = requested_id or new_id()
+        claimed = self.fleet.claim_new(session_id, owner) if self.fleet is not None else None
 
         def build() -> Session:
-            return Session(requested_id or new_id(), owner, config, self._build(config), quota_key=quota_key)
-        return self._admit(build, config)
+            session = Session(session_id, owner, config, self._build(config), quota_key=quota_key)
+            self._attach_lease(session, claimed)
+            return session
+        try:
+            session = self._admit(build, config)
+        except BaseException:
+            if claimed is not None:
+                self.fleet.release(self.fleet.store.folder(session_id, owner), claimed[0])
+            raise
+        if self.fleet is not None:  # its config on the shared folder at once: any replica can resume it
+            try:
+                with session.lock:
+                    self._save_locked(session, auto=True)
+            except BaseException:
+                self.close(session.session_id, owner)
+                raise
+        return session
+
+    def _attach_lease(self, session: Session, claimed: Optional[tuple]) -> None:
+        if claimed is None:
+            return
+        session.lease, session.lease_valid_until = claimed
+        session.lease_renewed = time.monotonic()
+        session.lease_folder = self.fleet.store.folder(session.session_id, session.owner)
+        session.guard = self.fleet.guard
+        session.saved_frames = session.frames_received
+
+    def get_or_load(self, session_id: str, owner: str, *, quota_key: str = "") -> Session:
+        """The session; in fleet mode one this replica does not hold is taken over from the
+        shared folder first (its latest snapshot, same id and counters; service.handoff)."""
+        try:
+            session = self.get(session_id, owner)
+        except NotFound:
+            if self.fleet is None:
+                raise
+        else:
+            if self.fleet is None or time.monotonic() <= session.lease_valid_until:
+                return session
+            with session.lock:
+                self.drop(session, "lease lapsed")
+        with self.fleet.takeover_lock(owner, session_id):
+            try:  # a concurrent call of the same session may have loaded it meanwhile
+                return self.get(session_id, owner)
+            except NotFound:
+                pass
+            return self._take_over(session_id, owner, quota_key, explicit=False)
+
+    def _take_over(self, session_id: str, owner: str, quota_key: str, *, explicit: bool) -> Session:
+        record, valid_until, snapshot_id = self.fleet.take_over(session_id, owner, explicit=explicit)
+        folder = self.fleet.store.folder(session_id, owner)
+        try:
+            session = self._load_snapshot(snapshot_id, owner, session_id, quota_key,
+                                          claimed=(record, valid_until), via_pointer=True)
+        except BaseException:
+            self.fleet.release(folder, record)  # claimable again at once; the snapshot stays
+            raise
+        log.info("session taken over", extra={"fields": {"session": session_id, "epoch": record.epoch,
+                                                         "snapshot": snapshot_id,
+                                                         "frames_received": session.frames_received}})
+        return session
+
+    def held(self) -> list[Session]:
+        with self._lock:
+            return list(self._sessions.values())
+
+    def drop(self, session: Session, why: str) -> None:
+        """Forget a session another replica now owns (caller holds session.lock); nothing is written."""
+        if session.closed:
+            return
+        session.moved = session.closed = True
+        with self._lock:
+            if self._sessions.get((session.owner, session.session_id)) is session:
+                self._sessions.pop((session.owner, session.session_id))
+        self._unreserve(session.reserved_bytes)
+        self._on_change()
+        log.info("session dropped", extra={"fields": {"session": session.session_id, "why": why,
+                                                      "epoch": session.lease.epoch if session.lease else 0}})
+
+    def hand_off(self, session: Session) -> None:
+        """Another replica asked for this session: save what is unsaved, release, drop."""
+        with session.lock:
+            if session.closed:
+                return
+            if session.frames_received != session.saved_frames or not session.lease.snapshot_id:
+                self._save_locked(session, auto=True)
+            self.fleet.release_session(session)
+            self.drop(session, "handed over")
 
     def get(self, session_id: str, owner: str) -> Session:
         with self._lock:
@@ -213,6 +337,8 @@ class SessionManager:
         with session.lock:
             snapshot = self._save_locked(session) if save else ""
             session.closed = True
+            if self.fleet is not None:
+                self.fleet.release_session(session, closed=True)
         with self._lock:
             self._sessions.pop((owner, session_id), None)
         self._unreserve(session.reserved_bytes)
@@ -236,8 +362,12 @@ class SessionManager:
             _, size, sha = session.last_snapshot
         return snapshot_id, size, sha
 
-    def _save_locked(self, session: Session) -> str:
-        """Caller holds session.lock."""
+    def _save_locked(self, session: Session, *, auto: bool = False) -> str:
+        """Caller holds session.lock. In fleet mode the snapshot carries the lease epoch and is
+        recorded only while that epoch is the highest (service.handoff.Fleet.commit); auto
+        (write-behind) snapshots replace the previous auto one."""
+        if session.moved:
+            raise Unavailable(f"session_id {session.session_id}: moved to another replica; retry")
         snapshot_id = new_id()
         snapshots.make_dirs(self.snapshot_dir)
         data = session.voxel_map.to_bytes()
@@ -250,16 +380,41 @@ class SessionManager:
             "last_pose": None if session.last_keyframe_pose is None else session.last_keyframe_pose.reshape(-1).tolist(),
             "ledger": session.ledger.to_json(),   # retries after a resume are still recognised
         }
+        pointer: dict = {"snapshot_id": snapshot_id}
+        if session.lease is not None:
+            meta.update(epoch=session.lease.epoch, writer=session.lease.holder, auto=auto)
+            pointer["epoch"] = session.lease.epoch
         _atomic_write(self.snapshot_dir / f"{snapshot_id}.map", data)
         _atomic_write(self.snapshot_dir / f"{snapshot_id}.json", json.dumps(meta, indent=1).encode())
+        if session.lease is not None:
+            from matmap.service.handoff import LeaseLost
+            try:
+                self.fleet.commit(session, snapshot_id)  # the fence: refused unless our epoch is the highest
+            except LeaseLost:
+                self._delete_snapshot(snapshot_id)
+                self.drop(session, "lease lost (write refused)")
+                raise
         # Written last: the pointer only ever names a complete snapshot.
         latest = self._latest_path(session.session_id, session.owner)
         snapshots.make_dirs(latest.parent)
-        _atomic_write(latest, json.dumps({"snapshot_id": snapshot_id}).encode())
+        _atomic_write(latest, json.dumps(pointer).encode())
         session.last_snapshot = (snapshot_id, len(data), sha)
+        session.saved_frames, session.saved_mono = session.frames_received, time.monotonic()
+        if session.lease is not None:
+            previous, session.auto_snapshot = session.auto_snapshot, (snapshot_id if auto else session.auto_snapshot)
+            if auto and previous:
+                self._delete_snapshot(previous)
         log.info("session saved", extra={"fields": {"session": session.session_id, "snapshot": snapshot_id,
                                                     "bytes": len(data)}})
         return snapshot_id
+
+    def _delete_snapshot(self, snapshot_id: str) -> None:
+        for suffix in (".json", ".map"):
+            try:
+                (self.snapshot_dir / f"{snapshot_id}{suffix}").unlink(missing_ok=True)
+            except OSError as exc:
+                log.warning("superseded snapshot not deleted", extra={"fields": {"snapshot": snapshot_id,
+                                                                                 "error": str(exc)}})
 
     def _latest_path(self, session_id: str, owner: str) -> Path:
         """Per owner (session ids are per owner): <snapshot_dir>/latest/<sha256(owner)[:32]>/<id>.json."""
@@ -276,10 +431,30 @@ class SessionManager:
         # Snapshots are untrusted input (service.snapshots): ids only, sizes before reading,
         # every field checked against the data and this server's limits.
         via_pointer = not snapshot_id
-        if via_pointer:
-            if not requested_id:
-                raise InvalidArgument("snapshot_id", "is required unless session_id names a saved session")
-            snapshot_id = self.latest_snapshot(requested_id, owner)
+        if via_pointer and not requested_id:
+            raise InvalidArgument("snapshot_id", "is required unless session_id names a saved session")
+        if self.fleet is None:
+            if via_pointer:
+                snapshot_id = self.latest_snapshot(requested_id, owner)
+            return self._load_snapshot(snapshot_id, owner, requested_id, quota_key, via_pointer=via_pointer)
+        self._check_capacity(owner, requested_id, quota_key)
+        if via_pointer:  # resume by id: take the session over (from its lease records, or its pointer)
+            with self.fleet.takeover_lock(owner, requested_id):
+                self._check_capacity(owner, requested_id, quota_key)
+                return self._take_over(requested_id, owner, quota_key, explicit=True)
+        session_id = requested_id or new_id()
+        claimed = self.fleet.claim_new(session_id, owner)
+        try:
+            session = self._load_snapshot(snapshot_id, owner, session_id, quota_key, claimed=claimed, via_pointer=False)
+        except BaseException:
+            self.fleet.release(self.fleet.store.folder(session_id, owner), claimed[0])
+            raise
+        with session.lock:  # recorded under its new id, so any replica can resume it
+            self._save_locked(session, auto=True)
+        return session
+
+    def _load_snapshot(self, snapshot_id: str, owner: str, requested_id: str, quota_key: str, *,
+                       via_pointer: bool, claimed: Optional[tuple] = None) -> Session:
         meta_path = self.snapshot_dir / f"{snapshot_id}.json"
         map_path = self.snapshot_dir / f"{snapshot_id}.map"
         meta = snapshots.read_meta(meta_path, snapshot_id)
@@ -313,6 +488,9 @@ class SessionManager:
                                    frames_received=int(meta.get("frames_received", 0)), last_keyframe_pose=last_pose)
             session = Session(requested_id or new_id(), owner, config, pipeline, quota_key=quota_key, ledger=ledger,
                               reserved_bytes=cost)
+            self._attach_lease(session, claimed)
+            if claimed is not None and meta.get("auto") is True and meta.get("epoch", 0) < claimed[0].epoch:
+                session.auto_snapshot = snapshot_id  # the previous holder's write-behind: ours replaces it
             return self._insert(session)
         except BaseException:
             self._unreserve(cost)
@@ -335,12 +513,14 @@ class SessionManager:
                 snapshot = ""
                 if self.snapshot_on_evict:
                     try:
-                        snapshot = self._save_locked(session)
+                        snapshot = self._save_locked(session, auto=self.fleet is not None)
                     except Exception as exc:  # noqa: BLE001 - never drop a map that is not saved
                         log.error("snapshot on eviction failed: the idle session stays in memory (retried at the "
                                   "next sweep)", extra={"fields": {"session": session.session_id, "error": str(exc)}})
                         continue
                 session.closed = True
+                if self.fleet is not None:  # any replica may resume it at its next call
+                    self.fleet.release_session(session)
                 with self._lock:
                     self._sessions.pop((session.owner, session.session_id), None)
                 self._unreserve(session.reserved_bytes)
@@ -356,7 +536,9 @@ class SessionManager:
     def snapshot_all(self) -> dict[str, str]:
         """Shutdown: snapshot every session; returns session_id -> snapshot_id (also written to
         `<snapshot_dir>/shutdown-<unix_ns>.json` so an operator can find them). Never raises:
-        what could not be saved is in `shutdown_failures` (session id or "manifest" -> why)."""
+        what could not be saved is in `shutdown_failures` (session id or "manifest" -> why).
+        Fleet mode: the agent stops first, then each lease is released after its save."""
+        self.stop()
         with self._lock:
             sessions = list(self._sessions.values())
         saved: dict[str, str] = {}
@@ -364,7 +546,11 @@ class SessionManager:
         for session in sessions:
             try:
                 with session.lock:
+                    if session.moved:
+                        continue  # handed over during the drain notice: its new owner has it
                     saved[session.session_id] = self._save_locked(session)
+                    if self.fleet is not None:
+                        self.fleet.release_session(session)
             except Exception as exc:  # noqa: BLE001 - recorded; the server exits non-zero
                 self.shutdown_failures[session.session_id] = str(exc)
                 log.error("snapshot at shutdown failed: this session's map is lost",
