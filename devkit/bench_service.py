@@ -1,9 +1,11 @@
 """`matmap bench service`: perf_analyzer-style load test of the gRPC service + the issue's targets.
 
 Phases (all ratios come from this one run, on this machine):
-1. rtt: Segment round trip of a 500x500 RGB8 image over loopback vs the direct onnxruntime
-   call (`SegmenterEngine.run_working`, same model, same thread count), interleaved.
-   Target: median ratio <= 1.15.
+1. rtt: Segment round trip of a 500x500 JPEG over loopback (labels only, the default request)
+   vs the direct in-process onnxruntime call that fetches labels only
+   (`SegmenterEngine.run_working(probs=False)` on the decoded image, same model, same thread
+   count), interleaved, in this run. Target: median ratio <= 1.15. The same for RGB8 is
+   reported beside it (`rtt.rgb8`).
 2. sweep: for each --concurrency level, that many closed-loop clients (one channel each) send
    Segment calls; throughput and p50/p90/p99 per level, errors by status code.
 3. stream: 540x960 RGB-D frames (mapper.synthetic views) streamed with IntegrateFrames,
@@ -111,22 +113,34 @@ def test_image(width: int = 500, height: int = 500, seed: int = 0) -> np.ndarray
 
 
 def phase_rtt(client, engine, reps: int) -> dict:
+    """Round trip vs the direct labels-only onnxruntime call, interleaved (see the module docstring)."""
+    from matmap.service import frames
+    from matmap.v1 import types_pb2
     image = test_image()
-    engine.run_working(image)
-    client.segment(image)
-    direct, rpc = [], []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        engine.run_working(image)
-        direct.append(time.perf_counter() - t0)
-        t0 = time.perf_counter()
-        client.segment(image)
-        rpc.append(time.perf_counter() - t0)
-    d, r = percentiles(direct), percentiles(rpc)
-    ratio = r["p50_ms"] / d["p50_ms"]
-    return {"image": "500x500 RGB8", "direct_onnxruntime": d, "grpc_round_trip": r,
-            "ratio_p50": round(ratio, 3), "ratio_mean": round(r["mean_ms"] / d["mean_ms"], 3),
-            "overhead_p50_ms": round(r["p50_ms"] - d["p50_ms"], 2)}
+    jpeg = frames.color_image(image, types_pb2.JPEG)       # encoded once: the client's cost is not the server's
+    decoded = frames.decode_color(jpeg, "image", 1 << 30)  # what the server segments (JPEG-lossy)
+    rgb8 = frames.color_image(image, types_pb2.RGB8)
+    out = {}
+    for name, message, pixels in (("jpeg", jpeg, decoded), ("rgb8", rgb8, image)):
+        engine.run_working(pixels, probs=False)
+        client.segment(message)
+        direct, rpc = [], []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            engine.run_working(pixels, probs=False)
+            direct.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            client.segment(message)
+            rpc.append(time.perf_counter() - t0)
+        d, r = percentiles(direct), percentiles(rpc)
+        out[name] = {"image": f"500x500 {name.upper()} ({len(message.data)} B)", "direct_onnxruntime_labels_only": d,
+                     "grpc_round_trip": r, "ratio_p50": round(r["p50_ms"] / d["p50_ms"], 3),
+                     "ratio_mean": round(r["mean_ms"] / d["mean_ms"], 3),
+                     "overhead_p50_ms": round(r["p50_ms"] - d["p50_ms"], 2), "reps": reps}
+    result = dict(out["jpeg"])
+    result["rgb8"] = out["rgb8"]
+    result["load_average"] = list(os.getloadavg())
+    return result
 
 
 def closed_loop(address: str, token: Optional[str], concurrency: int, *, total: Optional[int] = None,
@@ -340,8 +354,9 @@ def print_table(report: dict) -> None:
     from rich.table import Table
     console = Console(width=None if sys.stdout.isatty() else 110)
     rtt = report["rtt"]
-    console.print(f"Segment 500x500: direct {rtt['direct_onnxruntime']['p50_ms']} ms, gRPC {rtt['grpc_round_trip']['p50_ms']} ms"
-                  f" -> ratio {rtt['ratio_p50']}")
+    console.print(f"Segment 500x500 JPEG: direct labels-only {rtt['direct_onnxruntime_labels_only']['p50_ms']} ms, "
+                  f"gRPC {rtt['grpc_round_trip']['p50_ms']} ms -> ratio {rtt['ratio_p50']} "
+                  f"(RGB8: {rtt['rgb8']['ratio_p50']})")
     table = Table(title="concurrency sweep (Segment 500x500)")
     for column in ("concurrency", "ok", "errors", "throughput/s", "p50 ms", "p90 ms", "p99 ms"):
         table.add_column(column, justify="right")

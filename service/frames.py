@@ -111,7 +111,9 @@ def decode_color(image: types_pb2.Image, field: str, max_pixels: int) -> np.ndar
         if enc == E.BGR8:
             return np.ascontiguousarray(array[:, :, ::-1])
         return np.repeat(array[:, :, None], 3, axis=2)
-    if enc in (E.PNG, E.JPEG):
+    if enc == E.JPEG:  # 8-bit grey or colour: decoded straight to RGB (no BGR copy to convert)
+        return _decode_file(image, field, max_pixels, cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION)
+    if enc == E.PNG:
         array = _decode_file(image, field, max_pixels, cv2.IMREAD_UNCHANGED)
         if array.dtype == np.uint16:
             array = (array >> 8).astype(np.uint8)

@@ -17,6 +17,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Optional
 
 import cv2
 import numpy as np
@@ -35,11 +36,13 @@ class ModelError(RuntimeError):
 @dataclass
 class SegmentResult:
     labels: np.ndarray                 # uint8 [H, W] at the input size
-    probs: np.ndarray                  # float32 [C, h, w] at the working size
+    probs: Optional[np.ndarray]        # float32 [C, h, w] at the working size; None when not fetched
     timings: dict[str, float] = field(default_factory=dict)  # milliseconds per step
 
     def confidence(self) -> np.ndarray:
-        """Max class probability as uint8 0..255 [H, W] at the input size."""
+        """Max class probability as uint8 0..255 [H, W] at the input size (needs probs)."""
+        if self.probs is None:
+            raise ValueError("confidence needs the probabilities: segment(..., probs=True)")
         conf = (self.probs.max(axis=0) * 255.0 + 0.5).astype(np.uint8)
         height, width = self.labels.shape
         if conf.shape != (height, width):
@@ -122,9 +125,15 @@ class _Model:
         self.sha256 = _sha256(path)
         self.providers = list(self.session.get_providers())
 
-    def run(self, batch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        labels, probs = self.session.run(["labels", "probs"], {"image": batch})
-        return labels, probs
+    def run(self, batch: np.ndarray, probs: bool = True) -> tuple[np.ndarray, Optional[np.ndarray]]:
+        """(labels, probs or None). probs=False fetches `labels` only: onnxruntime then copies
+        no [N, C, h, w] float32 tensor out (23 MB at 500x500), the main cost of a Segment call
+        beyond the network itself (docs/service.md, "Transport overhead")."""
+        if not probs:
+            (labels,) = self.session.run(["labels"], {"image": batch})
+            return labels, None
+        labels, probabilities = self.session.run(["labels", "probs"], {"image": batch})
+        return labels, probabilities
 
 
 class SegmenterEngine:
@@ -184,22 +193,24 @@ class SegmenterEngine:
     def num_classes(self) -> int:
         return len(self.classes)
 
-    def run_working(self, rgb_working: np.ndarray, *, with_crf: bool = True,
-                    stream: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def run_working(self, rgb_working: np.ndarray, *, with_crf: bool = True, stream: bool = False,
+                    probs: bool = True) -> tuple[np.ndarray, Optional[np.ndarray]]:
         """The bare onnxruntime call on an image already at working size (the bench baseline):
-        (labels uint8 [h, w], probs float32 [C, h, w]). stream: on the stream sessions
-        (stream_threads each; for frames of a stream segmented several at once)."""
+        (labels uint8 [h, w], probs float32 [C, h, w], or None with probs=False: labels only).
+        stream: on the stream sessions (stream_threads each; for frames of a stream segmented
+        several at once)."""
         if stream:
             model = self._crf_stream if with_crf or self._fcn_stream is None else self._fcn_stream
         else:
             model = self._crf if with_crf or self._fcn is None else self._fcn
-        labels, probs = model.run(np.ascontiguousarray(rgb_working[None], np.uint8))
-        return labels[0], probs[0]
+        labels, probabilities = model.run(np.ascontiguousarray(rgb_working[None], np.uint8), probs)
+        return labels[0], None if probabilities is None else probabilities[0]
 
     def segment(self, rgb: np.ndarray, *, working_size: tuple[int, int] = (500, 500),
-                with_crf: bool = True, stream: bool = False) -> SegmentResult:
+                with_crf: bool = True, stream: bool = False, probs: bool = True) -> SegmentResult:
         """Labels for an RGB uint8 [H, W, 3] image. `working_size` is (width, height); stream:
-        run on the stream sessions (see run_working)."""
+        run on the stream sessions (see run_working); probs=False: labels only (result.probs
+        is None), for callers that need no probabilities or confidence."""
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"rgb must be uint8 [H, W, 3], got {rgb.dtype} {rgb.shape}")
         if not with_crf and self._fcn is None:
@@ -213,7 +224,7 @@ class SegmenterEngine:
         else:
             small = rgb
         t1 = time.perf_counter()
-        labels_small, probs = self.run_working(small, with_crf=with_crf, stream=stream)
+        labels_small, probabilities = self.run_working(small, with_crf=with_crf, stream=stream, probs=probs)
         t2 = time.perf_counter()
         if labels_small.shape != (height, width):
             labels = cv2.resize(labels_small, (width, height), interpolation=cv2.INTER_NEAREST)
@@ -221,7 +232,7 @@ class SegmenterEngine:
             labels = labels_small
         t3 = time.perf_counter()
         timings = {"resize_ms": (t1 - t0) * 1e3, "inference_ms": (t2 - t1) * 1e3, "upsample_ms": (t3 - t2) * 1e3}
-        return SegmentResult(labels=np.ascontiguousarray(labels, np.uint8), probs=probs, timings=timings)
+        return SegmentResult(labels=np.ascontiguousarray(labels, np.uint8), probs=probabilities, timings=timings)
 
     def warmup(self, working_size: tuple[int, int] = (500, 500)) -> float:
         """One run of each model at the working size (first runs allocate arenas); seconds."""
