@@ -35,11 +35,13 @@ from grpc_reflection.v1alpha import reflection
 from matmap.mapper.kernels import warm_up as warm_mapper_kernels
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, segmentation_pb2, segmentation_pb2_grpc
 from matmap.service import admission, budgets, heap, logs, readiness
+from matmap.service import tracing
 from matmap.service.auth import AuthInterceptor
 from matmap.service.config import Settings
 from matmap.service.handoff import FleetSettings
 from matmap.service.inference import SegmenterEngine
 from matmap.service.limiter import Limiter
+from matmap.service.grpc_metrics import GrpcMetricsInterceptor
 from matmap.service.metrics import Metrics
 from matmap.service.mapping_servicer import MappingServicer
 from matmap.service.servicers import SegmentationServicer, ServiceState
@@ -120,9 +122,16 @@ class MatmapServer:
             self.health.set(name, health_pb2.HealthCheckResponse.NOT_SERVING)
         workers = admission.worker_threads(settings)
         tokens = settings.tokens
+        # Outermost first: gRPC metrics (so refused calls count too), tracing (OTEL_* only), auth.
+        interceptors: list = [GrpcMetricsInterceptor(self.metrics.grpc)]
+        otel = tracing.server_interceptor()
+        if otel is not None:
+            interceptors.append(otel)
+        if tokens:
+            interceptors.append(AuthInterceptor(tokens))
         self.grpc_server = grpc.server(
             futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="matmap-rpc"),
-            interceptors=[AuthInterceptor(tokens)] if tokens else [],
+            interceptors=interceptors,
             options=server_options(settings),
             maximum_concurrent_rpcs=4 * workers)  # backstop only: admission refuses long before
         segmentation = SegmentationServicer(self.state)
@@ -208,6 +217,7 @@ class MatmapServer:
         self.state.engine = engine
         self.state.ready.set()
         self.metrics.model_ready.set(1)
+        self.metrics.set_build(model_id=engine.model_sha256[:12], arch=engine.arch)
         if not self.state.draining:
             for name in ("",) + SERVICE_NAMES:
                 self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
