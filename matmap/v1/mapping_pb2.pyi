@@ -12,32 +12,50 @@ DESCRIPTOR: _descriptor.FileDescriptor
 class PoseSource(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     POSE_SOURCE_UNSPECIFIED: _ClassVar[PoseSource]
+    POSE_SOURCE_CLIENT: _ClassVar[PoseSource]
     CLIENT: _ClassVar[PoseSource]
+    POSE_SOURCE_ODOMETRY: _ClassVar[PoseSource]
     ODOMETRY: _ClassVar[PoseSource]
 
 class TrackingState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
+    TRACKING_STATE_UNSPECIFIED: _ClassVar[TrackingState]
     TRACKING_UNSPECIFIED: _ClassVar[TrackingState]
+    TRACKING_STATE_OK: _ClassVar[TrackingState]
     TRACKING_OK: _ClassVar[TrackingState]
+    TRACKING_STATE_LOST: _ClassVar[TrackingState]
     TRACKING_LOST: _ClassVar[TrackingState]
+    TRACKING_STATE_CLIENT_POSE: _ClassVar[TrackingState]
     TRACKING_CLIENT_POSE: _ClassVar[TrackingState]
 
 class ExportFormat(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     EXPORT_FORMAT_UNSPECIFIED: _ClassVar[ExportFormat]
+    EXPORT_FORMAT_POINTS_PLY: _ClassVar[ExportFormat]
     POINTS_PLY: _ClassVar[ExportFormat]
+    EXPORT_FORMAT_MESH_PLY: _ClassVar[ExportFormat]
     MESH_PLY: _ClassVar[ExportFormat]
+    EXPORT_FORMAT_VOXELS_NPZ: _ClassVar[ExportFormat]
     VOXELS_NPZ: _ClassVar[ExportFormat]
 POSE_SOURCE_UNSPECIFIED: PoseSource
+POSE_SOURCE_CLIENT: PoseSource
 CLIENT: PoseSource
+POSE_SOURCE_ODOMETRY: PoseSource
 ODOMETRY: PoseSource
+TRACKING_STATE_UNSPECIFIED: TrackingState
 TRACKING_UNSPECIFIED: TrackingState
+TRACKING_STATE_OK: TrackingState
 TRACKING_OK: TrackingState
+TRACKING_STATE_LOST: TrackingState
 TRACKING_LOST: TrackingState
+TRACKING_STATE_CLIENT_POSE: TrackingState
 TRACKING_CLIENT_POSE: TrackingState
 EXPORT_FORMAT_UNSPECIFIED: ExportFormat
+EXPORT_FORMAT_POINTS_PLY: ExportFormat
 POINTS_PLY: ExportFormat
+EXPORT_FORMAT_MESH_PLY: ExportFormat
 MESH_PLY: ExportFormat
+EXPORT_FORMAT_VOXELS_NPZ: ExportFormat
 VOXELS_NPZ: ExportFormat
 
 class SessionConfig(_message.Message):

@@ -26,7 +26,11 @@ if _version_not_supported:
 
 
 class MappingStub:
-    """Missing associated documentation comment in .proto file."""
+    """The v1.0 names of the services and of their request/response messages are kept: the service
+    name is the HTTP/2 path of every call (/matmap.v1.Mapping/...) and the messages are the
+    generated types of every client; RPCs added after v1.0 follow buf's STANDARD names.
+    buf:lint:ignore SERVICE_SUFFIX
+    """
 
     def __init__(self, channel):
         """Constructor.
@@ -82,16 +86,23 @@ class MappingStub:
 
 
 class MappingServicer:
-    """Missing associated documentation comment in .proto file."""
+    """The v1.0 names of the services and of their request/response messages are kept: the service
+    name is the HTTP/2 path of every call (/matmap.v1.Mapping/...) and the messages are the
+    generated types of every client; RPCs added after v1.0 follow buf's STANDARD names.
+    buf:lint:ignore SERVICE_SUFFIX
+    """
 
     def CreateSession(self, request, context):
-        """Missing associated documentation comment in .proto file."""
+        """buf:lint:ignore RPC_REQUEST_RESPONSE_UNIQUE
+        buf:lint:ignore RPC_RESPONSE_STANDARD_NAME
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
     def IntegrateFrame(self, request, context):
         """Integrate one frame.
+        buf:lint:ignore RPC_REQUEST_RESPONSE_UNIQUE
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -99,6 +110,9 @@ class MappingServicer:
 
     def IntegrateFrames(self, request_iterator, context):
         """Integrate a stream of frames of one or more sessions, in order; one summary at the end.
+        buf:lint:ignore RPC_REQUEST_RESPONSE_UNIQUE
+        buf:lint:ignore RPC_REQUEST_STANDARD_NAME
+        buf:lint:ignore RPC_RESPONSE_STANDARD_NAME
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -112,6 +126,7 @@ class MappingServicer:
 
     def ExportMap(self, request, context):
         """The map as a stream of chunks (concatenate `data` to get the file).
+        buf:lint:ignore RPC_RESPONSE_STANDARD_NAME
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -124,7 +139,9 @@ class MappingServicer:
         raise NotImplementedError('Method not implemented!')
 
     def LoadSession(self, request, context):
-        """Missing associated documentation comment in .proto file."""
+        """buf:lint:ignore RPC_REQUEST_RESPONSE_UNIQUE
+        buf:lint:ignore RPC_RESPONSE_STANDARD_NAME
+        """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
@@ -198,7 +215,11 @@ def add_MappingServicer_to_server(servicer, server):
 
  # This class is part of an EXPERIMENTAL API.
 class Mapping:
-    """Missing associated documentation comment in .proto file."""
+    """The v1.0 names of the services and of their request/response messages are kept: the service
+    name is the HTTP/2 path of every call (/matmap.v1.Mapping/...) and the messages are the
+    generated types of every client; RPCs added after v1.0 follow buf's STANDARD names.
+    buf:lint:ignore SERVICE_SUFFIX
+    """
 
     @staticmethod
     def CreateSession(request,

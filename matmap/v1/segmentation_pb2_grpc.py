@@ -26,7 +26,9 @@ if _version_not_supported:
 
 
 class SegmentationStub:
-    """Missing associated documentation comment in .proto file."""
+    """v1.0 names kept (see mapping.proto: the service name is the call path).
+    buf:lint:ignore SERVICE_SUFFIX
+    """
 
     def __init__(self, channel):
         """Constructor.
@@ -52,10 +54,13 @@ class SegmentationStub:
 
 
 class SegmentationServicer:
-    """Missing associated documentation comment in .proto file."""
+    """v1.0 names kept (see mapping.proto: the service name is the call path).
+    buf:lint:ignore SERVICE_SUFFIX
+    """
 
     def Segment(self, request, context):
         """Segment one image.
+        buf:lint:ignore RPC_REQUEST_RESPONSE_UNIQUE
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -64,6 +69,9 @@ class SegmentationServicer:
     def StreamSegment(self, request_iterator, context):
         """Segment a stream of images; responses come back in request order. The server reads the
         next request only when it has capacity (HTTP/2 flow control gives back-pressure).
+        buf:lint:ignore RPC_REQUEST_RESPONSE_UNIQUE
+        buf:lint:ignore RPC_REQUEST_STANDARD_NAME
+        buf:lint:ignore RPC_RESPONSE_STANDARD_NAME
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -71,6 +79,7 @@ class SegmentationServicer:
 
     def GetModelInfo(self, request, context):
         """Classes, palette and model facts.
+        buf:lint:ignore RPC_RESPONSE_STANDARD_NAME
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -103,7 +112,9 @@ def add_SegmentationServicer_to_server(servicer, server):
 
  # This class is part of an EXPERIMENTAL API.
 class Segmentation:
-    """Missing associated documentation comment in .proto file."""
+    """v1.0 names kept (see mapping.proto: the service name is the call path).
+    buf:lint:ignore SERVICE_SUFFIX
+    """
 
     @staticmethod
     def Segment(request,

@@ -24,7 +24,7 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15matmap/v1/types.proto\x12\tmatmap.v1\"p\n\x05Image\x12\r\n\x05width\x18\x01 \x01(\r\x12\x0e\n\x06height\x18\x02 \x01(\r\x12%\n\x08\x65ncoding\x18\x03 \x01(\x0e\x32\x13.matmap.v1.Encoding\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\x12\x13\n\x0b\x64\x65pth_scale\x18\x05 \x01(\x01\"o\n\x10\x43\x61meraIntrinsics\x12\r\n\x05width\x18\x01 \x01(\r\x12\x0e\n\x06height\x18\x02 \x01(\r\x12\n\n\x02\x66x\x18\x03 \x01(\x01\x12\n\n\x02\x66y\x18\x04 \x01(\x01\x12\n\n\x02\x63x\x18\x05 \x01(\x01\x12\n\n\x02\x63y\x18\x06 \x01(\x01\x12\x0c\n\x04skew\x18\x07 \x01(\x01\"\x16\n\x04Pose\x12\x0e\n\x06matrix\x18\x01 \x03(\x01\"q\n\x05\x46rame\x12\x1f\n\x05\x63olor\x18\x01 \x01(\x0b\x32\x10.matmap.v1.Image\x12\x1f\n\x05\x64\x65pth\x18\x02 \x01(\x0b\x32\x10.matmap.v1.Image\x12\x14\n\x0ctimestamp_ns\x18\x03 \x01(\x03\x12\x10\n\x08sequence\x18\x04 \x01(\x04\"*\n\x07Vector3\x12\t\n\x01x\x18\x01 \x01(\x01\x12\t\n\x01y\x18\x02 \x01(\x01\x12\t\n\x01z\x18\x03 \x01(\x01*\x89\x01\n\x08\x45ncoding\x12\x18\n\x14\x45NCODING_UNSPECIFIED\x10\x00\x12\x08\n\x04RGB8\x10\x01\x12\x08\n\x04\x42GR8\x10\x02\x12\t\n\x05MONO8\x10\x03\x12\x0f\n\x0b\x44\x45PTH_16UC1\x10\x04\x12\x0f\n\x0b\x44\x45PTH_32FC1\x10\x05\x12\x07\n\x03PNG\x10\x06\x12\x08\n\x04JPEG\x10\x07\x12\x0f\n\x0bLABELS_8UC1\x10\x08\x42%\n\rdev.matmap.v1P\x01Z\x12matmap/v1;matmapv1b\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x15matmap/v1/types.proto\x12\tmatmap.v1\"p\n\x05Image\x12\r\n\x05width\x18\x01 \x01(\r\x12\x0e\n\x06height\x18\x02 \x01(\r\x12%\n\x08\x65ncoding\x18\x03 \x01(\x0e\x32\x13.matmap.v1.Encoding\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\x12\x13\n\x0b\x64\x65pth_scale\x18\x05 \x01(\x01\"o\n\x10\x43\x61meraIntrinsics\x12\r\n\x05width\x18\x01 \x01(\r\x12\x0e\n\x06height\x18\x02 \x01(\r\x12\n\n\x02\x66x\x18\x03 \x01(\x01\x12\n\n\x02\x66y\x18\x04 \x01(\x01\x12\n\n\x02\x63x\x18\x05 \x01(\x01\x12\n\n\x02\x63y\x18\x06 \x01(\x01\x12\x0c\n\x04skew\x18\x07 \x01(\x01\"\x16\n\x04Pose\x12\x0e\n\x06matrix\x18\x01 \x03(\x01\"q\n\x05\x46rame\x12\x1f\n\x05\x63olor\x18\x01 \x01(\x0b\x32\x10.matmap.v1.Image\x12\x1f\n\x05\x64\x65pth\x18\x02 \x01(\x0b\x32\x10.matmap.v1.Image\x12\x14\n\x0ctimestamp_ns\x18\x03 \x01(\x03\x12\x10\n\x08sequence\x18\x04 \x01(\x04\"*\n\x07Vector3\x12\t\n\x01x\x18\x01 \x01(\x01\x12\t\n\x01y\x18\x02 \x01(\x01\x12\t\n\x01z\x18\x03 \x01(\x01*\xda\x02\n\x08\x45ncoding\x12\x18\n\x14\x45NCODING_UNSPECIFIED\x10\x00\x12\x11\n\rENCODING_RGB8\x10\x01\x12\x0c\n\x04RGB8\x10\x01\x1a\x02\x08\x01\x12\x11\n\rENCODING_BGR8\x10\x02\x12\x0c\n\x04\x42GR8\x10\x02\x1a\x02\x08\x01\x12\x12\n\x0e\x45NCODING_MONO8\x10\x03\x12\r\n\x05MONO8\x10\x03\x1a\x02\x08\x01\x12\x18\n\x14\x45NCODING_DEPTH_16UC1\x10\x04\x12\x13\n\x0b\x44\x45PTH_16UC1\x10\x04\x1a\x02\x08\x01\x12\x18\n\x14\x45NCODING_DEPTH_32FC1\x10\x05\x12\x13\n\x0b\x44\x45PTH_32FC1\x10\x05\x1a\x02\x08\x01\x12\x10\n\x0c\x45NCODING_PNG\x10\x06\x12\x0b\n\x03PNG\x10\x06\x1a\x02\x08\x01\x12\x11\n\rENCODING_JPEG\x10\x07\x12\x0c\n\x04JPEG\x10\x07\x1a\x02\x08\x01\x12\x18\n\x14\x45NCODING_LABELS_8UC1\x10\x08\x12\x13\n\x0bLABELS_8UC1\x10\x08\x1a\x02\x08\x01\x1a\x02\x10\x01\x42%\n\rdev.matmap.v1P\x01Z\x12matmap/v1;matmapv1b\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
@@ -32,8 +32,26 @@ _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'matmap.v1.types_pb2', _glob
 if not _descriptor._USE_C_DESCRIPTORS:
   _globals['DESCRIPTOR']._loaded_options = None
   _globals['DESCRIPTOR']._serialized_options = b'\n\rdev.matmap.v1P\001Z\022matmap/v1;matmapv1'
+  _globals['_ENCODING']._loaded_options = None
+  _globals['_ENCODING']._serialized_options = b'\020\001'
+  _globals['_ENCODING'].values_by_name["RGB8"]._loaded_options = None
+  _globals['_ENCODING'].values_by_name["RGB8"]._serialized_options = b'\010\001'
+  _globals['_ENCODING'].values_by_name["BGR8"]._loaded_options = None
+  _globals['_ENCODING'].values_by_name["BGR8"]._serialized_options = b'\010\001'
+  _globals['_ENCODING'].values_by_name["MONO8"]._loaded_options = None
+  _globals['_ENCODING'].values_by_name["MONO8"]._serialized_options = b'\010\001'
+  _globals['_ENCODING'].values_by_name["DEPTH_16UC1"]._loaded_options = None
+  _globals['_ENCODING'].values_by_name["DEPTH_16UC1"]._serialized_options = b'\010\001'
+  _globals['_ENCODING'].values_by_name["DEPTH_32FC1"]._loaded_options = None
+  _globals['_ENCODING'].values_by_name["DEPTH_32FC1"]._serialized_options = b'\010\001'
+  _globals['_ENCODING'].values_by_name["PNG"]._loaded_options = None
+  _globals['_ENCODING'].values_by_name["PNG"]._serialized_options = b'\010\001'
+  _globals['_ENCODING'].values_by_name["JPEG"]._loaded_options = None
+  _globals['_ENCODING'].values_by_name["JPEG"]._serialized_options = b'\010\001'
+  _globals['_ENCODING'].values_by_name["LABELS_8UC1"]._loaded_options = None
+  _globals['_ENCODING'].values_by_name["LABELS_8UC1"]._serialized_options = b'\010\001'
   _globals['_ENCODING']._serialized_start=447
-  _globals['_ENCODING']._serialized_end=584
+  _globals['_ENCODING']._serialized_end=793
   _globals['_IMAGE']._serialized_start=36
   _globals['_IMAGE']._serialized_end=148
   _globals['_CAMERAINTRINSICS']._serialized_start=150

@@ -10,22 +10,38 @@ DESCRIPTOR: _descriptor.FileDescriptor
 class Encoding(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     ENCODING_UNSPECIFIED: _ClassVar[Encoding]
+    ENCODING_RGB8: _ClassVar[Encoding]
     RGB8: _ClassVar[Encoding]
+    ENCODING_BGR8: _ClassVar[Encoding]
     BGR8: _ClassVar[Encoding]
+    ENCODING_MONO8: _ClassVar[Encoding]
     MONO8: _ClassVar[Encoding]
+    ENCODING_DEPTH_16UC1: _ClassVar[Encoding]
     DEPTH_16UC1: _ClassVar[Encoding]
+    ENCODING_DEPTH_32FC1: _ClassVar[Encoding]
     DEPTH_32FC1: _ClassVar[Encoding]
+    ENCODING_PNG: _ClassVar[Encoding]
     PNG: _ClassVar[Encoding]
+    ENCODING_JPEG: _ClassVar[Encoding]
     JPEG: _ClassVar[Encoding]
+    ENCODING_LABELS_8UC1: _ClassVar[Encoding]
     LABELS_8UC1: _ClassVar[Encoding]
 ENCODING_UNSPECIFIED: Encoding
+ENCODING_RGB8: Encoding
 RGB8: Encoding
+ENCODING_BGR8: Encoding
 BGR8: Encoding
+ENCODING_MONO8: Encoding
 MONO8: Encoding
+ENCODING_DEPTH_16UC1: Encoding
 DEPTH_16UC1: Encoding
+ENCODING_DEPTH_32FC1: Encoding
 DEPTH_32FC1: Encoding
+ENCODING_PNG: Encoding
 PNG: Encoding
+ENCODING_JPEG: Encoding
 JPEG: Encoding
+ENCODING_LABELS_8UC1: Encoding
 LABELS_8UC1: Encoding
 
 class Image(_message.Message):

@@ -28,7 +28,7 @@ function call(client, method, request, metadata) {
 function solidRgb(width, height, [r, g, b]) {
   const data = Buffer.alloc(width * height * 3);
   for (let i = 0; i < width * height; i += 1) { data[3 * i] = r; data[3 * i + 1] = g; data[3 * i + 2] = b; }
-  return { width, height, encoding: 'RGB8', data };
+  return { width, height, encoding: 'ENCODING_RGB8', data };
 }
 
 async function main() {
@@ -54,7 +54,7 @@ async function main() {
   const identity = [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1];
   const frame = await call(mapping, 'IntegrateFrame', { session_id: sessionId, camera_to_world: { matrix: identity },
     frame: { color: solidRgb(width, height, [brick.r, brick.g, brick.b]),
-             depth: { width, height, encoding: 'DEPTH_16UC1', data: depth, depth_scale: 1000 } } }, md);
+             depth: { width, height, encoding: 'ENCODING_DEPTH_16UC1', data: depth, depth_scale: 1000 } } }, md);
   out.integrated = frame.integrated;
   out.points = frame.points_integrated;
   const answer = await call(mapping, 'QueryRegion', { session_id: sessionId,

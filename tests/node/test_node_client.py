@@ -48,7 +48,7 @@ def test_node_client(node_modules, tmp_path):
     finally:
         server.stop()
     assert seen["classes"] == list(MINC_CLASSES) and seen["crf_iterations"] == 5
-    assert seen["segment"] == {"width": 80, "height": 60, "encoding": "LABELS_8UC1", "labels": [0], "sequence": 5}
+    assert seen["segment"] == {"width": 80, "height": 60, "encoding": "ENCODING_LABELS_8UC1", "labels": [0], "sequence": 5}
     assert seen["created"] and seen["integrated"] and seen["points"] == 80 * 60
     assert seen["query"]["voxel_count"] > 0 and seen["query"]["dominant"] == "brick"
     assert seen["query"]["confidence"] > 0.8
