@@ -17,7 +17,7 @@ from svc_tiny_model import palette_image
 
 from matmap import __version__
 from matmap.service import logs, tracing
-from matmap.service.client import MatmapClient
+from matmap.client import MatmapClient
 
 
 def _samples(port: int) -> dict[str, list]:
@@ -146,3 +146,35 @@ def test_otel_spans_of_rpcs(tiny_model_dir, tmp_path, monkeypatch):  # noqa: F81
     assert seg.attributes["rpc.grpc.status_code"] == grpc.StatusCode.OK.value[0]
     query = spans["/matmap.v1.Mapping/QueryRegion"]
     assert query.attributes["rpc.grpc.status_code"] == grpc.StatusCode.NOT_FOUND.value[0]
+
+
+def _exported_names(port: int) -> set[str]:
+    """Every series name /metrics can carry, also of families with no sample yet (a labelled
+    counter nothing has incremented, such as matmap_rejected_total)."""
+    text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5).read().decode()
+    suffixes = {"counter": ("_total", "_created"), "histogram": ("_bucket", "_count", "_sum", "_created"),
+                "summary": ("_count", "_sum", "_created"), "info": ("_info",)}
+    names = set()
+    for family in text_string_to_metric_families(text):
+        names.add(family.name)
+        names.update(family.name + s for s in suffixes.get(family.type, ()))
+        names.update(s.name for s in family.samples)
+    return names
+
+
+def test_alert_rules_and_dashboard_name_only_exported_series(server):
+    """deploy/monitoring must not alert on or plot a series this server does not export."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "deploy"))
+    import test_monitoring as monitoring
+
+    srv, port = server
+    _traffic(port)
+    exported = _exported_names(srv.metrics_port)
+    prometheus_made = {"up"}  # added by Prometheus per scrape target
+    named = {n for rule in monitoring.rules() for n in monitoring.metric_names(rule["expr"])}
+    panel = {n for e in monitoring.dashboard_exprs() for n in monitoring.metric_names(monitoring.concrete(e))}
+    assert len(named) >= 6 and len(panel) >= 12
+    assert not (named | panel) - exported - prometheus_made, sorted((named | panel) - exported - prometheus_made)
