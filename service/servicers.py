@@ -26,6 +26,7 @@ import onnxruntime
 
 from matmap.v1 import segmentation_pb2, segmentation_pb2_grpc
 from matmap.service import admission, budgets, frames, streams, validation
+from matmap.service.auth import SESSION_HEADER
 from matmap.service.config import Settings
 from matmap.service.errors import (Cancelled, DeadlineExceeded, FailedPrecondition, InvalidArgument, MatmapError,
                             domain_error,
@@ -84,7 +85,8 @@ def _rpc(name: str) -> Callable:
     """Wrap a handler (plain or generator): status mapping, metrics, one log line."""
 
     def decorate(method: Callable) -> Callable:
-        def finish(self, context, t0: float, exc: BaseException | None, *, abort: bool = True) -> None:
+        def finish(self, context, t0: float, exc: BaseException | None, *, abort: bool = True,
+                   stream: bool = False, session: str = "") -> None:
             # A client that cancelled or whose deadline passed is logged as CANCELLED /
             # DEADLINE_EXCEEDED (what it saw), whatever the handler made of the broken call.
             if exc is None or not isinstance(exc, MatmapError):
@@ -95,8 +97,12 @@ def _rpc(name: str) -> Callable:
                     log.error("unhandled error", exc_info=exc, extra={"fields": {"rpc": name}})
                 self.state.metrics.failures.labels(name, code.name).inc()
             elapsed = time.perf_counter() - t0
-            self.state.metrics.latency.labels(name).observe(elapsed)
+            metrics = self.state.metrics
+            (metrics.stream_latency if stream else metrics.latency).labels(name).observe(elapsed)
             fields = {"rpc": name, "code": code.name, "ms": round(elapsed * 1e3, 2), "peer": context.peer()}
+            session = session or _session_header(context)
+            if session:
+                fields["session"] = session
             if exc is not None:
                 fields["error"] = message
             log.log(logging.INFO if exc is None else logging.WARNING, "rpc", extra={"fields": fields})
@@ -118,25 +124,28 @@ def _rpc(name: str) -> Callable:
                         yield from method(self, request, context)
                 except GeneratorExit:  # grpc stopped reading: the client went away mid-stream
                     finish(self, context, t0, streams.gone(context) or Cancelled("the client stopped reading"),
-                           abort=False)
+                           abort=False, stream=True)
                     raise
                 except Exception as exc:  # noqa: BLE001 - mapped to a status in finish()
-                    finish(self, context, t0, exc)
+                    finish(self, context, t0, exc, stream=True)
                     return
-                finish(self, context, t0, None)
+                finish(self, context, t0, None, stream=True)
             return stream_wrapper
 
         @functools.wraps(method)
         def wrapper(self, request, context):
             t0 = time.perf_counter()
             self.state.metrics.requests.labels(name).inc()
+            # a message is a unary request; an iterator of them a client stream (IntegrateFrames)
+            stream = not hasattr(request, "DESCRIPTOR")
+            session = "" if stream else str(getattr(request, "session_id", "") or "")
             try:
                 with quota(self, context):
                     response = method(self, request, context)
             except Exception as exc:  # noqa: BLE001 - mapped to a status in finish()
-                finish(self, context, t0, exc)
+                finish(self, context, t0, exc, stream=stream, session=session)
                 return None
-            finish(self, context, t0, None)
+            finish(self, context, t0, None, stream=stream, session=session)
             return response
         return wrapper
     return decorate
@@ -145,6 +154,14 @@ def _rpc(name: str) -> Callable:
 @contextmanager
 def _no_quota():
     yield
+
+
+def _session_header(context: grpc.ServicerContext) -> str:
+    """The session id the client library sends on every Mapping call (streams included)."""
+    for key, value in context.invocation_metadata() or ():
+        if key == SESSION_HEADER:
+            return str(value)[:64]
+    return ""
 
 
 def _timings(values: dict[str, float], t0: float) -> segmentation_pb2.StageTimings:
