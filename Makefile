@@ -28,12 +28,16 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 
-$(STAMP_RUNTIME): pyproject.toml $(LOCK) | $(BIN)/python sysdeps
+# The client distribution (client/: matmap, matmap.v1, matmap.client) goes in first: the
+# server's pyproject depends on matmap-client, which no index has.
+$(STAMP_RUNTIME): pyproject.toml client/pyproject.toml $(LOCK) | $(BIN)/python sysdeps
+	$(BIN)/pip install -q -c $(LOCK) -e ./client
 	$(BIN)/pip install -q -c $(LOCK) -e .
 	touch $@
 
-$(STAMP_DEV): pyproject.toml $(LOCK) | $(BIN)/python sysdeps
+$(STAMP_DEV): pyproject.toml client/pyproject.toml $(LOCK) | $(BIN)/python sysdeps
 	$(BIN)/pip install -q $(TORCH_PIN)
+	$(BIN)/pip install -q -c $(LOCK) -e ./client
 	$(BIN)/pip install -q -c $(LOCK) -e '.[devkit,train,dev]'
 	touch $@
 

@@ -19,12 +19,14 @@ RUN python -m venv /opt/matmap/venv
 RUN --mount=type=cache,target=/root/.cache/pip \
     /opt/matmap/venv/bin/pip install --no-deps --only-binary=:all: -r deploy/requirements-runtime.txt
 COPY pyproject.toml README.md ./
-COPY matmap matmap
+COPY client client
 COPY service service
 COPY mapper mapper
 COPY export export
 COPY devkit devkit
 # setuptools comes pinned from the lock, so the build needs no isolation download.
+# matmap-client (client/: matmap, matmap.v1, matmap.client) first: the server depends on it.
+RUN /opt/matmap/venv/bin/pip install --no-deps --no-build-isolation ./client
 RUN /opt/matmap/venv/bin/pip install --no-deps --no-build-isolation .
 RUN /opt/matmap/venv/bin/pip check
 

@@ -58,7 +58,7 @@ def _run(address, token, sequence, count, out, voxel_size_m, storage, odometry) 
     from matmap.devkit.overlay import blend
     from matmap.mapper.ros_bag_writer import BagWriter
     from matmap.service import frames as frame_codec
-    from matmap.service.client import MatmapClient
+    from matmap.client import MatmapClient
 
     world = getattr(sequence, "world_frame", None) or "map"
     camera = getattr(sequence, "camera_frame", None) or "camera_optical_frame"

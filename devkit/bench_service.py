@@ -147,7 +147,7 @@ def closed_loop(address: str, token: Optional[str], concurrency: int, *, total: 
                 accepted_target: Optional[int] = None, backoff_s: float = 0.005) -> dict:
     """`concurrency` clients, each its own channel, each sending Segment calls back to back.
     Stops after `total` calls, or once `accepted_target` calls succeeded."""
-    from matmap.service.client import MatmapClient
+    from matmap.client import MatmapClient
     image = test_image()
     lock = threading.Lock()
     state = {"sent": 0, "ok": 0}
@@ -234,7 +234,7 @@ def phase_stream(client, frames_count: int, pixel_stride: int = 1) -> dict:
 def phase_stream_window_1(model_dir: Path, frames_count: int) -> dict:
     """The same stream against a server with `--stream-window 1` (one frame segmented ahead
     on the all-thread sessions: the pipeline before stream windows), the baseline in this run."""
-    from matmap.service.client import MatmapClient
+    from matmap.client import MatmapClient
     with server_process(model_dir, stream_window=1) as (address, _pid):
         with MatmapClient(address, timeout_s=300) as client:
             client.wait_ready(120)
@@ -286,7 +286,7 @@ def merge_runs(parts: list[dict]) -> dict:
 
 def run(*, levels: list[int], server: Optional[str], token: Optional[str], model_dir: Optional[Path],
         requests_per_level: int = 20, stream_frames: int = 20) -> dict:
-    from matmap.service.client import MatmapClient
+    from matmap.client import MatmapClient
     from matmap.service.inference import SegmenterEngine
 
     model_dir = Path(model_dir or DEFAULT_MODEL_DIR)

@@ -29,7 +29,7 @@ from rich.table import Table
 from matmap.devkit import render, synthetic
 from matmap.mapper.classes import IGNORE_INDEX
 from matmap.mapper.geometry import Intrinsics
-from matmap.service.client import MatmapClient
+from matmap.client import MatmapClient
 from matmap.service.frames import decode_labels
 from matmap.devkit.overlay import blend, colorize, save_panels
 

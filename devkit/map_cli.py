@@ -61,7 +61,7 @@ def run(folder: Path, *, server: Optional[str], token: Optional[str], out: Path,
 
 def _map(console: Console, address: str, token: Optional[str], sequence, count: int, out: Path,
          voxel_size_m: float, use_odometry: bool) -> dict:
-    from matmap.service.client import MatmapClient
+    from matmap.client import MatmapClient
 
     with MatmapClient(address, token=token, timeout_s=None) as client:
         client.wait_ready(120)

@@ -1,6 +1,6 @@
-"""Generate the Python stubs of protos/matmap/v1/*.proto into matmap/v1/.
+"""Generate the Python stubs of protos/matmap/v1/*.proto into client/matmap/v1/ (matmap-client).
 
-`python -m service.protogen [OUT_DIR]` writes *_pb2.py, *_pb2.pyi and *_pb2_grpc.py; the
+`python -m matmap.devkit.protogen [OUT_DIR]` writes *_pb2.py, *_pb2.pyi and *_pb2_grpc.py; the
 test suite regenerates into a temporary folder and fails if the committed stubs drift.
 Needs grpcio-tools (dev extra), which the runtime does not.
 """
@@ -11,6 +11,7 @@ from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 PROTO_ROOT = REPO_ROOT / "protos"
+STUB_ROOT = REPO_ROOT / "client"  # the stubs land in STUB_ROOT/matmap/v1
 
 
 def proto_files() -> list[Path]:
@@ -39,7 +40,7 @@ def generate(out_dir: Path) -> list[Path]:
 
 
 def main() -> None:
-    out = Path(sys.argv[1]) if len(sys.argv) > 1 else REPO_ROOT
+    out = Path(sys.argv[1]) if len(sys.argv) > 1 else STUB_ROOT
     for path in generate(out):
         print(path.relative_to(out))
 

@@ -31,7 +31,7 @@ def run(image: Path, *, depth: Optional[Path], depth_scale: float, server: Optio
     t0 = time.perf_counter()
     if server:
         from matmap.v1 import types_pb2
-        from matmap.service.client import MatmapClient
+        from matmap.client import MatmapClient
         encoding = types_pb2.JPEG if image.suffix.lower() in (".jpg", ".jpeg") else types_pb2.PNG
         with MatmapClient(server, token=token) as client:
             info = client.model_info()

@@ -12,9 +12,10 @@ from typing import Iterable
 
 import grpc
 
+from matmap.v1 import SESSION_HEADER  # the contract's routing header (one copy)
+
 EXEMPT_PREFIXES = ("/grpc.health.v1.Health/",)
 ANONYMOUS = "anonymous"
-SESSION_HEADER = "x-matmap-session"
 
 
 def _bearer(metadata: Iterable[tuple[str, str | bytes]]) -> str | None:

@@ -1,4 +1,4 @@
-"""Decode and validate `matmap.v1.Image` messages; encode label maps and client frames.
+"""Decode and validate `matmap.v1.Image` messages; encode label maps (client frames: matmap.client.images).
 
 Colour comes out as RGB uint8 [H, W, 3]; depth as float32 metres [H, W] with 0 for invalid
 pixels (ROS conventions: DEPTH_16UC1 raw / depth_scale, DEPTH_32FC1 metres, 0/NaN invalid).
@@ -14,20 +14,14 @@ import struct
 import cv2
 import numpy as np
 
-from matmap.v1 import types_pb2
+from matmap.client.images import color_image, decode_labels, depth_image, encoding_name  # noqa: F401  (client side; one copy)
 from matmap.service.errors import InvalidArgument
+from matmap.v1 import types_pb2
 
 E = types_pb2.Encoding
 _RAW_COLOR_CHANNELS = {E.RGB8: 3, E.BGR8: 3, E.MONO8: 1}
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
-
-
-def encoding_name(value: int) -> str:
-    try:
-        return E.Name(value)
-    except ValueError:
-        return f"unknown({value})"
 
 
 def compressed_size(data: bytes, encoding: int, field: str) -> tuple[int, int]:
@@ -184,56 +178,3 @@ def encode_mono8(values: np.ndarray) -> types_pb2.Image:
     height, width = values.shape
     return types_pb2.Image(width=width, height=height, encoding=E.MONO8,
                            data=np.ascontiguousarray(values, np.uint8).tobytes())
-
-
-def decode_labels(image: types_pb2.Image) -> np.ndarray:
-    """Inverse of `encode_labels` (client side): uint8 [H, W]."""
-    if image.encoding == E.PNG:
-        array = cv2.imdecode(np.frombuffer(image.data, np.uint8), cv2.IMREAD_UNCHANGED)
-        if array is None:
-            raise ValueError("undecodable label PNG")
-        return array
-    return np.frombuffer(image.data, np.uint8).reshape(image.height, image.width)
-
-
-def color_image(rgb: np.ndarray, encoding: int = E.RGB8, jpeg_quality: int = 90) -> types_pb2.Image:
-    """Client side: an RGB uint8 [H, W, 3] array as RGB8, BGR8, PNG or JPEG."""
-    rgb = np.ascontiguousarray(rgb, np.uint8)
-    height, width = rgb.shape[:2]
-    if encoding == E.RGB8:
-        data = rgb.tobytes()
-    elif encoding == E.BGR8:
-        data = np.ascontiguousarray(rgb[:, :, ::-1]).tobytes()
-    elif encoding in (E.PNG, E.JPEG):
-        ext, params = (".png", []) if encoding == E.PNG else (".jpg", [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
-        ok, buf = cv2.imencode(ext, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
-        if not ok:
-            raise ValueError("image encoding failed")
-        data = buf.tobytes()
-    else:
-        raise ValueError(f"{encoding_name(encoding)} is not a colour encoding")
-    return types_pb2.Image(width=width, height=height, encoding=encoding, data=data)
-
-
-def depth_image(depth: np.ndarray, encoding: int | None = None, depth_scale: float = 1000.0) -> types_pb2.Image:
-    """Client side: depth as DEPTH_16UC1 (uint16 input or metres * depth_scale), 32FC1 or PNG.
-
-    float input defaults to DEPTH_32FC1 (metres), uint16 input to DEPTH_16UC1 (raw units).
-    """
-    height, width = depth.shape
-    if encoding is None:
-        encoding = E.DEPTH_16UC1 if depth.dtype == np.uint16 else E.DEPTH_32FC1
-    if encoding == E.DEPTH_32FC1:
-        data = np.ascontiguousarray(depth, "<f4").tobytes()
-        return types_pb2.Image(width=width, height=height, encoding=encoding, data=data)
-    raw = depth if depth.dtype == np.uint16 else np.clip(np.nan_to_num(depth) * depth_scale, 0, 65535).round().astype(np.uint16)
-    if encoding == E.DEPTH_16UC1:
-        data = np.ascontiguousarray(raw, "<u2").tobytes()
-    elif encoding == E.PNG:
-        ok, buf = cv2.imencode(".png", raw)
-        if not ok:
-            raise ValueError("PNG encoding failed")
-        data = buf.tobytes()
-    else:
-        raise ValueError(f"{encoding_name(encoding)} is not a depth encoding")
-    return types_pb2.Image(width=width, height=height, encoding=encoding, data=data, depth_scale=depth_scale)

@@ -13,14 +13,14 @@ pytest.importorskip("grpc_tools", reason="grpcio-tools (dev extra) regenerates t
 def test_stubs_match_protos(tmp_path: Path) -> None:
     generated = protogen.generate(tmp_path)
     assert generated, "protoc produced no files"
-    committed_dir = protogen.REPO_ROOT / "matmap" / "v1"
+    committed_dir = protogen.STUB_ROOT / "matmap" / "v1"
     names = sorted(p.name for p in generated)
     committed = sorted(p.name for p in committed_dir.glob("*_pb2*.py*"))
     assert names == committed, f"stub set differs: generated {names}, committed {committed}"
     for path in generated:
         want = path.read_bytes()
         have = (committed_dir / path.name).read_bytes()
-        assert have == want, f"matmap/v1/{path.name} drifted from protos/: run `make protos`"
+        assert have == want, f"client/matmap/v1/{path.name} drifted from protos/: run `make protos`"
 
 
 def test_contract_has_the_v1_services() -> None:

@@ -14,6 +14,7 @@ from packaging.utils import canonicalize_name
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 LOCK = REPO_ROOT / "deploy" / "requirements-runtime.txt"
+LOCAL = {"matmap-client"}  # deploy/lock_runtime.py LOCAL: installed from ./client, never pinned
 PIN = re.compile(r"^([A-Za-z0-9_.\-]+)==([^\s;#]+)$")
 
 
@@ -40,6 +41,9 @@ def test_lock_pins_every_runtime_requirement_within_its_specifier():
     pins = _pins()
     for req in _runtime_requirements():
         name = canonicalize_name(req.name)
+        if name in LOCAL:  # built from this repository (client/), installed before the server
+            assert name not in pins, f"{name} is built from the repository; the lock must not pin it"
+            continue
         assert name in pins, f"{req.name} (pyproject) is not in the lock"
         assert req.specifier.contains(pins[name], prereleases=True), f"{name}=={pins[name]} violates {req}"
 
@@ -64,6 +68,8 @@ def test_lock_is_closed_under_the_pinned_packages_requirements():
             if req.marker is not None and not req.marker.evaluate({"extra": ""}):
                 continue
             child = canonicalize_name(req.name)
+            if child in LOCAL:
+                continue
             assert child in pins, f"{name} needs {req}, which the lock lacks"
             assert req.specifier.contains(pins[child], prereleases=True), f"{name} needs {req}, lock has {pins[child]}"
 

@@ -117,7 +117,7 @@ def test_fresh_venv_has_the_locked_set_and_no_torch(image):
         if "==" in line and not line.lstrip().startswith("#"):
             name, version = line.strip().split("==")
             locked[re.sub(r"[-_.]+", "-", name).lower()] = version
-    assert set(installed) - set(locked) == {"matmap", "pip"}
+    assert set(installed) - set(locked) == {"matmap", "matmap-client", "pip"}
     assert {k: installed[k] for k in locked} == locked
     # matmap came from the wheel built in the image, not from the repository checkout.
     where = subprocess.run([str(python), "-c", "from matmap import service, mapper, v1; print(service.__file__)"],

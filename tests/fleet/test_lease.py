@@ -20,7 +20,7 @@ from svc_helpers import INTRINSICS, make_settings, start_server, translation, wa
 
 from matmap.service import lease as leases  # noqa: E402
 from matmap.service.auth import ANONYMOUS  # noqa: E402
-from matmap.service.client import MatmapClient  # noqa: E402
+from matmap.client import MatmapClient  # noqa: E402
 from matmap.service.lease import LeaseRecord, LeaseStore  # noqa: E402
 
 NOW = 1_000_000_000_000

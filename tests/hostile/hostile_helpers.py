@@ -186,7 +186,7 @@ class ServerProcess:
 
 
 def segment_request(width: int, height: int, working: tuple[int, int] | None = None):
-    from matmap.service.client import MatmapClient
+    from matmap.client import MatmapClient
     return MatmapClient.segment_request(palette_image(0, height, width), working_size=working)
 
 

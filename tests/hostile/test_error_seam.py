@@ -14,7 +14,7 @@ from seam_helpers import INTRINSICS, build_model_dir, info, internal_failures, m
 from matmap.mapper import errors as mapper_errors
 from matmap.mapper.geometry import ROTATION_TOLERANCE
 from matmap.v1 import mapping_pb2
-from matmap.service.client import MatmapClient, intrinsics_message
+from matmap.client import MatmapClient, intrinsics_message
 from matmap.service.errors import status_of
 
 

@@ -17,7 +17,7 @@ import pytest
 from seam_helpers import INTRINSICS, ServeProcess, build_model_dir, info, make_settings, start_server, \
     translation, voxels, wall_frame
 
-from matmap.service.client import MatmapClient
+from matmap.client import MatmapClient
 
 
 @pytest.fixture(scope="module")

@@ -22,7 +22,7 @@ from seam_helpers import INTRINSICS, build_model_dir, internal_failures, make_se
 
 from matmap.mapper.geometry import Intrinsics
 from matmap.mapper.tsdf import DenseGeometry
-from matmap.service.client import MatmapClient
+from matmap.client import MatmapClient
 
 W, H = INTRINSICS["width"], INTRINSICS["height"]
 

@@ -52,7 +52,7 @@ from svc_helpers import make_settings, start_server
 from svc_tiny_model import build_model_dir
 
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, segmentation_pb2, segmentation_pb2_grpc
-from matmap.service.client import MatmapClient, intrinsics_message
+from matmap.client import MatmapClient, intrinsics_message
 
 SC = grpc.StatusCode
 FUZZ_REQUESTS = int(os.environ.get("MATMAP_FUZZ_REQUESTS", "10000"))

@@ -21,7 +21,7 @@ from hostile_helpers import (INTRINSICS, health, palette_image, server_factory, 
 
 from matmap.v1 import mapping_pb2, segmentation_pb2, types_pb2
 from matmap.service import budgets, exports
-from matmap.service.client import MatmapClient
+from matmap.client import MatmapClient
 from matmap.service.inference import SegmenterEngine
 
 BRICK = 1

@@ -18,7 +18,7 @@ from hostile_helpers import (INTRINSICS, IdleStreams, health, idle_integrate_fra
                              palette_image, server_factory, status_of, tiny_model_dir, translation, wait_for,
                              wall_frame)  # noqa: F401 (fixtures)
 
-from matmap.service.client import MatmapClient
+from matmap.client import MatmapClient
 
 BRICK = 1  # MINC class index of the palette colour the tiny model labels as brick
 

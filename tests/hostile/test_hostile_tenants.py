@@ -18,7 +18,7 @@ from hostile_helpers import (INTRINSICS, REPO, IdleStreams, health, idle_stream_
                              server_factory, status_of, tiny_model_dir, translation, wait_for,
                              wall_frame)  # noqa: F401 (fixtures)
 
-from matmap.service.client import MatmapClient
+from matmap.client import MatmapClient
 from matmap.service.config import Settings
 from matmap.service.server import warn_if_insecure
 

@@ -13,7 +13,7 @@ from seam_helpers import INTRINSICS, build_model_dir, info, internal_failures, m
     translation, voxels, wall_frame
 
 from matmap.service import idempotency
-from matmap.service.client import MatmapClient
+from matmap.client import MatmapClient
 from matmap.service.mapping_servicer import MappingServicer
 from matmap.v1 import mapping_pb2
 

@@ -15,7 +15,7 @@ from seam_helpers import INTRINSICS  # noqa: F401 (puts tests/service on the pat
 from matmap.mapper.classes import MINC_CLASSES
 from matmap.v1 import mapping_pb2
 from matmap.service import validation
-from matmap.service.client import intrinsics_message
+from matmap.client import intrinsics_message
 from matmap.service.errors import domain_error
 from matmap.service.sessions import SessionManager
 

@@ -22,7 +22,7 @@ from seam_helpers import INTRINSICS, build_model_dir, info, internal_failures, m
 
 from matmap.mapper import persistence
 from matmap.service import snapshots
-from matmap.service.client import MatmapClient
+from matmap.client import MatmapClient
 
 
 @pytest.fixture(scope="module")

@@ -37,7 +37,7 @@ from hostile_helpers import (INTRINSICS, ServerProcess, build_model_dir, palette
                              tiny_model_dir, wait_for)
 
 from matmap.service import heap
-from matmap.service.client import MatmapClient
+from matmap.client import MatmapClient
 
 SOAK_SECONDS = float(os.environ.get("MATMAP_SOAK_S", "120"))
 WARM_UP_S = 30.0            # the same traffic, before the baseline (see the module docstring)

@@ -20,7 +20,7 @@ from svc_tiny_model import build_model_dir  # noqa: E402
 from matmap.devkit import bag_export, map_cli  # noqa: E402
 from matmap.mapper.ros_bag_writer import read_clouds  # noqa: E402
 from matmap.mapper.sequences import open_sequence  # noqa: E402
-from matmap.service.client import MatmapClient  # noqa: E402
+from matmap.client import MatmapClient  # noqa: E402
 
 REDWOOD = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "rgbd" / "redwood_livingroom"
 

@@ -12,7 +12,7 @@ import pytest
 from svc_helpers import make_settings, start_server
 from svc_tiny_model import build_model_dir
 
-from matmap.service.client import MatmapClient
+from matmap.client import MatmapClient
 
 
 @pytest.fixture(scope="session")

@@ -17,7 +17,7 @@ from svc_tiny_model import palette_image
 
 from matmap.v1 import mapping_pb2, segmentation_pb2, types_pb2
 from matmap.service import frames
-from matmap.service.client import intrinsics_message
+from matmap.client import intrinsics_message
 
 E = types_pb2
 OK_RGB = palette_image(0, 60, 80)
@@ -274,7 +274,7 @@ def map_state(client, sid) -> dict:
 
 @pytest.fixture(scope="module")
 def mapped_session(running):
-    from matmap.service.client import MatmapClient
+    from matmap.client import MatmapClient
     _, port = running
     with MatmapClient(f"127.0.0.1:{port}") as c:
         sid = c.create_session(INTRINSICS, voxel_size_m=0.05)

@@ -10,7 +10,7 @@ from svc_tiny_model import build_model_dir
 
 from matmap.mapper.classes import MINC_CLASSES
 from matmap.mapper.geometry import Intrinsics
-from matmap.service.client import MatmapClient
+from matmap.client import MatmapClient
 from matmap.service.model_knowledge import read_knowledge
 
 KNOWN = ["brick", "carpet", "metal", "wood"]

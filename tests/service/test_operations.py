@@ -17,7 +17,7 @@ from svc_fixtures import running, tiny_model_dir  # noqa: F401 (fixtures)
 from svc_helpers import INTRINSICS, make_settings, start_server, translation, wall_frame
 from svc_tiny_model import palette_image
 
-from matmap.service.client import MatmapClient, TlsConfig
+from matmap.client import MatmapClient, TlsConfig
 from matmap.service.config import Settings, usable_cpus
 from matmap.service.inference import SegmenterEngine
 

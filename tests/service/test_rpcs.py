@@ -270,7 +270,7 @@ def test_stream_window_keeps_frame_order_and_the_same_map(tiny_model_dir, tmp_pa
     """IntegrateFrames segments up to stream_window frames at once but fuses them in order:
     the map equals that of the same frames sent one by one with IntegrateFrame."""
     from svc_helpers import make_settings, start_server
-    from matmap.service.client import MatmapClient
+    from matmap.client import MatmapClient
     materials = [BRICK, WOOD, METAL, WOOD, BRICK, METAL, BRICK]
     frames_in = [(*wall_frame(m, depth_m=1.0 + 0.02 * i), translation(x=0.01 * i)) for i, m in enumerate(materials)]
     server, port = start_server(make_settings(tiny_model_dir, tmp_path, stream_window=3, intra_op_threads=3))

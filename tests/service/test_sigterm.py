@@ -17,7 +17,7 @@ import pytest
 from svc_fixtures import tiny_model_dir  # noqa: F401 (fixtures)
 from svc_helpers import INTRINSICS, make_settings, start_server, translation, wall_frame
 
-from matmap.service.client import MatmapClient
+from matmap.client import MatmapClient
 
 REPO = Path(__file__).resolve().parents[2]
 
