@@ -17,7 +17,7 @@ from hostile_helpers import ServerProcess, translation
 
 from matmap.v1 import mapping_pb2, types_pb2
 from matmap.service import budgets
-from matmap.service.client import MatmapClient
+from matmap.client import MatmapClient
 from matmap.service.config import DEFAULT_MODEL_DIR, Settings
 
 MIB = 1 << 20
