@@ -59,7 +59,7 @@ EXPORT_FORMAT_VOXELS_NPZ: ExportFormat
 VOXELS_NPZ: ExportFormat
 
 class SessionConfig(_message.Message):
-    __slots__ = ("intrinsics", "voxel_size_m", "min_depth_m", "max_depth_m", "pose_source", "max_voxels", "measurement_confidence", "probability_floor", "pixel_stride", "clearing_radius_m", "enable_tsdf", "name", "keyframes_only")
+    __slots__ = ("intrinsics", "voxel_size_m", "min_depth_m", "max_depth_m", "pose_source", "max_voxels", "measurement_confidence", "probability_floor", "pixel_stride", "clearing_radius_m", "enable_tsdf", "name", "keyframes_only", "world_frame_id", "cameras")
     INTRINSICS_FIELD_NUMBER: _ClassVar[int]
     VOXEL_SIZE_M_FIELD_NUMBER: _ClassVar[int]
     MIN_DEPTH_M_FIELD_NUMBER: _ClassVar[int]
@@ -73,6 +73,8 @@ class SessionConfig(_message.Message):
     ENABLE_TSDF_FIELD_NUMBER: _ClassVar[int]
     NAME_FIELD_NUMBER: _ClassVar[int]
     KEYFRAMES_ONLY_FIELD_NUMBER: _ClassVar[int]
+    WORLD_FRAME_ID_FIELD_NUMBER: _ClassVar[int]
+    CAMERAS_FIELD_NUMBER: _ClassVar[int]
     intrinsics: _types_pb2.CameraIntrinsics
     voxel_size_m: float
     min_depth_m: float
@@ -86,7 +88,19 @@ class SessionConfig(_message.Message):
     enable_tsdf: bool
     name: str
     keyframes_only: bool
-    def __init__(self, intrinsics: _Optional[_Union[_types_pb2.CameraIntrinsics, _Mapping]] = ..., voxel_size_m: _Optional[float] = ..., min_depth_m: _Optional[float] = ..., max_depth_m: _Optional[float] = ..., pose_source: _Optional[_Union[PoseSource, str]] = ..., max_voxels: _Optional[int] = ..., measurement_confidence: _Optional[float] = ..., probability_floor: _Optional[float] = ..., pixel_stride: _Optional[int] = ..., clearing_radius_m: _Optional[float] = ..., enable_tsdf: _Optional[bool] = ..., name: _Optional[str] = ..., keyframes_only: _Optional[bool] = ...) -> None: ...
+    world_frame_id: str
+    cameras: _containers.RepeatedCompositeFieldContainer[NamedCamera]
+    def __init__(self, intrinsics: _Optional[_Union[_types_pb2.CameraIntrinsics, _Mapping]] = ..., voxel_size_m: _Optional[float] = ..., min_depth_m: _Optional[float] = ..., max_depth_m: _Optional[float] = ..., pose_source: _Optional[_Union[PoseSource, str]] = ..., max_voxels: _Optional[int] = ..., measurement_confidence: _Optional[float] = ..., probability_floor: _Optional[float] = ..., pixel_stride: _Optional[int] = ..., clearing_radius_m: _Optional[float] = ..., enable_tsdf: _Optional[bool] = ..., name: _Optional[str] = ..., keyframes_only: _Optional[bool] = ..., world_frame_id: _Optional[str] = ..., cameras: _Optional[_Iterable[_Union[NamedCamera, _Mapping]]] = ...) -> None: ...
+
+class NamedCamera(_message.Message):
+    __slots__ = ("name", "intrinsics", "frame_id")
+    NAME_FIELD_NUMBER: _ClassVar[int]
+    INTRINSICS_FIELD_NUMBER: _ClassVar[int]
+    FRAME_ID_FIELD_NUMBER: _ClassVar[int]
+    name: str
+    intrinsics: _types_pb2.CameraIntrinsics
+    frame_id: str
+    def __init__(self, name: _Optional[str] = ..., intrinsics: _Optional[_Union[_types_pb2.CameraIntrinsics, _Mapping]] = ..., frame_id: _Optional[str] = ...) -> None: ...
 
 class CreateSessionRequest(_message.Message):
     __slots__ = ("config", "session_id")
@@ -97,32 +111,38 @@ class CreateSessionRequest(_message.Message):
     def __init__(self, config: _Optional[_Union[SessionConfig, _Mapping]] = ..., session_id: _Optional[str] = ...) -> None: ...
 
 class MapStatistics(_message.Message):
-    __slots__ = ("voxels", "blocks", "bytes", "frames_integrated", "frames_received")
+    __slots__ = ("voxels", "blocks", "bytes", "frames_integrated", "frames_received", "bounds", "has_bounds")
     VOXELS_FIELD_NUMBER: _ClassVar[int]
     BLOCKS_FIELD_NUMBER: _ClassVar[int]
     BYTES_FIELD_NUMBER: _ClassVar[int]
     FRAMES_INTEGRATED_FIELD_NUMBER: _ClassVar[int]
     FRAMES_RECEIVED_FIELD_NUMBER: _ClassVar[int]
+    BOUNDS_FIELD_NUMBER: _ClassVar[int]
+    HAS_BOUNDS_FIELD_NUMBER: _ClassVar[int]
     voxels: int
     blocks: int
     bytes: int
     frames_integrated: int
     frames_received: int
-    def __init__(self, voxels: _Optional[int] = ..., blocks: _Optional[int] = ..., bytes: _Optional[int] = ..., frames_integrated: _Optional[int] = ..., frames_received: _Optional[int] = ...) -> None: ...
+    bounds: AxisAlignedBox
+    has_bounds: bool
+    def __init__(self, voxels: _Optional[int] = ..., blocks: _Optional[int] = ..., bytes: _Optional[int] = ..., frames_integrated: _Optional[int] = ..., frames_received: _Optional[int] = ..., bounds: _Optional[_Union[AxisAlignedBox, _Mapping]] = ..., has_bounds: _Optional[bool] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
-    __slots__ = ("session_id", "config", "stats", "created_unix_ns", "last_used_unix_ns")
+    __slots__ = ("session_id", "config", "stats", "created_unix_ns", "last_used_unix_ns", "model")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     CONFIG_FIELD_NUMBER: _ClassVar[int]
     STATS_FIELD_NUMBER: _ClassVar[int]
     CREATED_UNIX_NS_FIELD_NUMBER: _ClassVar[int]
     LAST_USED_UNIX_NS_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     config: SessionConfig
     stats: MapStatistics
     created_unix_ns: int
     last_used_unix_ns: int
-    def __init__(self, session_id: _Optional[str] = ..., config: _Optional[_Union[SessionConfig, _Mapping]] = ..., stats: _Optional[_Union[MapStatistics, _Mapping]] = ..., created_unix_ns: _Optional[int] = ..., last_used_unix_ns: _Optional[int] = ...) -> None: ...
+    model: _types_pb2.ModelRef
+    def __init__(self, session_id: _Optional[str] = ..., config: _Optional[_Union[SessionConfig, _Mapping]] = ..., stats: _Optional[_Union[MapStatistics, _Mapping]] = ..., created_unix_ns: _Optional[int] = ..., last_used_unix_ns: _Optional[int] = ..., model: _Optional[_Union[_types_pb2.ModelRef, _Mapping]] = ...) -> None: ...
 
 class IntegrateFrameRequest(_message.Message):
     __slots__ = ("session_id", "frame", "camera_to_world", "return_labels", "segment_options")
@@ -139,7 +159,7 @@ class IntegrateFrameRequest(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., frame: _Optional[_Union[_types_pb2.Frame, _Mapping]] = ..., camera_to_world: _Optional[_Union[_types_pb2.Pose, _Mapping]] = ..., return_labels: _Optional[bool] = ..., segment_options: _Optional[_Union[_segmentation_pb2.SegmentOptions, _Mapping]] = ...) -> None: ...
 
 class IntegrateFrameResponse(_message.Message):
-    __slots__ = ("session_id", "camera_to_world", "tracking", "integrated", "points_integrated", "voxels_updated", "stats", "timings", "labels", "timestamp_ns", "sequence", "duplicate")
+    __slots__ = ("session_id", "camera_to_world", "tracking", "integrated", "points_integrated", "voxels_updated", "stats", "timings", "labels", "timestamp_ns", "sequence", "duplicate", "model", "frame_id", "camera", "skip_reason")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     CAMERA_TO_WORLD_FIELD_NUMBER: _ClassVar[int]
     TRACKING_FIELD_NUMBER: _ClassVar[int]
@@ -152,6 +172,10 @@ class IntegrateFrameResponse(_message.Message):
     TIMESTAMP_NS_FIELD_NUMBER: _ClassVar[int]
     SEQUENCE_FIELD_NUMBER: _ClassVar[int]
     DUPLICATE_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    FRAME_ID_FIELD_NUMBER: _ClassVar[int]
+    CAMERA_FIELD_NUMBER: _ClassVar[int]
+    SKIP_REASON_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     camera_to_world: _types_pb2.Pose
     tracking: TrackingState
@@ -164,19 +188,25 @@ class IntegrateFrameResponse(_message.Message):
     timestamp_ns: int
     sequence: int
     duplicate: bool
-    def __init__(self, session_id: _Optional[str] = ..., camera_to_world: _Optional[_Union[_types_pb2.Pose, _Mapping]] = ..., tracking: _Optional[_Union[TrackingState, str]] = ..., integrated: _Optional[bool] = ..., points_integrated: _Optional[int] = ..., voxels_updated: _Optional[int] = ..., stats: _Optional[_Union[MapStatistics, _Mapping]] = ..., timings: _Optional[_Union[_segmentation_pb2.StageTimings, _Mapping]] = ..., labels: _Optional[_Union[_types_pb2.Image, _Mapping]] = ..., timestamp_ns: _Optional[int] = ..., sequence: _Optional[int] = ..., duplicate: _Optional[bool] = ...) -> None: ...
+    model: _types_pb2.ModelRef
+    frame_id: str
+    camera: str
+    skip_reason: str
+    def __init__(self, session_id: _Optional[str] = ..., camera_to_world: _Optional[_Union[_types_pb2.Pose, _Mapping]] = ..., tracking: _Optional[_Union[TrackingState, str]] = ..., integrated: _Optional[bool] = ..., points_integrated: _Optional[int] = ..., voxels_updated: _Optional[int] = ..., stats: _Optional[_Union[MapStatistics, _Mapping]] = ..., timings: _Optional[_Union[_segmentation_pb2.StageTimings, _Mapping]] = ..., labels: _Optional[_Union[_types_pb2.Image, _Mapping]] = ..., timestamp_ns: _Optional[int] = ..., sequence: _Optional[int] = ..., duplicate: _Optional[bool] = ..., model: _Optional[_Union[_types_pb2.ModelRef, _Mapping]] = ..., frame_id: _Optional[str] = ..., camera: _Optional[str] = ..., skip_reason: _Optional[str] = ...) -> None: ...
 
 class IntegrateFramesSummary(_message.Message):
-    __slots__ = ("frames_received", "frames_integrated", "responses", "frames_duplicate")
+    __slots__ = ("frames_received", "frames_integrated", "responses", "frames_duplicate", "model")
     FRAMES_RECEIVED_FIELD_NUMBER: _ClassVar[int]
     FRAMES_INTEGRATED_FIELD_NUMBER: _ClassVar[int]
     RESPONSES_FIELD_NUMBER: _ClassVar[int]
     FRAMES_DUPLICATE_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
     frames_received: int
     frames_integrated: int
     responses: _containers.RepeatedCompositeFieldContainer[IntegrateFrameResponse]
     frames_duplicate: int
-    def __init__(self, frames_received: _Optional[int] = ..., frames_integrated: _Optional[int] = ..., responses: _Optional[_Iterable[_Union[IntegrateFrameResponse, _Mapping]]] = ..., frames_duplicate: _Optional[int] = ...) -> None: ...
+    model: _types_pb2.ModelRef
+    def __init__(self, frames_received: _Optional[int] = ..., frames_integrated: _Optional[int] = ..., responses: _Optional[_Iterable[_Union[IntegrateFrameResponse, _Mapping]]] = ..., frames_duplicate: _Optional[int] = ..., model: _Optional[_Union[_types_pb2.ModelRef, _Mapping]] = ...) -> None: ...
 
 class AxisAlignedBox(_message.Message):
     __slots__ = ("min", "max")
@@ -251,7 +281,7 @@ class Voxel(_message.Message):
     def __init__(self, center: _Optional[_Union[_types_pb2.Vector3, _Mapping]] = ..., label: _Optional[int] = ..., confidence: _Optional[float] = ..., observations: _Optional[int] = ...) -> None: ...
 
 class QueryRegionResponse(_message.Message):
-    __slots__ = ("voxel_count", "classes", "dominant_class", "dominant_class_name", "dominant_confidence", "mean_entropy", "voxels")
+    __slots__ = ("voxel_count", "classes", "dominant_class", "dominant_class_name", "dominant_confidence", "mean_entropy", "voxels", "empty", "model")
     VOXEL_COUNT_FIELD_NUMBER: _ClassVar[int]
     CLASSES_FIELD_NUMBER: _ClassVar[int]
     DOMINANT_CLASS_FIELD_NUMBER: _ClassVar[int]
@@ -259,6 +289,8 @@ class QueryRegionResponse(_message.Message):
     DOMINANT_CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
     MEAN_ENTROPY_FIELD_NUMBER: _ClassVar[int]
     VOXELS_FIELD_NUMBER: _ClassVar[int]
+    EMPTY_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
     voxel_count: int
     classes: _containers.RepeatedCompositeFieldContainer[ClassSummary]
     dominant_class: int
@@ -266,7 +298,9 @@ class QueryRegionResponse(_message.Message):
     dominant_confidence: float
     mean_entropy: float
     voxels: _containers.RepeatedCompositeFieldContainer[Voxel]
-    def __init__(self, voxel_count: _Optional[int] = ..., classes: _Optional[_Iterable[_Union[ClassSummary, _Mapping]]] = ..., dominant_class: _Optional[int] = ..., dominant_class_name: _Optional[str] = ..., dominant_confidence: _Optional[float] = ..., mean_entropy: _Optional[float] = ..., voxels: _Optional[_Iterable[_Union[Voxel, _Mapping]]] = ...) -> None: ...
+    empty: bool
+    model: _types_pb2.ModelRef
+    def __init__(self, voxel_count: _Optional[int] = ..., classes: _Optional[_Iterable[_Union[ClassSummary, _Mapping]]] = ..., dominant_class: _Optional[int] = ..., dominant_class_name: _Optional[str] = ..., dominant_confidence: _Optional[float] = ..., mean_entropy: _Optional[float] = ..., voxels: _Optional[_Iterable[_Union[Voxel, _Mapping]]] = ..., empty: _Optional[bool] = ..., model: _Optional[_Union[_types_pb2.ModelRef, _Mapping]] = ...) -> None: ...
 
 class ExportMapRequest(_message.Message):
     __slots__ = ("session_id", "format", "chunk_bytes")
@@ -279,16 +313,18 @@ class ExportMapRequest(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., format: _Optional[_Union[ExportFormat, str]] = ..., chunk_bytes: _Optional[int] = ...) -> None: ...
 
 class ExportChunk(_message.Message):
-    __slots__ = ("data", "offset", "total_bytes", "last")
+    __slots__ = ("data", "offset", "total_bytes", "last", "model")
     DATA_FIELD_NUMBER: _ClassVar[int]
     OFFSET_FIELD_NUMBER: _ClassVar[int]
     TOTAL_BYTES_FIELD_NUMBER: _ClassVar[int]
     LAST_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
     data: bytes
     offset: int
     total_bytes: int
     last: bool
-    def __init__(self, data: _Optional[bytes] = ..., offset: _Optional[int] = ..., total_bytes: _Optional[int] = ..., last: _Optional[bool] = ...) -> None: ...
+    model: _types_pb2.ModelRef
+    def __init__(self, data: _Optional[bytes] = ..., offset: _Optional[int] = ..., total_bytes: _Optional[int] = ..., last: _Optional[bool] = ..., model: _Optional[_Union[_types_pb2.ModelRef, _Mapping]] = ...) -> None: ...
 
 class SaveSessionRequest(_message.Message):
     __slots__ = ("session_id",)
@@ -297,14 +333,16 @@ class SaveSessionRequest(_message.Message):
     def __init__(self, session_id: _Optional[str] = ...) -> None: ...
 
 class SaveSessionResponse(_message.Message):
-    __slots__ = ("snapshot_id", "bytes", "sha256")
+    __slots__ = ("snapshot_id", "bytes", "sha256", "model")
     SNAPSHOT_ID_FIELD_NUMBER: _ClassVar[int]
     BYTES_FIELD_NUMBER: _ClassVar[int]
     SHA256_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
     snapshot_id: str
     bytes: int
     sha256: str
-    def __init__(self, snapshot_id: _Optional[str] = ..., bytes: _Optional[int] = ..., sha256: _Optional[str] = ...) -> None: ...
+    model: _types_pb2.ModelRef
+    def __init__(self, snapshot_id: _Optional[str] = ..., bytes: _Optional[int] = ..., sha256: _Optional[str] = ..., model: _Optional[_Union[_types_pb2.ModelRef, _Mapping]] = ...) -> None: ...
 
 class LoadSessionRequest(_message.Message):
     __slots__ = ("snapshot_id", "session_id")
@@ -323,17 +361,81 @@ class CloseSessionRequest(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., save: _Optional[bool] = ...) -> None: ...
 
 class CloseSessionResponse(_message.Message):
-    __slots__ = ("snapshot_id",)
+    __slots__ = ("snapshot_id", "model")
     SNAPSHOT_ID_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
     snapshot_id: str
-    def __init__(self, snapshot_id: _Optional[str] = ...) -> None: ...
+    model: _types_pb2.ModelRef
+    def __init__(self, snapshot_id: _Optional[str] = ..., model: _Optional[_Union[_types_pb2.ModelRef, _Mapping]] = ...) -> None: ...
 
 class ListSessionsRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
 
 class ListSessionsResponse(_message.Message):
-    __slots__ = ("sessions",)
+    __slots__ = ("sessions", "model")
     SESSIONS_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
     sessions: _containers.RepeatedCompositeFieldContainer[SessionInfo]
-    def __init__(self, sessions: _Optional[_Iterable[_Union[SessionInfo, _Mapping]]] = ...) -> None: ...
+    model: _types_pb2.ModelRef
+    def __init__(self, sessions: _Optional[_Iterable[_Union[SessionInfo, _Mapping]]] = ..., model: _Optional[_Union[_types_pb2.ModelRef, _Mapping]] = ...) -> None: ...
+
+class GetSessionRequest(_message.Message):
+    __slots__ = ("session_id",)
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    session_id: str
+    def __init__(self, session_id: _Optional[str] = ...) -> None: ...
+
+class GetSessionResponse(_message.Message):
+    __slots__ = ("session", "model")
+    SESSION_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    session: SessionInfo
+    model: _types_pb2.ModelRef
+    def __init__(self, session: _Optional[_Union[SessionInfo, _Mapping]] = ..., model: _Optional[_Union[_types_pb2.ModelRef, _Mapping]] = ...) -> None: ...
+
+class IntegrateStreamRequest(_message.Message):
+    __slots__ = ("frame",)
+    FRAME_FIELD_NUMBER: _ClassVar[int]
+    frame: IntegrateFrameRequest
+    def __init__(self, frame: _Optional[_Union[IntegrateFrameRequest, _Mapping]] = ...) -> None: ...
+
+class FrameError(_message.Message):
+    __slots__ = ("code", "code_name", "message", "reason", "field_violations", "retry_after_s")
+    CODE_FIELD_NUMBER: _ClassVar[int]
+    CODE_NAME_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    FIELD_VIOLATIONS_FIELD_NUMBER: _ClassVar[int]
+    RETRY_AFTER_S_FIELD_NUMBER: _ClassVar[int]
+    code: int
+    code_name: str
+    message: str
+    reason: str
+    field_violations: _containers.RepeatedCompositeFieldContainer[FieldViolation]
+    retry_after_s: float
+    def __init__(self, code: _Optional[int] = ..., code_name: _Optional[str] = ..., message: _Optional[str] = ..., reason: _Optional[str] = ..., field_violations: _Optional[_Iterable[_Union[FieldViolation, _Mapping]]] = ..., retry_after_s: _Optional[float] = ...) -> None: ...
+
+class FieldViolation(_message.Message):
+    __slots__ = ("field", "description")
+    FIELD_FIELD_NUMBER: _ClassVar[int]
+    DESCRIPTION_FIELD_NUMBER: _ClassVar[int]
+    field: str
+    description: str
+    def __init__(self, field: _Optional[str] = ..., description: _Optional[str] = ...) -> None: ...
+
+class IntegrateStreamResponse(_message.Message):
+    __slots__ = ("index", "sequence", "timestamp_ns", "result", "error", "model")
+    INDEX_FIELD_NUMBER: _ClassVar[int]
+    SEQUENCE_FIELD_NUMBER: _ClassVar[int]
+    TIMESTAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    RESULT_FIELD_NUMBER: _ClassVar[int]
+    ERROR_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
+    index: int
+    sequence: int
+    timestamp_ns: int
+    result: IntegrateFrameResponse
+    error: FrameError
+    model: _types_pb2.ModelRef
+    def __init__(self, index: _Optional[int] = ..., sequence: _Optional[int] = ..., timestamp_ns: _Optional[int] = ..., result: _Optional[_Union[IntegrateFrameResponse, _Mapping]] = ..., error: _Optional[_Union[FrameError, _Mapping]] = ..., model: _Optional[_Union[_types_pb2.ModelRef, _Mapping]] = ...) -> None: ...

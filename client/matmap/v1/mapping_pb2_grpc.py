@@ -83,6 +83,16 @@ class MappingStub:
                 request_serializer=matmap_dot_v1_dot_mapping__pb2.ListSessionsRequest.SerializeToString,
                 response_deserializer=matmap_dot_v1_dot_mapping__pb2.ListSessionsResponse.FromString,
                 _registered_method=True)
+        self.GetSession = channel.unary_unary(
+                '/matmap.v1.Mapping/GetSession',
+                request_serializer=matmap_dot_v1_dot_mapping__pb2.GetSessionRequest.SerializeToString,
+                response_deserializer=matmap_dot_v1_dot_mapping__pb2.GetSessionResponse.FromString,
+                _registered_method=True)
+        self.IntegrateStream = channel.stream_stream(
+                '/matmap.v1.Mapping/IntegrateStream',
+                request_serializer=matmap_dot_v1_dot_mapping__pb2.IntegrateStreamRequest.SerializeToString,
+                response_deserializer=matmap_dot_v1_dot_mapping__pb2.IntegrateStreamResponse.FromString,
+                _registered_method=True)
 
 
 class MappingServicer:
@@ -158,6 +168,22 @@ class MappingServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def GetSession(self, request, context):
+        """One session's configuration, statistics and map bounds (where the map is).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def IntegrateStream(self, request_iterator, context):
+        """Per-frame streaming: one answer per frame, in order, as soon as it is fused. A refused frame
+        gets its own error (code, reason, field violations) and the stream goes on; only a problem
+        of the stream itself (quota, idle timeout, cancel) ends it with a status.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_MappingServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -205,6 +231,16 @@ def add_MappingServicer_to_server(servicer, server):
                     servicer.ListSessions,
                     request_deserializer=matmap_dot_v1_dot_mapping__pb2.ListSessionsRequest.FromString,
                     response_serializer=matmap_dot_v1_dot_mapping__pb2.ListSessionsResponse.SerializeToString,
+            ),
+            'GetSession': grpc.unary_unary_rpc_method_handler(
+                    servicer.GetSession,
+                    request_deserializer=matmap_dot_v1_dot_mapping__pb2.GetSessionRequest.FromString,
+                    response_serializer=matmap_dot_v1_dot_mapping__pb2.GetSessionResponse.SerializeToString,
+            ),
+            'IntegrateStream': grpc.stream_stream_rpc_method_handler(
+                    servicer.IntegrateStream,
+                    request_deserializer=matmap_dot_v1_dot_mapping__pb2.IntegrateStreamRequest.FromString,
+                    response_serializer=matmap_dot_v1_dot_mapping__pb2.IntegrateStreamResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -454,6 +490,60 @@ class Mapping:
             '/matmap.v1.Mapping/ListSessions',
             matmap_dot_v1_dot_mapping__pb2.ListSessionsRequest.SerializeToString,
             matmap_dot_v1_dot_mapping__pb2.ListSessionsResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def GetSession(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/matmap.v1.Mapping/GetSession',
+            matmap_dot_v1_dot_mapping__pb2.GetSessionRequest.SerializeToString,
+            matmap_dot_v1_dot_mapping__pb2.GetSessionResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def IntegrateStream(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_stream(
+            request_iterator,
+            target,
+            '/matmap.v1.Mapping/IntegrateStream',
+            matmap_dot_v1_dot_mapping__pb2.IntegrateStreamRequest.SerializeToString,
+            matmap_dot_v1_dot_mapping__pb2.IntegrateStreamResponse.FromString,
             options,
             channel_credentials,
             insecure,

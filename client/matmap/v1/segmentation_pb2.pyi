@@ -48,7 +48,7 @@ class StageTimings(_message.Message):
     def __init__(self, decode_ms: _Optional[float] = ..., inference_ms: _Optional[float] = ..., integration_ms: _Optional[float] = ..., total_ms: _Optional[float] = ...) -> None: ...
 
 class SegmentResponse(_message.Message):
-    __slots__ = ("labels", "probabilities", "num_classes", "confidence", "timings", "timestamp_ns", "sequence", "class_fractions", "probabilities_width", "probabilities_height")
+    __slots__ = ("labels", "probabilities", "num_classes", "confidence", "timings", "timestamp_ns", "sequence", "class_fractions", "probabilities_width", "probabilities_height", "model")
     LABELS_FIELD_NUMBER: _ClassVar[int]
     PROBABILITIES_FIELD_NUMBER: _ClassVar[int]
     NUM_CLASSES_FIELD_NUMBER: _ClassVar[int]
@@ -59,6 +59,7 @@ class SegmentResponse(_message.Message):
     CLASS_FRACTIONS_FIELD_NUMBER: _ClassVar[int]
     PROBABILITIES_WIDTH_FIELD_NUMBER: _ClassVar[int]
     PROBABILITIES_HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
     labels: _types_pb2.Image
     probabilities: bytes
     num_classes: int
@@ -69,7 +70,8 @@ class SegmentResponse(_message.Message):
     class_fractions: _containers.RepeatedScalarFieldContainer[float]
     probabilities_width: int
     probabilities_height: int
-    def __init__(self, labels: _Optional[_Union[_types_pb2.Image, _Mapping]] = ..., probabilities: _Optional[bytes] = ..., num_classes: _Optional[int] = ..., confidence: _Optional[_Union[_types_pb2.Image, _Mapping]] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., timestamp_ns: _Optional[int] = ..., sequence: _Optional[int] = ..., class_fractions: _Optional[_Iterable[float]] = ..., probabilities_width: _Optional[int] = ..., probabilities_height: _Optional[int] = ...) -> None: ...
+    model: _types_pb2.ModelRef
+    def __init__(self, labels: _Optional[_Union[_types_pb2.Image, _Mapping]] = ..., probabilities: _Optional[bytes] = ..., num_classes: _Optional[int] = ..., confidence: _Optional[_Union[_types_pb2.Image, _Mapping]] = ..., timings: _Optional[_Union[StageTimings, _Mapping]] = ..., timestamp_ns: _Optional[int] = ..., sequence: _Optional[int] = ..., class_fractions: _Optional[_Iterable[float]] = ..., probabilities_width: _Optional[int] = ..., probabilities_height: _Optional[int] = ..., model: _Optional[_Union[_types_pb2.ModelRef, _Mapping]] = ...) -> None: ...
 
 class GetModelInfoRequest(_message.Message):
     __slots__ = ()
@@ -86,7 +88,7 @@ class Color(_message.Message):
     def __init__(self, r: _Optional[int] = ..., g: _Optional[int] = ..., b: _Optional[int] = ...) -> None: ...
 
 class ModelInfo(_message.Message):
-    __slots__ = ("classes", "palette", "arch", "crf_iterations", "working_width", "working_height", "max_pixels", "training", "server_version", "onnxruntime_version", "model_sha256", "execution_providers", "class_info", "temperature", "default_measurement_confidence", "validation_json")
+    __slots__ = ("classes", "palette", "arch", "crf_iterations", "working_width", "working_height", "max_pixels", "training", "server_version", "onnxruntime_version", "model_sha256", "execution_providers", "class_info", "temperature", "default_measurement_confidence", "validation_json", "model")
     CLASSES_FIELD_NUMBER: _ClassVar[int]
     PALETTE_FIELD_NUMBER: _ClassVar[int]
     ARCH_FIELD_NUMBER: _ClassVar[int]
@@ -103,6 +105,7 @@ class ModelInfo(_message.Message):
     TEMPERATURE_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_MEASUREMENT_CONFIDENCE_FIELD_NUMBER: _ClassVar[int]
     VALIDATION_JSON_FIELD_NUMBER: _ClassVar[int]
+    MODEL_FIELD_NUMBER: _ClassVar[int]
     classes: _containers.RepeatedScalarFieldContainer[str]
     palette: _containers.RepeatedCompositeFieldContainer[Color]
     arch: str
@@ -119,7 +122,8 @@ class ModelInfo(_message.Message):
     temperature: float
     default_measurement_confidence: float
     validation_json: str
-    def __init__(self, classes: _Optional[_Iterable[str]] = ..., palette: _Optional[_Iterable[_Union[Color, _Mapping]]] = ..., arch: _Optional[str] = ..., crf_iterations: _Optional[int] = ..., working_width: _Optional[int] = ..., working_height: _Optional[int] = ..., max_pixels: _Optional[int] = ..., training: _Optional[str] = ..., server_version: _Optional[str] = ..., onnxruntime_version: _Optional[str] = ..., model_sha256: _Optional[str] = ..., execution_providers: _Optional[_Iterable[str]] = ..., class_info: _Optional[_Iterable[_Union[ClassInfo, _Mapping]]] = ..., temperature: _Optional[float] = ..., default_measurement_confidence: _Optional[float] = ..., validation_json: _Optional[str] = ...) -> None: ...
+    model: _types_pb2.ModelRef
+    def __init__(self, classes: _Optional[_Iterable[str]] = ..., palette: _Optional[_Iterable[_Union[Color, _Mapping]]] = ..., arch: _Optional[str] = ..., crf_iterations: _Optional[int] = ..., working_width: _Optional[int] = ..., working_height: _Optional[int] = ..., max_pixels: _Optional[int] = ..., training: _Optional[str] = ..., server_version: _Optional[str] = ..., onnxruntime_version: _Optional[str] = ..., model_sha256: _Optional[str] = ..., execution_providers: _Optional[_Iterable[str]] = ..., class_info: _Optional[_Iterable[_Union[ClassInfo, _Mapping]]] = ..., temperature: _Optional[float] = ..., default_measurement_confidence: _Optional[float] = ..., validation_json: _Optional[str] = ..., model: _Optional[_Union[_types_pb2.ModelRef, _Mapping]] = ...) -> None: ...
 
 class ClassInfo(_message.Message):
     __slots__ = ("name", "trained", "has_validation", "validation_accuracy", "validation_samples", "validation_data")
