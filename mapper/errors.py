@@ -1,7 +1,7 @@
 """The mapper's typed errors: what a caller did wrong, as a type, so the service maps it once.
 
 Why a tree: the service turns exactly these into client statuses (service.errors.status_of:
-OutOfRangeError -> OUT_OF_RANGE, BadGeometryError -> INVALID_ARGUMENT, OverBudgetError ->
+OutOfRangeError -> OUT_OF_RANGE, BadArgumentError (and BadGeometryError) -> INVALID_ARGUMENT, OverBudgetError ->
 RESOURCE_EXHAUSTED, SnapshotError -> FAILED_PRECONDITION); any other exception out of the
 mapper is a bug (INTERNAL). Each subclasses ValueError where the mapper used to raise a plain
 ValueError, so existing `except ValueError` callers keep working.
@@ -25,8 +25,12 @@ class OutOfRangeError(MapperError, ValueError):
     """A point, pose or region lies beyond what the map can represent (its key range)."""
 
 
-class BadGeometryError(MapperError, ValueError):
-    """Intrinsics, a pose or a rotation that is no real camera / rigid transform."""
+class BadArgumentError(MapperError, ValueError):
+    """A value outside what the argument allows (e.g. a query's min_confidence outside [0, 1])."""
+
+
+class BadGeometryError(BadArgumentError):
+    """Intrinsics, a pose, a rotation or a region that is no real camera / rigid transform / shape."""
 
 
 class OverBudgetError(MapperError):

@@ -1,4 +1,6 @@
-"""Region queries: "what is in this region, and how sure?".
+"""Region queries: "what is in this region, and how sure?": `query(map, region)`.
+
+Regions are the typed, validated mapper.regions dataclasses (Box, OrientedBox, Sphere, Point).
 
 A voxel belongs to a region when its centre does. Candidates come from the sorted store's
 box index (contiguous ranges per x slab), so a query touches only voxels near the region.
@@ -21,11 +23,13 @@ region wholly outside the extent holds none.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-from matmap.mapper.geometry import check_rotation
+from matmap.mapper.errors import BadArgumentError
+from matmap.mapper.regions import REGION_TYPES, Box, Point, Region
 from matmap.mapper.voxel_store import EXTENT_VOXELS
 
 
@@ -53,11 +57,32 @@ class RegionAnswer:
         return float(sum(c.volume_m3 for c in self.per_class))
 
 
-def _vec(value, name: str, n: int = 3) -> np.ndarray:
-    v = np.asarray(value, dtype=np.float64).reshape(-1)
-    if v.size != n or not np.all(np.isfinite(v)):
-        raise ValueError(f"{name} must be {n} finite numbers, got {value!r}")
-    return v
+def check_filters(min_observations: int, min_confidence: float) -> tuple[int, float]:
+    """The answer filters, checked once (BadArgumentError naming the field)."""
+    if isinstance(min_observations, bool) or int(min_observations) != min_observations or min_observations < 0:
+        raise BadArgumentError(f"must be an integer >= 0, got {min_observations!r}", "min_observations")
+    confidence = float(min_confidence)
+    if not (math.isfinite(confidence) and 0.0 <= confidence <= 1.0):
+        raise BadArgumentError(f"must be in [0, 1], got {min_confidence!r}", "min_confidence")
+    return int(min_observations), confidence
+
+
+def query(vmap, region: Region, *, min_observations: int = 1, min_confidence: float = 0.0,
+          return_voxels: bool = False) -> RegionAnswer:
+    """What is in `region` (a mapper.regions type, already validated) and how sure."""
+    if not isinstance(region, REGION_TYPES):
+        raise BadArgumentError(f"must be one of Box, OrientedBox, Sphere, Point, got {type(region).__name__}",
+                               "region")
+    min_observations, min_confidence = check_filters(min_observations, min_confidence)
+    if isinstance(region, Point):  # the voxel containing the point
+        idx = vmap.lookup(region.xyz[None])
+        idx = idx[idx >= 0]
+    else:
+        idx = _candidates(vmap, *region.bounds())
+        if idx.size and not isinstance(region, Box):
+            idx = idx[region.contains(vmap.voxel_centers(vmap.store.coords(idx)).astype(np.float64))]
+    return _answer(vmap, idx, min_observations=min_observations, min_confidence=min_confidence,
+                   return_voxels=return_voxels)
 
 
 def _candidates(vmap, lo_m: np.ndarray, hi_m: np.ndarray) -> np.ndarray:
@@ -76,10 +101,6 @@ def _candidates(vmap, lo_m: np.ndarray, hi_m: np.ndarray) -> np.ndarray:
 
 def _answer(vmap, idx: np.ndarray, *, min_observations: int, min_confidence: float,
             return_voxels: bool) -> RegionAnswer:
-    if min_observations < 0:
-        raise ValueError(f"min_observations must be >= 0, got {min_observations!r}")
-    if not (0.0 <= min_confidence <= 1.0):
-        raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence!r}")
     store = vmap.store
     if min_observations > 1 and idx.size:
         idx = idx[store.count[idx] >= min_observations]
@@ -114,59 +135,3 @@ def _answer(vmap, idx: np.ndarray, *, min_observations: int, min_confidence: flo
     return RegionAnswer(n, per_class, dominant, vmap.class_names[dominant],
                         float(post[:, dominant].mean()), float(ent.mean()),
                         vmap.voxel_arrays(idx) if return_voxels else None)
-
-
-def query_aabb(vmap, min_xyz, max_xyz, *, min_observations: int = 1, min_confidence: float = 0.0,
-               return_voxels: bool = False) -> RegionAnswer:
-    """Axis-aligned box [min_xyz, max_xyz] in metres (world frame)."""
-    lo, hi = _vec(min_xyz, "min_xyz"), _vec(max_xyz, "max_xyz")
-    if np.any(lo > hi):
-        raise ValueError(f"min_xyz must be <= max_xyz per axis, got {lo.tolist()} > {hi.tolist()}")
-    return _answer(vmap, _candidates(vmap, lo, hi), min_observations=min_observations,
-                   min_confidence=min_confidence, return_voxels=return_voxels)
-
-
-def query_obb(vmap, center, extent, rotation, *, min_observations: int = 1,
-              min_confidence: float = 0.0, return_voxels: bool = False) -> RegionAnswer:
-    """Oriented box: centre (m), extent = full side lengths (m, as Open3D's
-    OrientedBoundingBox), rotation 3x3 box-to-world (columns are the box axes)."""
-    c, ext = _vec(center, "center"), _vec(extent, "extent")
-    if np.any(ext < 0):
-        raise ValueError(f"extent must be >= 0 side lengths in metres, got {ext.tolist()}")
-    r = check_rotation(rotation, "rotation")   # the service's tolerance too (one ROTATION_TOLERANCE)
-    with np.errstate(over="ignore", invalid="ignore"):
-        half = np.abs(r) @ (ext / 2)
-    idx = _candidates(vmap, c - half, c + half)
-    if idx.size:
-        d = vmap._centers(vmap.store.coords(idx)).astype(np.float64) - c
-        inside = np.ones(idx.size, bool)
-        for j in range(3):  # box axis j: |d . r[:, j]| <= ext_j / 2 (no BLAS: thin matmuls stall on busy CPUs)
-            proj = d[:, 0] * r[0, j] + d[:, 1] * r[1, j] + d[:, 2] * r[2, j]
-            inside &= np.abs(proj) <= ext[j] / 2 + 1e-9
-        idx = idx[inside]
-    return _answer(vmap, idx, min_observations=min_observations, min_confidence=min_confidence,
-                   return_voxels=return_voxels)
-
-
-def query_sphere(vmap, center, radius, *, min_observations: int = 1, min_confidence: float = 0.0,
-                 return_voxels: bool = False) -> RegionAnswer:
-    """Ball of `radius` metres around `center`."""
-    c = _vec(center, "center")
-    if not (np.isfinite(radius) and radius >= 0):
-        raise ValueError(f"radius must be >= 0 metres, got {radius!r}")
-    idx = _candidates(vmap, c - radius, c + radius)
-    if idx.size:
-        d2 = np.sum((vmap._centers(vmap.store.coords(idx)).astype(np.float64) - c) ** 2, axis=1)
-        idx = idx[d2 <= radius * radius + 1e-12]
-    return _answer(vmap, idx, min_observations=min_observations, min_confidence=min_confidence,
-                   return_voxels=return_voxels)
-
-
-def query_point(vmap, xyz, *, min_observations: int = 1, min_confidence: float = 0.0,
-                return_voxels: bool = False) -> RegionAnswer:
-    """The voxel containing the point xyz (m); voxel_count is 0 or 1."""
-    p = _vec(xyz, "xyz")
-    idx = vmap.lookup(p[None])
-    idx = idx[idx >= 0]
-    return _answer(vmap, idx, min_observations=min_observations, min_confidence=min_confidence,
-                   return_voxels=return_voxels)

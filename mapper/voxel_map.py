@@ -31,9 +31,12 @@ from matmap.mapper.config import MAP_DEFAULTS as _D
 from matmap.mapper.config import MapConfig
 from matmap.mapper.fusion import (LogCodec, aggregate_frame, aggregate_frame_planes, measurement_log_likelihood,
                            measurement_log_likelihood_cm, softmax_rows)
+from matmap.mapper import queries
 from matmap.mapper.errors import OutOfRangeError
 from matmap.mapper.geometry import (Intrinsics, check_pixel_selection, check_pose, check_reach, max_ray_norm, ray_table,
                              valid_pixels)
+from matmap.mapper.queries import RegionAnswer
+from matmap.mapper.regions import Box, OrientedBox, Point, Region, Sphere
 from matmap.mapper.voxel_store import (COORD_MAX, COORD_MIN, COUNT_MAX, EXTENT_VOXELS, X_OFFSET, VoxelStore, keys_to_coords,
                                 sort_keys)
 
@@ -426,7 +429,7 @@ class SemanticVoxelMap:
         if self.max_voxels is not None and self.eviction == "refuse":
             room = max(self.max_voxels - len(store), 0)
             if n_new > room:
-                d = np.linalg.norm(self._centers(xyz) - cam, axis=1)
+                d = np.linalg.norm(self.voxel_centers(xyz) - cam, axis=1)
                 keep = np.sort(np.argsort(d, kind="stable")[:room])
                 refused = int(n_new - keep.size)
                 n_new = int(keep.size)
@@ -437,19 +440,20 @@ class SemanticVoxelMap:
             # evict down to the low-water mark so the O(M) eviction pass runs rarely, not every frame
             target = max(int(self.max_voxels * self.eviction_low_water), 1)
             n_drop = len(store) - target
-            d = np.linalg.norm(self._centers(store.coords()) - cam, axis=1)
+            d = np.linalg.norm(self.voxel_centers(store.coords()) - cam, axis=1)
             drop = np.argpartition(-d, n_drop - 1)[:n_drop]
             mask = np.ones(len(store), bool)
             mask[drop] = False
             evicted += store.keep(mask)
         if self.clearing_radius_m is not None and len(store):
-            d = np.linalg.norm(self._centers(store.coords()) - cam, axis=1)
+            d = np.linalg.norm(self.voxel_centers(store.coords()) - cam, axis=1)
             evicted += store.keep(d <= self.clearing_radius_m)
         return dict(voxels_updated=int(hits + n_new), voxels_created=int(n_new),
                     voxels_evicted=int(evicted), voxels_refused=refused)
 
     # ------------------------------------------------------------------ read access
-    def _centers(self, xyz: np.ndarray) -> np.ndarray:
+    def voxel_centers(self, xyz: np.ndarray) -> np.ndarray:
+        """Centres (float32 [K,3] m) of int32 voxel coordinates [K,3]."""
         return ((xyz.astype(np.float64) + 0.5) * self.voxel_size_m).astype(np.float32)
 
     def voxel_arrays(self, index: np.ndarray | None = None) -> VoxelArrays:
@@ -458,7 +462,7 @@ class SemanticVoxelMap:
         sel = slice(None) if index is None else np.asarray(index, np.int64)
         post = softmax_rows(self.codec.decode(store.logp[sel] if index is None else np.take(store.logp, sel, axis=0)))
         labels = post.argmax(axis=1).astype(np.uint8)
-        return VoxelArrays(centers=self._centers(store.coords(None if index is None else sel)),
+        return VoxelArrays(centers=self.voxel_centers(store.coords(None if index is None else sel)),
                            labels=labels, confidence=post[np.arange(labels.size), labels],
                            observations=store.count[sel].copy(), colors=store.color[sel].copy(),
                            probabilities=post)
@@ -487,21 +491,23 @@ class SemanticVoxelMap:
                         bytes_per_voxel=float(nbytes / n) if n else 0.0, frames=self.frames)
 
     # ------------------------------------------------------------------ queries
-    def query_aabb(self, min_xyz, max_xyz, **kw):
-        from matmap.mapper import queries
-        return queries.query_aabb(self, min_xyz, max_xyz, **kw)
+    def query(self, region: Region, **filters) -> RegionAnswer:
+        """mapper.queries.query: region is a mapper.regions Box / OrientedBox / Sphere / Point;
+        filters min_observations, min_confidence, return_voxels."""
+        return queries.query(self, region, **filters)
 
-    def query_obb(self, center, extent, rotation, **kw):
-        from matmap.mapper import queries
-        return queries.query_obb(self, center, extent, rotation, **kw)
+    # shorthands that build the region (validated there, once)
+    def query_aabb(self, min_xyz, max_xyz, **filters) -> RegionAnswer:
+        return queries.query(self, Box(min_xyz, max_xyz), **filters)
 
-    def query_sphere(self, center, radius, **kw):
-        from matmap.mapper import queries
-        return queries.query_sphere(self, center, radius, **kw)
+    def query_obb(self, center, extent, rotation, **filters) -> RegionAnswer:
+        return queries.query(self, OrientedBox(center, extent, rotation), **filters)
 
-    def query_point(self, xyz, **kw):
-        from matmap.mapper import queries
-        return queries.query_point(self, xyz, **kw)
+    def query_sphere(self, center, radius, **filters) -> RegionAnswer:
+        return queries.query(self, Sphere(center, radius), **filters)
+
+    def query_point(self, xyz, **filters) -> RegionAnswer:
+        return queries.query(self, Point(xyz), **filters)
 
     # ------------------------------------------------------------------ persistence
     def to_bytes(self) -> bytes:

@@ -140,23 +140,6 @@ def session_bytes(max_voxels: int, *, tsdf_blocks: int = 0, depth_pixels: int = 
     return cost
 
 
-def region_voxels(kind: str, kwargs: dict, voxel_size_m: float) -> float:
-    """Upper bound on the voxels a region can hold (its bounding box in voxels); inf if huge."""
-    import numpy as np
-    if kind == "point":
-        return 1.0
-    if kind == "box":
-        extent = np.asarray(kwargs["max_xyz"], np.float64) - np.asarray(kwargs["min_xyz"], np.float64)
-    elif kind == "sphere":
-        extent = np.full(3, 2.0 * float(kwargs["radius"]))
-    else:
-        rotation = np.asarray(kwargs["rotation"], np.float64)
-        extent = np.abs(rotation) @ np.asarray(kwargs["extent"], np.float64)
-    with np.errstate(over="ignore", invalid="ignore"):
-        cells = np.prod(np.floor(extent / voxel_size_m) + 1.0)
-    return float(cells) if math.isfinite(cells) else math.inf
-
-
 def query_bytes(candidates: int, *, voxels_returned: int = 0) -> int:
     return QUERY_BYTES_PER_VOXEL * candidates + QUERY_VOXEL_ANSWER_BYTES * voxels_returned
 

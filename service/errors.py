@@ -95,7 +95,7 @@ class Internal(MatmapError):
 _MAPPER_ERRORS: tuple[tuple[type, type], ...] = (
     (mapper_errors.SnapshotError, FailedPrecondition),
     (mapper_errors.OutOfRangeError, OutOfRange),
-    (mapper_errors.BadGeometryError, InvalidArgument),
+    (mapper_errors.BadArgumentError, InvalidArgument),   # BadGeometryError included
     (mapper_errors.OverBudgetError, ResourceExhausted),
 )
 # what handlers may let through to the seam as a client-facing error (for `except DOMAIN_ERRORS`)

@@ -12,7 +12,6 @@ no longer active (client cancelled, deadline passed) is not fused; a frame with 
 """
 from __future__ import annotations
 
-import functools
 import time
 from collections import deque
 from concurrent import futures
@@ -28,6 +27,7 @@ from matmap.service.errors import (DOMAIN_ERRORS, Cancelled, DeadlineExceeded, F
                             MatmapError, ResourceExhausted, domain_error)
 from matmap.mapper.errors import OverBudgetError
 from matmap.mapper.frame_pipeline import FrameResult, Tracking
+from matmap.mapper.regions import voxel_bound
 from matmap.service.inference import SegmentResult
 from matmap.service.servicers import (SegmentationServicer, ServiceState, _check_deadline, _rpc, _time_remaining,
                                _timings)
@@ -297,27 +297,23 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
     @_rpc("QueryRegion")
     def QueryRegion(self, request, context):
         session = self._session(request.session_id, context)
-        kind, kwargs = validation.region(request)
-        method = {"box": "query_aabb", "oriented_box": "query_obb", "sphere": "query_sphere",
-                  "point": "query_point"}[kind]
+        region = validation.region(request)  # a typed mapper.regions region, validated once
         s = self.state.settings
         # Priced before any work: the voxels the region can hold (at most the map's), the listed ones.
-        bound = int(min(len(session.voxel_map), budgets.region_voxels(kind, kwargs, session.config.voxel_size_m)))
+        bound = int(min(len(session.voxel_map), voxel_bound(region, session.config.voxel_size_m)))
         listed = min(bound, s.max_query_voxels) if request.return_voxels else 0
         cost = budgets.check_request("this query", budgets.query_bytes(bound, voxels_returned=listed), s,
                                      "query a smaller region")
-        query = functools.partial(getattr(session.voxel_map, method), **kwargs,
-                                  min_observations=int(request.min_observations),
-                                  min_confidence=float(request.min_confidence))
+        filters = dict(min_observations=int(request.min_observations), min_confidence=float(request.min_confidence))
         with self._map_slot(context, cost, "this query"):
             with session.lock:
-                answer = query(return_voxels=False)  # count first: voxels are listed only under the cap
+                answer = session.voxel_map.query(region, **filters)  # count first: voxels listed only under the cap
                 if request.return_voxels and answer.voxel_count > s.max_query_voxels:
                     raise ResourceExhausted(
                         f"return_voxels: the region holds {answer.voxel_count} voxels, over max_query_voxels="
                         f"{s.max_query_voxels} (MATMAP_MAX_QUERY_VOXELS); query a smaller region or use ExportMap")
                 if request.return_voxels and answer.voxel_count:
-                    answer = query(return_voxels=True)
+                    answer = session.voxel_map.query(region, **filters, return_voxels=True)
             return region_response(answer, request.return_voxels, s.max_query_voxels)
 
     @_rpc("ExportMap")
@@ -412,14 +408,14 @@ def _check_active(context) -> None:
 
 
 def region_response(answer: Any, with_voxels: bool, max_voxels: int = MAX_QUERY_VOXELS) -> mapping_pb2.QueryRegionResponse:
-    """mapper RegionAnswer -> QueryRegionResponse (classes sorted by voxel count)."""
+    """mapper RegionAnswer -> QueryRegionResponse (per_class comes sorted by voxel count, largest first)."""
     response = mapping_pb2.QueryRegionResponse(
         voxel_count=int(answer.voxel_count),
         dominant_class=int(answer.dominant_class) if answer.dominant_class is not None else 0,
         dominant_class_name=answer.dominant_class_name or "",
         dominant_confidence=float(answer.dominant_confidence or 0.0),
         mean_entropy=float(answer.mean_entropy or 0.0))
-    for stat in sorted(answer.per_class, key=lambda c: -c.voxel_count):
+    for stat in answer.per_class:
         response.classes.add(class_index=int(stat.class_index), class_name=stat.class_name,
                              voxel_count=int(stat.voxel_count), volume_m3=float(stat.volume_m3),
                              mean_posterior=float(stat.mean_posterior))

@@ -13,6 +13,8 @@ import numpy as np
 
 from matmap.mapper import geometry
 from matmap.mapper.geometry import ROTATION_TOLERANCE  # noqa: F401 (the one tolerance, shared with the mapper)
+from matmap.mapper.queries import check_filters
+from matmap.mapper.regions import Box, OrientedBox, Point, Region, Sphere
 from matmap.mapper.voxel_store import EXTENT_VOXELS
 from matmap.v1 import mapping_pb2, segmentation_pb2, types_pb2
 from matmap.service.errors import InvalidArgument
@@ -145,42 +147,26 @@ def snapshot_id(value: str, field: str = "snapshot_id") -> str:
     return session_id(value, field)
 
 
-def vector3(msg: types_pb2.Vector3, field: str) -> np.ndarray:
-    xyz = np.array([msg.x, msg.y, msg.z], np.float64)
-    if not np.all(np.isfinite(xyz)):
-        raise InvalidArgument(field, f"must be finite, got {xyz.tolist()}")
-    return xyz
-
-
-def region(request: mapping_pb2.QueryRegionRequest) -> tuple[str, dict]:
-    """(kind, keyword arguments for the mapper's query_* method) of a QueryRegionRequest."""
+def region(request: mapping_pb2.QueryRegionRequest) -> Region:
+    """The typed mapper.regions region of a QueryRegionRequest, and its filters checked
+    (mapper.queries.check_filters); the region types validate themselves and name the
+    request's fields (box.max, sphere.radius, ...; BadGeometryError -> INVALID_ARGUMENT)."""
     kind = request.WhichOneof("region")
     if kind is None:
         raise InvalidArgument("region", "one of box, oriented_box, sphere, point is required")
-    if not math.isfinite(request.min_confidence) or not 0 <= request.min_confidence <= 1:
-        raise InvalidArgument("min_confidence", f"must be in [0, 1], got {request.min_confidence}")
+    check_filters(int(request.min_observations), float(request.min_confidence))
     if kind == "box":
-        low, high = vector3(request.box.min, "box.min"), vector3(request.box.max, "box.max")
-        if np.any(low > high):
-            raise InvalidArgument("box.max", f"must be >= box.min on every axis, got min {low.tolist()} max {high.tolist()}")
-        return "box", {"min_xyz": low, "max_xyz": high}
+        return Box(_xyz(request.box.min), _xyz(request.box.max))
     if kind == "oriented_box":
         box = request.oriented_box
-        center = vector3(box.center, "oriented_box.center")
-        extent = vector3(box.extent, "oriented_box.extent")
-        if np.any(extent < 0):
-            raise InvalidArgument("oriented_box.extent", f"must be >= 0, got {extent.tolist()}")
-        if len(box.rotation) != 9:
-            raise InvalidArgument("oriented_box.rotation", f"needs 9 values (row-major 3x3), got {len(box.rotation)}")
-        rotation = geometry.check_rotation(np.asarray(box.rotation, np.float64).reshape(3, 3), "oriented_box.rotation")
-        return "oriented_box", {"center": center, "extent": extent, "rotation": rotation}
+        return OrientedBox(_xyz(box.center), _xyz(box.extent), list(box.rotation))
     if kind == "sphere":
-        center = vector3(request.sphere.center, "sphere.center")
-        radius = request.sphere.radius
-        if not math.isfinite(radius) or radius < 0:
-            raise InvalidArgument("sphere.radius", f"must be finite and >= 0, got {radius}")
-        return "sphere", {"center": center, "radius": radius}
-    return "point", {"xyz": vector3(request.point, "point")}
+        return Sphere(_xyz(request.sphere.center), request.sphere.radius)
+    return Point(_xyz(request.point))
+
+
+def _xyz(msg: types_pb2.Vector3) -> list[float]:
+    return [msg.x, msg.y, msg.z]
 
 
 def segment_options(options: segmentation_pb2.SegmentOptions, field: str = "options") -> None:

@@ -118,8 +118,8 @@ def test_queries_stay_within_their_estimate(server, client, mapped):
     count = client.query(mapped, _box((-side, -side, 0), (side, side, 4))).voxel_count
     if count > cap:
         pytest.skip(f"no region of 20 k..100 k voxels found ({count})")
-    bound = int(min(voxels, budgets.region_voxels("box", {"min_xyz": [-side, -side, 0], "max_xyz": [side, side, 4]},
-                                                  0.02)))
+    from matmap.mapper.regions import Box, voxel_bound
+    bound = int(min(voxels, voxel_bound(Box([-side, -side, 0], [side, side, 4]), 0.02)))
     estimate = budgets.query_bytes(bound, voxels_returned=min(bound, cap))
     peak, (code, _) = server.peak_increase(lambda: client.query(mapped, region))
     _report(f"QueryRegion return_voxels, {count} voxels listed", peak, estimate)

@@ -93,7 +93,7 @@ def test_sphere_point_and_oriented_box(hand_map):
 
 
 def test_bad_query_arguments_name_the_field(hand_map):
-    with pytest.raises(ValueError, match="min_xyz"):
+    with pytest.raises(ValueError, match="box.max"):
         hand_map.query_aabb([1, 1, 1], [0, 0, 0])
     with pytest.raises(ValueError, match="radius"):
         hand_map.query_sphere([0, 0, 0], -1)
@@ -101,5 +101,5 @@ def test_bad_query_arguments_name_the_field(hand_map):
         hand_map.query_obb([0, 0, 0], [1, 1, 1], np.ones((3, 3)))
     with pytest.raises(ValueError, match="min_confidence"):
         hand_map.query_aabb([0, 0, 0], [1, 1, 1], min_confidence=2.0)
-    with pytest.raises(ValueError, match="center"):
+    with pytest.raises(ValueError, match="sphere.center"):
         hand_map.query_sphere([0, 0], 1.0)
