@@ -111,22 +111,20 @@ class CreateSessionRequest(_message.Message):
     def __init__(self, config: _Optional[_Union[SessionConfig, _Mapping]] = ..., session_id: _Optional[str] = ...) -> None: ...
 
 class MapStatistics(_message.Message):
-    __slots__ = ("voxels", "blocks", "bytes", "frames_integrated", "frames_received", "bounds", "has_bounds")
+    __slots__ = ("voxels", "blocks", "bytes", "frames_integrated", "frames_received", "bounds")
     VOXELS_FIELD_NUMBER: _ClassVar[int]
     BLOCKS_FIELD_NUMBER: _ClassVar[int]
     BYTES_FIELD_NUMBER: _ClassVar[int]
     FRAMES_INTEGRATED_FIELD_NUMBER: _ClassVar[int]
     FRAMES_RECEIVED_FIELD_NUMBER: _ClassVar[int]
     BOUNDS_FIELD_NUMBER: _ClassVar[int]
-    HAS_BOUNDS_FIELD_NUMBER: _ClassVar[int]
     voxels: int
     blocks: int
     bytes: int
     frames_integrated: int
     frames_received: int
     bounds: AxisAlignedBox
-    has_bounds: bool
-    def __init__(self, voxels: _Optional[int] = ..., blocks: _Optional[int] = ..., bytes: _Optional[int] = ..., frames_integrated: _Optional[int] = ..., frames_received: _Optional[int] = ..., bounds: _Optional[_Union[AxisAlignedBox, _Mapping]] = ..., has_bounds: _Optional[bool] = ...) -> None: ...
+    def __init__(self, voxels: _Optional[int] = ..., blocks: _Optional[int] = ..., bytes: _Optional[int] = ..., frames_integrated: _Optional[int] = ..., frames_received: _Optional[int] = ..., bounds: _Optional[_Union[AxisAlignedBox, _Mapping]] = ...) -> None: ...
 
 class SessionInfo(_message.Message):
     __slots__ = ("session_id", "config", "stats", "created_unix_ns", "last_used_unix_ns", "model")
