@@ -57,8 +57,7 @@ def export_bag(source: Path, out: Path, *, server: Optional[str] = None, token: 
 def _run(address, token, sequence, count, out, voxel_size_m, storage, odometry) -> dict:
     from matmap.devkit.overlay import blend
     from matmap.mapper.ros_bag_writer import BagWriter
-    from matmap.service import frames as frame_codec
-    from matmap.client import MatmapClient
+    from matmap.client import MatmapClient, decode_labels
 
     world = getattr(sequence, "world_frame", None) or "map"
     camera = getattr(sequence, "camera_frame", None) or "camera_optical_frame"
@@ -80,7 +79,7 @@ def _run(address, token, sequence, count, out, voxel_size_m, storage, odometry) 
                                             camera_to_world=None if use_odometry else frame.camera_to_world,
                                             timestamp_ns=t)
             integrated += int(answer.integrated)
-            labels = frame_codec.decode_labels(answer.labels)
+            labels = decode_labels(answer.labels)
             bag.image("/matmap/labels", t, camera, labels, "mono8")
             bag.image("/matmap/overlay", t, camera, blend(frame.rgb, labels, palette), "rgb8")
             bag.camera_info("/matmap/camera_info", t, camera, sequence.intrinsics)

@@ -28,6 +28,7 @@ from matmap.v1 import segmentation_pb2, segmentation_pb2_grpc
 from matmap.service import admission, budgets, frames, streams, validation
 from matmap.service.auth import SESSION_HEADER
 from matmap.service.config import Settings
+from matmap.service.errors import abort as abort_with_details
 from matmap.service.errors import (Cancelled, DeadlineExceeded, FailedPrecondition, InvalidArgument, MatmapError,
                             domain_error,
                             Unavailable, status_of)
@@ -107,7 +108,7 @@ def _rpc(name: str) -> Callable:
                 fields["error"] = message
             log.log(logging.INFO if exc is None else logging.WARNING, "rpc", extra={"fields": fields})
             if exc is not None and abort:
-                context.abort(code, message)
+                abort_with_details(context, exc)  # google.rpc.Status details (service.errors)
 
         def quota(self, context):
             """The per-client call (and stream) quota, held for the whole call (service.admission)."""

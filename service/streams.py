@@ -26,6 +26,8 @@ _END = object()
 class StreamIdle(DeadlineExceeded):
     """No complete message within stream_read_timeout_s (the messages before it were fine)."""
 
+    reason = "STREAM_IDLE"
+
 
 def gone(context) -> Exception | None:
     """Cancelled / DeadlineExceeded when the call is no longer active (client cancelled, deadline
