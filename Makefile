@@ -14,7 +14,7 @@ TORCH_PIN := torch==2.13.0
 # exactly what the image runs (and a new upstream release cannot change CI).
 LOCK := deploy/requirements-runtime.txt
 
-.PHONY: demo test bench protos lock sysdeps clean
+.PHONY: demo test bench protos lock sysdeps sysdeps-test clean
 
 # open3d needs the system library libusb-1.0-0.
 sysdeps:
@@ -23,6 +23,16 @@ sysdeps:
 	  if [ "$$(id -u)" = 0 ]; then (apt-get update -qq && apt-get install -y -qq libusb-1.0-0) >/dev/null; \
 	  else sudo apt-get update -qq && sudo apt-get install -y -qq libusb-1.0-0; fi; \
 	fi
+
+# Test-only system tools: the C++ client example (tests/cpp) and the HAProxy fleet (tests/fleet).
+# Without them those tests skip with the reason, so a failed install does not stop `make test`.
+TEST_DEBS := cmake g++ pkg-config libgrpc++-dev protobuf-compiler-grpc haproxy
+sysdeps-test:
+	@missing=$$(for p in $(TEST_DEBS); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
+	if [ -n "$$missing" ]; then echo "installing" $$missing "(test tools)"; \
+	  if [ "$$(id -u)" = 0 ]; then (apt-get update -qq && apt-get install -y -qq $$missing) >/dev/null; \
+	  else sudo apt-get update -qq && sudo apt-get install -y -qq $$missing; fi \
+	  || echo "could not install the test tools: tests/cpp and tests/fleet will skip"; fi
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -49,7 +59,7 @@ $(STAMP_TOOLS): deploy/requirements-tools.txt
 demo: sysdeps $(STAMP_RUNTIME)
 	$(BIN)/matmap demo --out out/demo
 
-test: sysdeps $(STAMP_DEV) $(STAMP_TOOLS)
+test: sysdeps sysdeps-test $(STAMP_DEV) $(STAMP_TOOLS)
 	$(BIN)/python -m pytest -q
 
 bench: sysdeps $(STAMP_DEV)
