@@ -204,7 +204,7 @@ def _rot_z(a: float) -> np.ndarray:
 def fusion_view_png(path, vmap, gt_labels: np.ndarray, title: str) -> Path:
     """Side by side: fused voxel labels | ground-truth voxel labels | legend."""
     import cv2
-    from matmap.mapper.ply import palette_array
+    from matmap.mapper.classes import palette_array
     from matmap.devkit.render import default_view, legend, splat
     v = vmap.voxel_arrays()
     pal = palette_array(None, vmap.num_classes)

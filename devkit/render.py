@@ -12,7 +12,7 @@ import numpy as np
 
 from matmap.devkit.camera import look_at
 from matmap.mapper.geometry import Intrinsics
-from matmap.mapper.ply import palette_array
+from matmap.mapper.classes import palette_array
 
 
 def default_view(centers: np.ndarray, width: int, height: int,

@@ -49,3 +49,12 @@ def class_index(name: str) -> int:
         return _INDEX[name]
     except KeyError:
         raise KeyError(f"unknown material {name!r}; valid: {', '.join(MINC_CLASSES)}") from None
+
+
+def palette_array(palette, num_classes: int):
+    """uint8 [num_classes, 3] colours: `palette` (default MINC_PALETTE), a grey for classes past its end."""
+    import numpy as np
+    pal = np.asarray(MINC_PALETTE if palette is None else palette, dtype=np.uint8).reshape(-1, 3)
+    if pal.shape[0] < num_classes:  # more classes than colours: repeat a grey
+        pal = np.vstack([pal, np.full((num_classes - pal.shape[0], 3), 128, np.uint8)])
+    return pal

@@ -41,6 +41,7 @@ import numpy as np
 from matmap.mapper.config import FRAME_DEFAULTS, MAP_DEFAULTS, FrameConfig, MapConfig
 from matmap.mapper.errors import OverBudgetError
 from matmap.mapper.geometry import Intrinsics
+from matmap.mapper.voxel_map import SemanticVoxelMap
 
 Probs = Union[np.ndarray, Callable[[], np.ndarray]]
 TSDF_INITIAL_BLOCKS = 256   # Open3D VoxelBlockGrid capacity at start (~21 MB, not Open3D's ~330 MB)
@@ -119,11 +120,10 @@ class FramePipeline:
                         voxel_map=None, initial_pose: Optional[np.ndarray] = None, **counters) -> "FramePipeline":
         """Build the map (unless given), the odometry tracker and the TSDF from the configs.
         initial_pose: where odometry starts (a resumed session: its last fused pose)."""
-        from matmap.mapper.voxel_map import SemanticVoxelMap
         if voxel_map is None:
             voxel_map = SemanticVoxelMap.from_config(class_names, map_config)
         tracker = dense = None
-        if odometry:
+        if odometry:  # Open3D (heavy) only when a session tracks or keeps a TSDF
             from matmap.mapper.odometry import OdometryTracker
             tracker = OdometryTracker(intrinsics, initial_pose=initial_pose, min_depth=config.min_depth_m,
                                       max_depth=config.max_depth_m,

@@ -1,29 +1,31 @@
 """Map snapshots: one self-describing, checksummed binary file.
 
 Layout: MAGIC (8 B) | version uint32 LE | header length uint32 LE | header JSON (UTF-8:
-map settings and, per array, name/dtype/shape/offset/nbytes) | array payload | SHA-256 of
+class names, the map's MapConfig fields, frames and, per array, name/dtype/shape/offset/nbytes) | array payload | SHA-256 of
 everything before it (32 B). Saving writes a temporary file in the same directory, fsyncs
 and os.replace()s it, so a crash never leaves a half-written snapshot under the real name (at
 most a `.<name>.*.tmp` file, which the service removes at start-up).
 
 Loading treats the file as untrusted input: its size is checked before it is read
-(read_bounded), then the checksum, then every header field against the data
+(mapper.io.read_bounded), then the checksum, then every header field against the data
 (map_from_bytes); every refusal is a mapper.errors.SnapshotError naming the problem.
 """
 from __future__ import annotations
 
-import errno
+import dataclasses
 import hashlib
 import json
-import os
-import stat
 import struct
-import tempfile
+import typing
 from pathlib import Path
 
 import numpy as np
 
+from matmap.mapper.config import MapConfig
 from matmap.mapper.errors import SnapshotError  # noqa: F401 (re-exported: persistence.SnapshotError)
+from matmap.mapper.io import read_bounded, write_atomic
+from matmap.mapper.keys import X_OFFSET
+from matmap.mapper.voxel_map import SemanticVoxelMap
 
 MAGIC = b"MATMAPVX"
 FORMAT_VERSION = 1
@@ -33,23 +35,12 @@ MAX_CLASSES = 256                # labels are uint8
 _FIXED = len(MAGIC) + 8          # magic + version + header length
 
 
-def map_to_bytes(vmap) -> bytes:
+def map_to_bytes(vmap: SemanticVoxelMap) -> bytes:
+    """The snapshot of a map (layout in the module docstring)."""
     store = vmap.store
     arrays = {name: np.ascontiguousarray(getattr(store, name)) for name in _ARRAYS}
-    header = {
-        "class_names": list(vmap.class_names),
-        "voxel_size_m": vmap.voxel_size_m,
-        "probability_floor": vmap.probability_floor,
-        "measurement_confidence": vmap.measurement_confidence,
-        "max_voxels": vmap.max_voxels,
-        "eviction": vmap.eviction,
-        "eviction_low_water": vmap.eviction_low_water,
-        "clearing_radius_m": vmap.clearing_radius_m,
-        "log_storage": vmap.codec.kind,
-        "log_range": vmap.codec.log_range,
-        "frames": vmap.frames,
-        "arrays": [],
-    }
+    # the map's settings are its MapConfig, written whole (a new setting is saved without edits here)
+    header = {"class_names": list(vmap.class_names), **vmap.config.to_dict(), "frames": vmap.frames, "arrays": []}
     offset = 0
     for name, a in arrays.items():
         header["arrays"].append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape),
@@ -67,7 +58,6 @@ def map_from_bytes(data: bytes, *, max_voxels: int | None = None):
     what some writer wrote, so every header field is also checked against the data (array
     names, dtypes, shapes, offsets, lengths, sorted unique keys) and, when given, the voxel
     count against `max_voxels` (the caller's limit, e.g. the server's cap)."""
-    from matmap.mapper.voxel_map import SemanticVoxelMap
     data = bytes(data) if not isinstance(data, bytes) else data
     if len(data) < len(MAGIC) or data[:len(MAGIC)] != MAGIC:
         raise SnapshotError("not a matmap map snapshot (bad magic bytes; is this the right file?)")
@@ -93,23 +83,11 @@ def map_from_bytes(data: bytes, *, max_voxels: int | None = None):
         if not (isinstance(names, list) and 2 <= len(names) <= MAX_CLASSES
                 and all(isinstance(n, str) for n in names)):
             raise SnapshotError(f"map snapshot header: class_names must be 2..{MAX_CLASSES} strings")
-        for key in ("voxel_size_m", "probability_floor", "measurement_confidence", "log_range"):
-            _number(header[key], key)
-        header_max = header["max_voxels"]
-        if header_max is not None and not (_is_int(header_max) and header_max > 0):
-            raise SnapshotError(f"map snapshot header: max_voxels must be a positive integer or null, "
-                                f"got {header_max!r}")
-        if header["clearing_radius_m"] is not None:
-            _number(header["clearing_radius_m"], "clearing_radius_m")
         if not (_is_int(header["frames"]) and header["frames"] >= 0):
             raise SnapshotError(f"map snapshot header: frames must be an integer >= 0, got {header['frames']!r}")
-        vmap = SemanticVoxelMap(names, header["voxel_size_m"],
-                                probability_floor=header["probability_floor"],
-                                measurement_confidence=header["measurement_confidence"],
-                                max_voxels=header_max, eviction=header["eviction"],
-                                eviction_low_water=header.get("eviction_low_water", 0.9),
-                                clearing_radius_m=header["clearing_radius_m"],
-                                log_storage=header["log_storage"], log_range=header["log_range"])
+        # the settings: MapConfig's fields, each type-checked (missing ones, from older
+        # snapshots, take the default); the map's constructor then checks their ranges
+        vmap = SemanticVoxelMap.from_config(names, _map_config(header))
         arrays = _arrays(header["arrays"], memoryview(body)[_FIXED + hdr_len:], vmap)
         _check_consistent(arrays, vmap)
     except SnapshotError:
@@ -125,6 +103,34 @@ def map_from_bytes(data: bytes, *, max_voxels: int | None = None):
     vmap.store.rebuild_blocks()
     vmap.frames = int(header["frames"])
     return vmap
+
+
+_HINTS = typing.get_type_hints(MapConfig)
+
+
+def _map_config(header: dict) -> MapConfig:
+    """MapConfig of a snapshot header, every present field of the right JSON type."""
+    values = {}
+    for f in dataclasses.fields(MapConfig):
+        if f.name not in header:
+            continue
+        value, hint = header[f.name], _HINTS[f.name]
+        args = set(typing.get_args(hint)) or {hint}
+        if value is None and type(None) in args:
+            values[f.name] = None
+        elif float in args:
+            values[f.name] = _number(value, f.name)
+        elif int in args:
+            if not (_is_int(value) and value > 0):
+                raise SnapshotError(f"map snapshot header: {f.name} must be a positive integer or null, got {value!r}")
+            values[f.name] = value
+        elif str in args:
+            if not isinstance(value, str):
+                raise SnapshotError(f"map snapshot header: {f.name} must be a string, got {value!r}")
+            values[f.name] = value
+        else:  # pragma: no cover - a MapConfig field of a type this reader does not know
+            raise SnapshotError(f"map snapshot header: {f.name} has an unsupported type")
+    return MapConfig(**values)
 
 
 def _is_int(value) -> bool:
@@ -177,7 +183,6 @@ def _check_consistent(arrays: dict, vmap) -> None:
     """Shapes agree, slabs are strictly increasing x within the store's range and partition
     the voxels, keys are strictly increasing within each slab (the store's sorted invariant),
     observation counts >= 1, float32 log-probabilities finite."""
-    from matmap.mapper.voxel_store import X_OFFSET
     m = arrays["yz"].shape[0]
     s = arrays["slab_x"].shape[0]
     ok = (arrays["yz"].ndim == 1 and arrays["slab_x"].ndim == 1
@@ -200,50 +205,11 @@ def _check_consistent(arrays: dict, vmap) -> None:
             raise SnapshotError("map snapshot log-probabilities contain NaN or inf")
 
 
-def read_bounded(path: str | Path, max_bytes: int | None, what: str = "map snapshot") -> bytes:
-    """The bytes of a regular file, refusing (SnapshotError) before reading when it is larger
-    than max_bytes, and refusing symlinks (O_NOFOLLOW: a planted link cannot pull a file from
-    outside the folder). The size comes from fstat of the opened file, so it cannot change
-    between the check and the read; at most max_bytes + 1 bytes are ever read."""
+def save_map(vmap: SemanticVoxelMap, path: str | Path) -> None:
+    """The snapshot, written atomically (mapper.io.write_atomic)."""
     path = Path(path)
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
-    except FileNotFoundError:
-        raise SnapshotError(f"{what} {path} does not exist") from None
-    except OSError as exc:
-        if exc.errno == errno.ELOOP:
-            raise SnapshotError(f"{what} {path} is a symbolic link; refused") from None
-        raise
-    with os.fdopen(fd, "rb") as handle:
-        info = os.fstat(handle.fileno())
-        if not stat.S_ISREG(info.st_mode):
-            raise SnapshotError(f"{what} {path} is not a regular file")
-        if max_bytes is not None and info.st_size > max_bytes:
-            raise SnapshotError(f"{what} {path.name} is {info.st_size} bytes, over the {max_bytes}-byte limit; "
-                                f"not read")
-        data = handle.read() if max_bytes is None else handle.read(max_bytes + 1)
-    if max_bytes is not None and len(data) > max_bytes:
-        raise SnapshotError(f"{what} {path.name} grew past the {max_bytes}-byte limit while read")
-    return data
-
-
-def save_map(vmap, path: str | Path) -> None:
-    path = Path(path)
-    data = map_to_bytes(vmap)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    write_atomic(path, map_to_bytes(vmap))
 
 
 def load_map(path: str | Path, *, max_bytes: int | None = None, max_voxels: int | None = None):

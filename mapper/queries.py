@@ -30,7 +30,7 @@ import numpy as np
 
 from matmap.mapper.errors import BadArgumentError
 from matmap.mapper.regions import REGION_TYPES, Box, Point, Region
-from matmap.mapper.voxel_store import EXTENT_VOXELS
+from matmap.mapper.keys import EXTENT_VOXELS
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from matmap.mapper.classes import palette_array
 from matmap.mapper.geometry import Intrinsics, check_pose
 
 
@@ -119,7 +120,6 @@ class DenseGeometry:
 
     def triangle_mesh(self, semantic_map=None, palette=None):
         """(vertices float32 [V,3], triangles int32 [T,3], colors uint8 [V,3], labels uint8 [V])."""
-        from matmap.mapper.ply import palette_array
         if self.blocks == 0:  # nothing fused yet (Open3D raises on an empty grid): an empty mesh
             return (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.uint8),
                     np.zeros(0, np.uint8))
@@ -139,9 +139,3 @@ class DenseGeometry:
                 colors[hit] = pal[arr.labels]
                 colors[~hit] = 160
         return v, tri, colors, labels
-
-    def export_mesh_ply(self, path: str | Path, semantic_map=None, palette=None) -> int:
-        """Write the mesh (coloured by material when semantic_map is given); returns triangles."""
-        from matmap.mapper.ply import write_mesh_ply
-        v, tri, colors, labels = self.triangle_mesh(semantic_map, palette)
-        return write_mesh_ply(path, v, tri, colors, labels)

@@ -18,11 +18,11 @@ numpy/scipy reference path below (backend='numpy'); both build the same map.
 """
 from __future__ import annotations
 
+import copy
 import os
 import time
 from dataclasses import dataclass
 from functools import lru_cache
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -37,8 +37,8 @@ from matmap.mapper.geometry import (Intrinsics, check_pixel_selection, check_pos
                              valid_pixels)
 from matmap.mapper.queries import RegionAnswer
 from matmap.mapper.regions import Box, OrientedBox, Point, Region, Sphere
-from matmap.mapper.voxel_store import (COORD_MAX, COORD_MIN, COUNT_MAX, EXTENT_VOXELS, X_OFFSET, VoxelStore, keys_to_coords,
-                                sort_keys)
+from matmap.mapper.keys import COORD_MAX, COORD_MIN, EXTENT_VOXELS, X_OFFSET, keys_to_coords, sort_keys
+from matmap.mapper.voxel_store import COUNT_MAX, VoxelStore
 
 BACKENDS = ("numba", "numpy")
 _NO_COLOR = np.zeros(0, np.uint8)
@@ -94,14 +94,14 @@ def _max_ray_norm(k: Intrinsics) -> float:
 
 
 def world_voxel_keys(cols: list[np.ndarray], pose: np.ndarray | None, voxel_size_m: float) -> np.ndarray:
-    """Sort keys (see voxel_store.sort_keys) of the voxels floor(T p / voxel_size), int64 [N];
+    """Sort keys (see keys.sort_keys) of the voxels floor(T p / voxel_size), int64 [N];
     cols = the X, Y, Z float32 columns of the points (camera frame, or world if pose is None)."""
     return _world_voxel_keys(cols, pose, voxel_size_m)
 
 
 def _world_voxel_keys(cols: list[np.ndarray], pose: np.ndarray | None, voxel_size_m: float,
                       max_radius_m: float | None = None) -> np.ndarray:
-    """Sort keys (see voxel_store.sort_keys) of the voxels floor(T p / voxel_size), int64 [N];
+    """Sort keys (see keys.sort_keys) of the voxels floor(T p / voxel_size), int64 [N];
     cols = the X, Y, Z float32 columns of the points (camera frame, or world if pose is None).
 
     Written per component on contiguous columns: numpy's thin [N,3] @ [3,3] matmul goes
@@ -234,7 +234,7 @@ class SemanticVoxelMap:
     @property
     def extent_m(self) -> np.ndarray:
         """Half extents (m) per axis x, y, z: the map holds points with |p_i| < extent_m[i]
-        (voxel_store.EXTENT_VOXELS x voxel size: +-655 m on y and z at 2 cm)."""
+        (keys.EXTENT_VOXELS x voxel size: +-655 m on y and z at 2 cm)."""
         return np.asarray(EXTENT_VOXELS, np.float64) * self.voxel_size_m
 
     def camera_reach_m(self, intrinsics: Intrinsics, max_depth: float) -> float:
@@ -509,29 +509,9 @@ class SemanticVoxelMap:
     def query_point(self, xyz, **filters) -> RegionAnswer:
         return queries.query(self, Point(xyz), **filters)
 
-    # ------------------------------------------------------------------ persistence
-    def to_bytes(self) -> bytes:
-        from matmap.mapper import persistence
-        return persistence.map_to_bytes(self)
-
-    @classmethod
-    def from_bytes(cls, data: bytes) -> "SemanticVoxelMap":
-        from matmap.mapper import persistence
-        return persistence.map_from_bytes(data)
-
-    def save(self, path: str | Path) -> None:
-        from matmap.mapper import persistence
-        persistence.save_map(self, path)
-
-    @classmethod
-    def load(cls, path: str | Path) -> "SemanticVoxelMap":
-        from matmap.mapper import persistence
-        return persistence.load_map(path)
-
-    def export_ply(self, path: str | Path, *, color_by: str = "material", min_observations: int = 1,
-                   palette=None) -> int:
-        """Write a binary PLY point cloud (x, y, z, red, green, blue, label, confidence,
-        observations, rgb_red/green/blue); returns the number of points."""
-        from matmap.mapper import ply
-        return ply.export_map_ply(self, path, color_by=color_by, min_observations=min_observations,
-                                  palette=palette)
+    def copy(self) -> "SemanticVoxelMap":
+        """A copy whose store arrays are its own (the service copies under the session lock and
+        encodes an export from the copy after releasing it)."""
+        clone = copy.copy(self)
+        clone.store = self.store.copy()
+        return clone

@@ -19,42 +19,11 @@ from __future__ import annotations
 import numpy as np
 
 from matmap.mapper.errors import OutOfRangeError
+from matmap.mapper.keys import (COORD_MAX, COORD_MIN, EXTENT_VOXELS, X_OFFSET, YZ_BITS,  # noqa: F401 (re-exported
+                                YZ_OFFSET, decode_yz, encode_yz, sort_keys)            # until kernels uses keys)
 
-YZ_BITS = 16
-YZ_OFFSET = 1 << (YZ_BITS - 1)  # y, z stored as unsigned offsets
-COORD_MIN, COORD_MAX = -YZ_OFFSET, YZ_OFFSET - 1
 BLOCK_SHIFT = 3  # 8x8x8-voxel blocks, for MapStats.blocks
 COUNT_MAX = np.iinfo(np.uint8).max  # observation counts saturate at 255
-
-
-def encode_yz(y: np.ndarray, z: np.ndarray) -> np.ndarray:
-    return ((y.astype(np.int64) + YZ_OFFSET) << YZ_BITS | (z.astype(np.int64) + YZ_OFFSET)).astype(np.uint32)
-
-
-def decode_yz(yz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    yz = yz.astype(np.int64)
-    return (yz >> YZ_BITS) - YZ_OFFSET, (yz & ((1 << YZ_BITS) - 1)) - YZ_OFFSET
-
-
-X_OFFSET = 1 << 30
-# The map's extent: voxel indices i with -EXTENT_VOXELS[a] <= i < EXTENT_VOXELS[a] on axis a
-# (x, y, z), i.e. |coordinate| < EXTENT_VOXELS[a] x voxel size. y and z are 16-bit in the
-# store (COORD_MIN..COORD_MAX); x is int32 there (+-X_OFFSET), but a point's voxel is computed
-# in float32, which still resolves half a voxel only up to 2^22 voxels (84 km at 2 cm).
-EXTENT_VOXELS = (1 << 22, COORD_MAX, COORD_MAX)
-
-
-def sort_keys(xyz: np.ndarray) -> np.ndarray:
-    """Packed int64 key ordering voxels by (x, y, z); used to sort a frame's voxels."""
-    x = xyz[:, 0].astype(np.int64) + X_OFFSET
-    return (x << 32) | encode_yz(xyz[:, 1], xyz[:, 2]).astype(np.int64)
-
-
-def keys_to_coords(keys: np.ndarray) -> np.ndarray:
-    """Inverse of sort_keys: int32 [N,3]."""
-    keys = np.asarray(keys, np.int64)
-    y, z = decode_yz(keys & 0xFFFFFFFF)
-    return np.stack([(keys >> 32) - X_OFFSET, y, z], axis=1).astype(np.int32)
 
 
 def insert_rows(old: np.ndarray, pos: np.ndarray, new: np.ndarray) -> np.ndarray:
@@ -82,6 +51,12 @@ class VoxelStore:
 
     def __len__(self) -> int:
         return int(self.yz.size)
+
+    def copy(self) -> "VoxelStore":
+        """A deep copy (every array copied)."""
+        clone = VoxelStore.__new__(VoxelStore)
+        clone.__dict__.update({k: v.copy() if isinstance(v, np.ndarray) else v for k, v in vars(self).items()})
+        return clone
 
     @property
     def nbytes(self) -> int:

@@ -9,7 +9,7 @@
   MemoryLedger until it closes), both checked before the map is built;
 * a per-session lock makes frames of one session integrate one at a time, in order;
 * idle sessions older than `session_ttl_s` are snapshotted (if configured) and evicted;
-* snapshots are `<snapshot_dir>/<snapshot_id>.map` (the mapper's `to_bytes()`) plus a
+* snapshots are `<snapshot_dir>/<snapshot_id>.map` (mapper.persistence.map_to_bytes) plus a
   `.json` side file (owner, config, counters, sha256), written atomically (tmp + rename);
 * fleet mode (`fleet=FleetSettings`, service.handoff): sessions hold leases with fencing
   epochs on the shared folder, are written behind, and `get_or_load` takes over a session
@@ -370,7 +370,8 @@ class SessionManager:
             raise Unavailable(f"session_id {session.session_id}: moved to another replica; retry")
         snapshot_id = new_id()
         snapshots.make_dirs(self.snapshot_dir)
-        data = session.voxel_map.to_bytes()
+        from matmap.mapper.persistence import map_to_bytes
+        data = map_to_bytes(session.voxel_map)
         sha = hashlib.sha256(data).hexdigest()
         meta = {
             "snapshot_id": snapshot_id, "session_id": session.session_id, "owner": session.owner,

@@ -26,9 +26,7 @@ import errno
 import hashlib
 import json
 import logging
-import os
 import re
-import secrets
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +36,9 @@ import numpy as np
 from google.protobuf import json_format
 
 from matmap.mapper.errors import SnapshotError
-from matmap.mapper.persistence import read_bounded
+from matmap.mapper.io import fsync_dir as _fsync_dir  # noqa: F401 (service.lease uses it)
+from matmap.mapper.io import read_bounded, write_file_synced
+from matmap.mapper.io import write_atomic as _write_atomic
 from matmap.v1 import mapping_pb2
 from matmap.service.errors import FailedPrecondition, MatmapError, NotFound, Unavailable
 
@@ -86,40 +86,17 @@ def make_dirs(path: Path, what: str = "save") -> None:
 
 
 def write_atomic(path: Path, data: bytes, what: str = "save") -> None:
-    """tmp file in the same folder, fsync, rename over `path`, fsync the folder: a crash leaves
-    the old file or the new one, never a torn one (at most a `.<name>.*.tmp` leftover)."""
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    """mapper.io.write_atomic (tmp file, fsync, rename, fsync the folder: a crash leaves the old
+    file or the new one, never a torn one); storage failures become service errors here."""
     try:
-        _write_file(tmp, data)
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
+        _write_atomic(path, data, write_file=lambda tmp, payload: _write_file(tmp, payload))
     except OSError as exc:
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:
-            pass
         raise storage_error(exc, what) from exc
 
 
 def _write_file(tmp: Path, data: bytes) -> None:
-    """Write and fsync one file (its own function: the fault-injection tests replace it)."""
-    with tmp.open("wb") as handle:
-        handle.write(data)
-        handle.flush()
-        os.fsync(handle.fileno())
-
-
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass  # some file systems cannot fsync a directory; the rename is still atomic
-    finally:
-        os.close(fd)
+    """Write and fsync one file (its own name here: the fault-injection tests replace it)."""
+    write_file_synced(tmp, data)
 
 
 def clean_temp_files(folder: Path, older_than_s: float = STALE_TMP_S) -> list[Path]:

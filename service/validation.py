@@ -15,7 +15,7 @@ from matmap.mapper import geometry
 from matmap.mapper.geometry import ROTATION_TOLERANCE  # noqa: F401 (the one tolerance, shared with the mapper)
 from matmap.mapper.queries import check_filters
 from matmap.mapper.regions import Box, OrientedBox, Point, Region, Sphere
-from matmap.mapper.voxel_store import EXTENT_VOXELS
+from matmap.mapper.keys import EXTENT_VOXELS
 from matmap.v1 import mapping_pb2, segmentation_pb2, types_pb2
 from matmap.service.errors import InvalidArgument
 

@@ -254,7 +254,7 @@ def test_sorted_key_search_agrees_with_the_store(chunks):
     """_find_sorted (chunks of _find_range: slab cached, yz search from the previous key)
     gives VoxelStore.find's index and insert position for present keys, absent keys in
     present slabs, and keys in absent slabs before, between and after the stored ones."""
-    from matmap.mapper.voxel_store import sort_keys
+    from matmap.mapper.keys import sort_keys
     rng = np.random.default_rng(5)
     m = SemanticVoxelMap(("a", "b"), 0.1, backend="numpy")
     pts = rng.integers(-40, 40, (3000, 3)).astype(np.float32) * 0.1 + 0.05

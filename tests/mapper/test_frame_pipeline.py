@@ -38,7 +38,10 @@ def test_client_poses_fuse_every_frame_with_tsdf_and_counts(scene, small_k, tmp_
     assert np.mean(v.labels == scene.surface_labels(v.centers)) > 0.9
     metal = next(o for o in scene.objects if o.name == "metal box")
     assert m.query_aabb(metal.aabb_min - 0.02, metal.aabb_max + 0.02).dominant_class == class_index("metal")
-    n_tri = pipe.tsdf.export_mesh_ply(tmp_path / "mesh.ply", m)
+    from matmap.mapper.io import material_mesh_ply
+    mesh_bytes = material_mesh_ply(pipe.tsdf, m)
+    (tmp_path / "mesh.ply").write_bytes(mesh_bytes)
+    n_tri = int(mesh_bytes.split(b"element face ")[1].split(b"\n")[0])
     import open3d as o3d
     assert n_tri > 1000 and len(o3d.io.read_triangle_mesh(str(tmp_path / "mesh.ply")).triangles) == n_tri
     png = render_map_png(m, tmp_path / "view.png", width=320, height=240)

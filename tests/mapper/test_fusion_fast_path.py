@@ -8,7 +8,7 @@ from matmap.mapper.fusion import (LogCodec, _sorted_segments, _stable_argsort, a
                            aggregate_frame_planes, measurement_log_likelihood)
 from matmap.mapper.geometry import Intrinsics, valid_pixels
 from matmap.mapper.voxel_map import SemanticVoxelMap, camera_columns, world_voxel_keys
-from matmap.mapper.voxel_store import keys_to_coords, sort_keys
+from matmap.mapper.keys import keys_to_coords, sort_keys
 from mapper_test_frames import C, random_frame
 
 NAMES = [f"c{i}" for i in range(C)]

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from matmap.mapper.classes import MINC_CLASSES
-from matmap.mapper.persistence import MAGIC, SnapshotError
+from matmap.mapper.io import write_points_ply
+from matmap.mapper.persistence import MAGIC, SnapshotError, load_map, map_from_bytes, map_to_bytes, save_map
 from matmap.mapper.voxel_map import SemanticVoxelMap
 
 
@@ -24,9 +25,9 @@ def filled_map(request):
 
 def test_round_trip_is_exact(filled_map, tmp_path):
     path = tmp_path / "maps" / "a.map"
-    filled_map.save(path)
+    save_map(filled_map, path)
     assert [p.name for p in path.parent.iterdir()] == ["a.map"]  # no temp file left behind
-    loaded = SemanticVoxelMap.load(path)
+    loaded = load_map(path)
     for name in ("slab_x", "slab_start", "yz", "logp", "color", "count", "block_keys", "block_count"):
         a, b = getattr(filled_map.store, name), getattr(loaded.store, name)
         assert a.dtype == b.dtype and np.array_equal(a, b), name
@@ -36,49 +37,49 @@ def test_round_trip_is_exact(filled_map, tmp_path):
     q1 = filled_map.query_sphere([0, 0, 0], 1.0)
     q2 = loaded.query_sphere([0, 0, 0], 1.0)
     assert q1 == q2
-    assert SemanticVoxelMap.from_bytes(filled_map.to_bytes()).to_bytes() == filled_map.to_bytes()
+    assert map_to_bytes(map_from_bytes(map_to_bytes(filled_map))) == map_to_bytes(filled_map)
     # a loaded map keeps fusing like the original
     pts = np.array([[0.1, 0.1, 0.1]])
     pr = np.full((1, 23), 1 / 23, np.float32)
     filled_map.integrate_points(pts, pr)
     loaded.integrate_points(pts, pr)
-    assert filled_map.to_bytes() == loaded.to_bytes()
+    assert map_to_bytes(filled_map) == map_to_bytes(loaded)
 
 
 def test_corrupt_truncated_foreign_and_newer_files_are_rejected(filled_map, tmp_path):
-    data = bytearray(filled_map.to_bytes())
+    data = bytearray(map_to_bytes(filled_map))
     flipped = bytearray(data)
     flipped[len(flipped) // 2] ^= 0xFF
     with pytest.raises(SnapshotError, match="checksum"):
-        SemanticVoxelMap.from_bytes(bytes(flipped))
+        map_from_bytes(bytes(flipped))
     with pytest.raises(SnapshotError, match="truncated|checksum"):
-        SemanticVoxelMap.from_bytes(bytes(data[: len(data) - 100]))
+        map_from_bytes(bytes(data[: len(data) - 100]))
     with pytest.raises(SnapshotError, match="not a matmap"):
-        SemanticVoxelMap.from_bytes(b"PK\x03\x04 a zip file, not a map")
+        map_from_bytes(b"PK\x03\x04 a zip file, not a map")
     newer = bytearray(data)
     struct.pack_into("<I", newer, len(MAGIC), 99)
     with pytest.raises(SnapshotError, match="newer"):
-        SemanticVoxelMap.from_bytes(bytes(newer))
+        map_from_bytes(bytes(newer))
     bad = tmp_path / "bad.map"
     bad.write_bytes(bytes(flipped))
     with pytest.raises(SnapshotError, match="bad.map"):
-        SemanticVoxelMap.load(bad)
+        load_map(bad)
     with pytest.raises(SnapshotError, match="does not exist"):
-        SemanticVoxelMap.load(tmp_path / "missing.map")
+        load_map(tmp_path / "missing.map")
 
 
 def test_failed_save_keeps_previous_snapshot(filled_map, tmp_path, monkeypatch):
     path = tmp_path / "a.map"
-    filled_map.save(path)
+    save_map(filled_map, path)
     before = path.read_bytes()
-    import matmap.mapper.persistence as persistence
+    import matmap.mapper.io as mapper_io
 
     def boom(*a, **k):
         raise OSError("disk full")
-    monkeypatch.setattr(persistence.os, "fsync", boom)
+    monkeypatch.setattr(mapper_io.os, "fsync", boom)
     filled_map.integrate_points(np.array([[9.0, 9.0, 9.0]]), np.full((1, 23), 1 / 23, np.float32))
     with pytest.raises(OSError, match="disk full"):
-        filled_map.save(path)
+        save_map(filled_map, path)
     assert path.read_bytes() == before
     assert [p.name for p in tmp_path.iterdir()] == ["a.map"]
 
@@ -86,7 +87,7 @@ def test_failed_save_keeps_previous_snapshot(filled_map, tmp_path, monkeypatch):
 def test_export_ply_has_label_confidence_and_colour(filled_map, tmp_path):
     import open3d as o3d
     path = tmp_path / "map.ply"
-    n = filled_map.export_ply(path)
+    n = write_points_ply(filled_map, path)
     assert n == len(filled_map)
     pc = o3d.t.io.read_point_cloud(str(path))
     assert pc.point.positions.shape[0] == n

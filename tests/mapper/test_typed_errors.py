@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 
 from matmap.mapper import persistence
+from matmap.mapper.io import read_bounded
+from matmap.mapper.persistence import load_map, map_from_bytes, map_to_bytes, save_map
 from matmap.mapper.errors import BadGeometryError, MapperError, OutOfRangeError, SnapshotError
 from matmap.mapper.geometry import ROTATION_TOLERANCE, Intrinsics, check_pose, check_rotation, max_ray_norm, ray_table
 from matmap.mapper.voxel_map import SemanticVoxelMap
-from matmap.mapper.voxel_store import EXTENT_VOXELS
+from matmap.mapper.keys import EXTENT_VOXELS
 
 NAMES = ["wood", "metal", "glass"]
 K = Intrinsics(40, 30, 30.0, 30.0, 19.5, 14.5)
@@ -188,30 +190,30 @@ def zero_first_count(header, payload):
     ("zero observations", None, zero_first_count, "0 observations"),
 ])
 def test_every_header_field_is_checked_against_the_data(name, header_edit, payload_edit, message):
-    data = rewrite(small_map().to_bytes(), header_edit, payload_edit)
+    data = rewrite(map_to_bytes(small_map()), header_edit, payload_edit)
     with pytest.raises(SnapshotError, match=message):
-        SemanticVoxelMap.from_bytes(data)
+        map_from_bytes(data)
 
 
 def test_a_header_nested_past_the_parsers_stack_is_a_snapshot_error():
     hdr = ("[" * 5000 + "]" * 5000).encode()   # was a RecursionError (INTERNAL at the service)
     body = persistence.MAGIC + struct.pack("<II", 1, len(hdr)) + hdr
     with pytest.raises(SnapshotError, match="RecursionError"):
-        SemanticVoxelMap.from_bytes(body + hashlib.sha256(body).digest())
+        map_from_bytes(body + hashlib.sha256(body).digest())
 
 
 def test_the_readers_voxel_limit_and_a_round_trip_of_the_rewrite_helper():
     m = small_map()
-    assert SemanticVoxelMap.from_bytes(rewrite(m.to_bytes())).to_bytes() == m.to_bytes()  # helper is faithful
+    assert map_to_bytes(map_from_bytes(rewrite(map_to_bytes(m)))) == map_to_bytes(m)  # helper is faithful
     with pytest.raises(SnapshotError, match="this reader's limit"):
-        persistence.map_from_bytes(m.to_bytes(), max_voxels=len(m) - 1)
-    assert len(persistence.map_from_bytes(m.to_bytes(), max_voxels=len(m))) == len(m)
+        persistence.map_from_bytes(map_to_bytes(m), max_voxels=len(m) - 1)
+    assert len(persistence.map_from_bytes(map_to_bytes(m), max_voxels=len(m))) == len(m)
 
 
 def test_sizes_are_checked_before_reading_and_symlinks_refused(tmp_path):
     m = small_map()
     path = tmp_path / "a.map"
-    m.save(path)
+    save_map(m, path)
     size = path.stat().st_size
     with pytest.raises(SnapshotError, match=f"is {size} bytes, over the {size - 1}-byte limit; not read"):
         persistence.load_map(path, max_bytes=size - 1)
@@ -220,7 +222,7 @@ def test_sizes_are_checked_before_reading_and_symlinks_refused(tmp_path):
     with huge.open("wb") as handle:  # sparse: 1.5 GiB of apparent size, no disk
         handle.truncate(3 << 29)
     with pytest.raises(SnapshotError, match="not read"):
-        persistence.read_bounded(huge, 1 << 20)
+        read_bounded(huge, 1 << 20)
     link = tmp_path / "link.map"
     os.symlink(path, link)
     with pytest.raises(SnapshotError, match="symbolic link"):

@@ -5,7 +5,8 @@ import pytest
 from matmap.mapper.classes import MINC_CLASSES
 from matmap.mapper.geometry import Intrinsics
 from matmap.mapper.voxel_map import SemanticVoxelMap
-from matmap.mapper.voxel_store import VoxelStore, sort_keys
+from matmap.mapper.keys import sort_keys
+from matmap.mapper.voxel_store import VoxelStore
 
 NAMES = ["a", "b", "c"]
 
