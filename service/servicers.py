@@ -14,8 +14,6 @@ import json
 import logging
 import threading
 import time
-from collections import deque
-from concurrent import futures
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Callable, Optional
@@ -28,12 +26,14 @@ from matmap.v1 import segmentation_pb2, segmentation_pb2_grpc
 from matmap.service import admission, budgets, frames, streams, validation
 from matmap.service.auth import SESSION_HEADER
 from matmap.service.config import Settings
+from matmap.service import model_ref
 from matmap.service.errors import abort as abort_with_details
 from matmap.service.errors import (Cancelled, DeadlineExceeded, FailedPrecondition, InvalidArgument, MatmapError,
                             domain_error,
                             Unavailable, status_of)
 from matmap.service.inference import SegmenterEngine, SegmentResult
 from matmap.service.limiter import Limiter
+from matmap.service.ordered_window import InOrderWindow
 from matmap.service.metrics import Metrics
 from matmap.service.sessions import SessionManager
 
@@ -122,7 +122,9 @@ def _rpc(name: str) -> Callable:
                 self.state.metrics.requests.labels(name).inc()
                 try:
                     with quota(self, context):
-                        yield from method(self, request, context)
+                        for message in method(self, request, context):
+                            model_ref.stamp(message, self.state.engine)  # the model id in every response
+                            yield message
                 except GeneratorExit:  # grpc stopped reading: the client went away mid-stream
                     finish(self, context, t0, streams.gone(context) or Cancelled("the client stopped reading"),
                            abort=False, stream=True)
@@ -147,6 +149,7 @@ def _rpc(name: str) -> Callable:
                 finish(self, context, t0, exc, stream=stream, session=session)
                 return None
             finish(self, context, t0, None, stream=stream, session=session)
+            model_ref.stamp(response, self.state.engine)  # the model id in every response (issue 15)
             return response
         return wrapper
     return decorate
@@ -230,31 +233,25 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
         # In order, with a window of stream_frames_in_flight() requests in flight (each holding
         # its own admission slot, each on the engine's stream sessions): the next request is read
         # only when fewer are pending, so HTTP/2 flow control pushes back on a fast sender.
-        pending: deque = deque()
         window = self.state.settings.stream_frames_in_flight()
 
         def result(item):
-            index, request, future = item
+            (index, request), future = item
             try:
                 return future.result()
             except MatmapError as exc:
                 exc.message = f"message {index} (sequence {request.sequence}): {exc.message}"
                 raise
 
-        with futures.ThreadPoolExecutor(window, thread_name_prefix="matmap-segstream") as pool:
-            try:
-                requests = streams.timed_requests(request_iterator, context, self.state.settings.stream_read_timeout_s)
-                for index, request in enumerate(requests):
-                    pending.append((index, request, pool.submit(
-                        self._segment, request, context, field_prefix=f"requests[{index}].", wait_beyond_queue=True,
-                        stream=window > 1)))
-                    if len(pending) >= window:
-                        yield result(pending.popleft())
-                while pending:
-                    yield result(pending.popleft())
-            finally:
-                for _, _, future in pending:
-                    future.cancel()
+        with InOrderWindow(window, threads=window, name="matmap-segstream") as pending:
+            requests = streams.timed_requests(request_iterator, context, self.state.settings.stream_read_timeout_s)
+            for index, request in enumerate(requests):
+                pending.submit((index, request), self._segment, request, context, field_prefix=f"requests[{index}].",
+                               wait_beyond_queue=True, stream=window > 1)
+                if pending.full():
+                    yield result(pending.pop())
+            for item in pending.drain():
+                yield result(item)
 
     @_rpc("GetModelInfo")
     def GetModelInfo(self, request, context):
