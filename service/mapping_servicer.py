@@ -13,8 +13,6 @@ no longer active (client cancelled, deadline passed) is not fused; a frame with 
 from __future__ import annotations
 
 import time
-from collections import deque
-from concurrent import futures
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
@@ -29,6 +27,7 @@ from matmap.mapper.errors import OverBudgetError
 from matmap.mapper.frame_pipeline import FrameResult, Tracking
 from matmap.mapper.regions import voxel_bound
 from matmap.service.inference import SegmentResult
+from matmap.service.ordered_window import InOrderWindow
 from matmap.service.servicers import (SegmentationServicer, ServiceState, _check_deadline, _rpc, _time_remaining,
                                _timings)
 from matmap.service.sessions import Session, valid_requested_id
@@ -233,10 +232,9 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         summary = mapping_pb2.IntegrateFramesSummary()
         limit = self.state.settings.max_stream_frames
         window = self.state.settings.stream_frames_in_flight()
-        pending: deque = deque()  # (index, request, prepared, timings, t0, future of _segment_in_slot)
 
         def finish(item) -> None:
-            index, request, prepared, timings, t0, future = item
+            (index, request, prepared, timings, t0), future = item
             try:
                 if future is None:  # a retry of a processed frame (found by _prepare)
                     response = prepared.duplicate
@@ -252,38 +250,36 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             response.ClearField("labels")  # label maps would overflow one message; use IntegrateFrame
             summary.responses.append(response)
 
-        with futures.ThreadPoolExecutor(window, thread_name_prefix="matmap-stream") as pool:
+        # fuse the oldest while the others segment (a window of 1 still reads one frame ahead)
+        with InOrderWindow(max(2, window), threads=window, name="matmap-stream") as pending:
+            requests = streams.timed_requests(request_iterator, context, self.state.settings.stream_read_timeout_s)
             try:
-                requests = streams.timed_requests(request_iterator, context, self.state.settings.stream_read_timeout_s)
-                try:
-                    for index, request in enumerate(requests):
-                        if index >= limit:
-                            raise ResourceExhausted(f"more than {limit} frames in one IntegrateFrames call "
-                                                    "(max_stream_frames, MATMAP_MAX_STREAM_FRAMES); open a new stream")
-                        t0 = time.perf_counter()
-                        timings: dict[str, float] = {}
-                        try:
-                            prepared = self._prepare(request, context, f"requests[{index}].")
-                        except DOMAIN_ERRORS as exc:
-                            while pending:  # the frames before a refused one still count
-                                finish(pending.popleft())
-                            raise self._stream_error(exc, index, request, summary) from None
-                        future = None if prepared.duplicate is not None else \
-                            pool.submit(self._segment_in_slot, prepared, context, timings, window > 1)
-                        pending.append((index, request, prepared, timings, t0, future))
-                        if len(pending) >= max(2, window):  # fuse the oldest while the others segment
-                            finish(pending.popleft())
-                except streams.StreamIdle as exc:  # the frames received before it went quiet still count
-                    while pending:
-                        finish(pending.popleft())
-                    exc.message = f"{summary.frames_integrated} earlier frames stay integrated: {exc.message}"
-                    raise
-                while pending:
-                    finish(pending.popleft())
-            finally:
-                for item in pending:  # let running segmentations end before the pool closes
-                    if item[-1] is not None:
-                        item[-1].cancel()
+                for index, request in enumerate(requests):
+                    if index >= limit:
+                        raise ResourceExhausted(f"more than {limit} frames in one IntegrateFrames call "
+                                                "(max_stream_frames, MATMAP_MAX_STREAM_FRAMES); open a new stream")
+                    t0 = time.perf_counter()
+                    timings: dict[str, float] = {}
+                    try:
+                        prepared = self._prepare(request, context, f"requests[{index}].")
+                    except DOMAIN_ERRORS as exc:
+                        for item in pending.drain():  # the frames before a refused one still count
+                            finish(item)
+                        raise self._stream_error(exc, index, request, summary) from None
+                    tag = (index, request, prepared, timings, t0)
+                    if prepared.duplicate is not None:  # a retry of a processed frame: nothing to run
+                        pending.submit(tag)
+                    else:
+                        pending.submit(tag, self._segment_in_slot, prepared, context, timings, window > 1)
+                    if pending.full():
+                        finish(pending.pop())
+            except streams.StreamIdle as exc:  # the frames received before it went quiet still count
+                for item in pending.drain():
+                    finish(item)
+                exc.message = f"{summary.frames_integrated} earlier frames stay integrated: {exc.message}"
+                raise
+            for item in pending.drain():
+                finish(item)
         self._refresh_gauges()
         return summary
 
