@@ -4,9 +4,10 @@ Why: the mapper back-projects with a pinhole model; a camera with radial/tangent
 (ROS CameraInfo distortion_model plumb_bob = k1 k2 p1 p2 k3, rational_polynomial = k1 k2 p1 p2
 k3 k4 k5 k6) puts points at the wrong place near the image borders unless the images are
 rectified first. The rectified image has the same size and the same K (newCameraMatrix = K),
-so the session's intrinsics stay what the client sent. Depth is remapped with nearest-neighbour
-interpolation (interpolating across an edge would invent depths between surfaces); pixels that
-map from outside the image become 0 (invalid). The remap tables are computed once per camera.
+so the session's intrinsics stay what the client sent. Depth is remapped edge-aware (bilinear on
+smooth surfaces, nearest-neighbour across depth edges and next to invalid pixels: interpolating
+across an edge would invent depths between surfaces); pixels that map from outside the image
+become 0 (invalid). The remap tables are computed once per camera.
 """
 from __future__ import annotations
 
@@ -71,13 +72,27 @@ def rectify_color(rgb: np.ndarray, K: np.ndarray, d: Distortion | None) -> np.nd
     return cv2.remap(rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
+# linear depth is used where its four taps are valid and agree with the nearest one within this
+# fraction of the depth (a smooth surface); across a depth edge the nearest tap is kept
+EDGE_RELATIVE = 0.02
+
+
 def rectify_depth(depth_m: np.ndarray, K: np.ndarray, d: Distortion | None) -> np.ndarray:
-    """Depth (float32 metres, 0 invalid) as the pinhole camera K would see it (nearest; outside = 0)."""
+    """Depth (float32 metres, 0 invalid) as the pinhole camera K would see it; outside = 0.
+
+    Edge-aware: bilinear on smooth surfaces (nearest-neighbour alone moves every depth by up to
+    half a pixel's slope), the nearest tap across depth edges and next to invalid pixels, so no
+    depth between two surfaces is invented."""
     if d is None:
         return depth_m
     map_x, map_y = _table(K, depth_m.shape[:2], d)
-    return cv2.remap(np.ascontiguousarray(depth_m, np.float32), map_x, map_y, cv2.INTER_NEAREST,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    depth = np.ascontiguousarray(depth_m, np.float32)
+    nearest = cv2.remap(depth, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    linear = cv2.remap(depth, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    valid = cv2.remap((depth > 0).astype(np.float32), map_x, map_y, cv2.INTER_LINEAR,
+                      borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    smooth = (valid >= 1.0 - 1e-6) & (np.abs(linear - nearest) <= EDGE_RELATIVE * nearest)
+    return np.where(smooth, linear, nearest).astype(np.float32)
 
 
 def distort_points_image(rgb_or_depth: np.ndarray, K: np.ndarray, d: Distortion, *, nearest: bool) -> np.ndarray:

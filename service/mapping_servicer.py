@@ -21,6 +21,7 @@ import numpy as np
 
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, types_pb2
 from matmap.service import auth, budgets, exports, frames, idempotency, streams, validation
+from matmap.service import camera_models, integrate_stream, map_bounds  # issue 15: distortion, per-frame stream, bounds
 from matmap.service.errors import (DOMAIN_ERRORS, Cancelled, DeadlineExceeded, FailedPrecondition, InvalidArgument,
                             MatmapError, ResourceExhausted, domain_error)
 from matmap.mapper.errors import OverBudgetError
@@ -136,6 +137,8 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                                       f"{prepared.depth_m.shape[1]}x{prepared.depth_m.shape[0]} does not match the "
                                       f"session intrinsics {k.width}x{k.height}")
             prepared.rgb = frames.decode_color(frame.color, f"{prefix}frame.color", max_pixels)
+            prepared.rgb, prepared.depth_m = camera_models.rectify(prepared.rgb, prepared.depth_m,
+                                                                   prepared.session.config.intrinsics)
 
     def _segment_frame(self, prepared: _PreparedFrame, context, timings: dict[str, float], *, stream: bool = False
                        ) -> SegmentResult:
@@ -196,6 +199,8 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             raise InvalidArgument("session_id", f"disagrees with the {auth.SESSION_HEADER} header")
         if not request.HasField("config"):
             raise InvalidArgument("config", "required")
+        camera_models.session_distortion(request.config.intrinsics)  # unknown model / coefficients refused
+        integrate_stream.check_cameras(request.config)
         s = self.state.settings
         config = validation.session_config(request.config, max_pixels=s.max_pixels,
                                            max_voxels_cap=s.default_max_voxels,
@@ -371,6 +376,18 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         self._refresh_gauges()
         return mapping_pb2.CloseSessionResponse(snapshot_id=snapshot)
 
+    @_rpc("GetSession")
+    def GetSession(self, request, context):
+        session = self._session(request.session_id, context)
+        with session.lock:
+            info = session.info()
+            map_bounds.fill(info.stats, session.voxel_map)
+        return mapping_pb2.GetSessionResponse(session=info)
+
+    @_rpc("IntegrateStream")
+    def IntegrateStream(self, request_iterator, context):
+        yield from integrate_stream.run(self, request_iterator, context)
+
     @_rpc("ListSessions")
     def ListSessions(self, request, context):
         sessions = self.state.require_sessions()
@@ -410,7 +427,7 @@ def region_response(answer: Any, with_voxels: bool, max_voxels: int = MAX_QUERY_
         dominant_class=int(answer.dominant_class) if answer.dominant_class is not None else 0,
         dominant_class_name=answer.dominant_class_name or "",
         dominant_confidence=float(answer.dominant_confidence or 0.0),
-        mean_entropy=float(answer.mean_entropy or 0.0))
+        mean_entropy=float(answer.mean_entropy or 0.0), empty=int(answer.voxel_count) == 0)
     for stat in answer.per_class:
         response.classes.add(class_index=int(stat.class_index), class_name=stat.class_name,
                              voxel_count=int(stat.voxel_count), volume_m3=float(stat.volume_m3),

@@ -26,6 +26,7 @@ from matmap.v1 import segmentation_pb2, segmentation_pb2_grpc
 from matmap.service import admission, budgets, frames, streams, validation
 from matmap.service.auth import SESSION_HEADER
 from matmap.service.config import Settings
+from matmap.service import model_ref
 from matmap.service.errors import abort as abort_with_details
 from matmap.service.errors import (Cancelled, DeadlineExceeded, FailedPrecondition, InvalidArgument, MatmapError,
                             domain_error,
@@ -121,7 +122,9 @@ def _rpc(name: str) -> Callable:
                 self.state.metrics.requests.labels(name).inc()
                 try:
                     with quota(self, context):
-                        yield from method(self, request, context)
+                        for message in method(self, request, context):
+                            model_ref.stamp(message, self.state.engine)  # the model id in every response
+                            yield message
                 except GeneratorExit:  # grpc stopped reading: the client went away mid-stream
                     finish(self, context, t0, streams.gone(context) or Cancelled("the client stopped reading"),
                            abort=False, stream=True)
@@ -146,6 +149,7 @@ def _rpc(name: str) -> Callable:
                 finish(self, context, t0, exc, stream=stream, session=session)
                 return None
             finish(self, context, t0, None, stream=stream, session=session)
+            model_ref.stamp(response, self.state.engine)  # the model id in every response (issue 15)
             return response
         return wrapper
     return decorate
