@@ -60,13 +60,17 @@ data:
                                 hash_policy:
                                   - header: {header_name: x-matmap-session}
                                     terminal: true
-                                # UNAVAILABLE comes from a replica that is shutting down before
-                                # it touched the request; the next host on the ring answers
-                                # NOT_FOUND for a session it does not hold, and the client
-                                # resumes it with LoadSession from the shared snapshots.
+                                # UNAVAILABLE comes from a replica that is shutting down, or that
+                                # no longer holds the session (handed over, lease lost) and did
+                                # not fuse the frame; retrying is safe (frames carry sequences).
+                                # With MATMAP_FLEET=1 the replica that gets a session it does not
+                                # hold takes it over from the shared snapshots itself (lease +
+                                # fencing epoch, docs/fleet.md): no NOT_FOUND, no client resume.
+                                # Same behaviour as deploy/haproxy (tests/fleet runs that one).
                                 retry_policy:
                                   retry_on: "connect-failure,refused-stream,unavailable"
-                                  num_retries: 2
+                                  num_retries: 3
+                                  retry_back_off: {base_interval: 0.1s, max_interval: 1s}
                                   retry_host_predicate:
                                     - name: envoy.retry_host_predicates.previous_hosts
                                       typed_config:
