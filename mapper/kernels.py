@@ -51,6 +51,7 @@ import numba
 import numpy as np
 from numba import njit, prange
 
+from matmap.mapper import kernel_cache
 from matmap.mapper.errors import OutOfRangeError
 from matmap.mapper.voxel_store import COORD_MIN, COORD_MAX, COUNT_MAX, X_OFFSET, YZ_BITS
 
@@ -68,6 +69,9 @@ if not numba.config.CACHE_DIR and not os.access(os.path.dirname(os.path.abspath(
     # not writable either, refuse to define cache=True functions at all
     import tempfile
     numba.config.CACHE_DIR = os.path.join(tempfile.gettempdir(), "matmap-numba-cache")
+
+# a new container: start from the kernel cache shipped in the image (mapper/kernel_cache.py)
+kernel_cache.seed(numba.config.CACHE_DIR)
 
 _LOCK = threading.Lock()
 THREADS_ENV = "MATMAP_MAPPER_THREADS"

@@ -101,6 +101,28 @@ def warn_if_insecure(settings: Settings) -> bool:
     return True
 
 
+class _Background:
+    """Run `fn` in a thread now; result() joins it and returns (or raises) what fn did."""
+
+    def __init__(self, fn: Callable[[], float]) -> None:
+        self._out: list = []
+        self._thread = threading.Thread(target=self._run, args=(fn,), name="matmap-mapper-warmup", daemon=True)
+        self._thread.start()
+
+    def _run(self, fn) -> None:
+        try:
+            self._out.append((True, fn()))
+        except BaseException as exc:  # noqa: BLE001 - re-raised in result()
+            self._out.append((False, exc))
+
+    def result(self) -> float:
+        self._thread.join()
+        ok, value = self._out[0]
+        if not ok:
+            raise value
+        return value
+
+
 class MatmapServer:
     def __init__(self, settings: Settings, *, engine_factory: Optional[EngineFactory] = None) -> None:
         self.settings = settings
@@ -192,14 +214,16 @@ class MatmapServer:
     def _load_model(self) -> None:
         t0 = time.perf_counter()
         try:
+            # the mapper's numba kernels: ~1-3 s from the (shipped) cache, ~40 s when they must
+            # compile; loaded beside the model (onnxruntime releases the GIL) so the first
+            # IntegrateFrame does not pay it (health stays NOT_SERVING meanwhile)
+            mapper = _Background(warm_mapper_kernels) if self.settings.warmup else None
             engine = self._engine_factory(self.settings)
-            rss_before_warmup = budgets.process_rss_bytes()
+            mapper_warm_s = mapper.result() if mapper is not None else 0.0
+            rss_before_warmup = budgets.process_rss_bytes()  # the ORT warm-up's own growth
             warm_s = engine.warmup((self.settings.working_width, self.settings.working_height)) \
                 if self.settings.warmup else 0.0
             warm_bytes = max(0, budgets.process_rss_bytes() - rss_before_warmup)
-            # the mapper's numba kernels: ~1 s from the cache, ~40 s when they must compile; done
-            # here so the first IntegrateFrame does not pay it (health stays NOT_SERVING meanwhile)
-            mapper_warm_s = warm_mapper_kernels() if self.settings.warmup else 0.0
         except Exception as exc:  # stays NOT_SERVING; GetModelInfo says why
             self.state.load_error = f"{type(exc).__name__}: {exc}"
             log.exception("model load failed", extra={"fields": {"model_dir": str(self.settings.model_dir)}})
