@@ -5,6 +5,8 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP_RUNTIME := $(VENV)/.stamp-runtime
 STAMP_DEV := $(VENV)/.stamp-dev
+# numba's compiled mapper kernels (in-tree cache of the editable install), rebuilt when they change
+STAMP_KERNELS := $(VENV)/.stamp-kernels
 # checkov pins old packaging/networkx that break pytest and scikit-image: it gets its own venv.
 TOOLS_VENV := .venv-tools
 STAMP_TOOLS := $(TOOLS_VENV)/.stamp-tools
@@ -24,9 +26,10 @@ sysdeps:
 	  else sudo apt-get update -qq && sudo apt-get install -y -qq libusb-1.0-0; fi; \
 	fi
 
-# Test-only system tools: the C++ client example (tests/cpp) and the HAProxy fleet (tests/fleet).
+# Test-only system tools: the C++ client example (tests/cpp), the HAProxy fleet (tests/fleet) and
+# promtool (package prometheus: tests/deploy/test_monitoring.py checks deploy/monitoring with it).
 # Without them those tests skip with the reason, so a failed install does not stop `make test`.
-TEST_DEBS := cmake g++ pkg-config libgrpc++-dev protobuf-compiler-grpc haproxy
+TEST_DEBS := cmake g++ pkg-config libgrpc++-dev protobuf-compiler-grpc haproxy prometheus
 sysdeps-test:
 	@missing=$$(for p in $(TEST_DEBS); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
 	if [ -n "$$missing" ]; then echo "installing" $$missing "(test tools)"; \
@@ -56,13 +59,20 @@ $(STAMP_TOOLS): deploy/requirements-tools.txt
 	$(TOOLS_VENV)/bin/pip install -q -r deploy/requirements-tools.txt
 	touch $@
 
-demo: sysdeps $(STAMP_RUNTIME)
+# Compile the mapper kernels once into numba's cache (~40 s), so no later command pays it silently;
+# the image does the same in its build (mapper/kernel_cache.py).
+$(STAMP_KERNELS): mapper/kernels.py | $(BIN)/python
+	@echo "compiling the mapper kernels into numba's cache (once, ~40 s)"
+	$(BIN)/python -c "from matmap.mapper.kernels import warm_up; print(f'mapper kernels ready in {warm_up():.1f} s')"
+	touch $@
+
+demo: sysdeps $(STAMP_RUNTIME) $(STAMP_KERNELS)
 	$(BIN)/matmap demo --out out/demo
 
 test: sysdeps sysdeps-test $(STAMP_DEV) $(STAMP_TOOLS)
 	$(BIN)/python -m pytest -q
 
-bench: sysdeps $(STAMP_DEV)
+bench: sysdeps $(STAMP_DEV) $(STAMP_KERNELS)
 	mkdir -p out/bench
 	$(BIN)/matmap bench all --json --out out/bench
 

@@ -29,6 +29,10 @@ COPY devkit devkit
 RUN /opt/matmap/venv/bin/pip install --no-deps --no-build-isolation ./client
 RUN /opt/matmap/venv/bin/pip install --no-deps --no-build-isolation .
 RUN /opt/matmap/venv/bin/pip check
+# The mapper's numba kernels, compiled once here into the venv (mapper/kernel_cache.py): a new
+# container copies them into its empty /tmp at start and is SERVING in seconds instead of after a
+# 36-52 s compile. NUMBA_CPU_NAME=generic (here and at run time): valid on any x86-64 host.
+RUN NUMBA_CPU_NAME=generic /opt/matmap/venv/bin/python -m matmap.mapper.kernel_cache build /opt/matmap/venv/numba-cache
 
 # ---------------------------------------------------------------------------------------------
 # runtime: slim Python + the shared libraries the wheels load: open3d links libusb, libudev,
@@ -52,8 +56,8 @@ RUN mkdir -p /var/lib/matmap/snapshots \
     && chown 10001:10001 /var/lib/matmap/snapshots
 
 # Everything the process writes goes to the snapshot volume or /tmp (an emptyDir/tmpfs when the
-# root filesystem is read-only); byte-code is precompiled by pip, caches point at /tmp (numba's compiled mapper kernels too:
-# the first frame after a start compiles them, the warm-up does it before SERVING).
+# root filesystem is read-only); byte-code is precompiled by pip, caches point at /tmp (numba's too: the kernels
+# built into the venv above are copied there at start, MATMAP_NUMBA_CACHE_SEED).
 # A container's loopback is unreachable from outside, so the image listens on all interfaces and
 # says so explicitly (MATMAP_ALLOW_INSECURE_REMOTE=1: the server logs 'insecure remote access'
 # while no MATMAP_AUTH_TOKENS / mTLS is configured; docs/security.md).
@@ -63,6 +67,8 @@ ENV PATH=/opt/matmap/venv/bin:${PATH} \
     HOME=/tmp \
     MPLCONFIGDIR=/tmp/matplotlib \
     NUMBA_CACHE_DIR=/tmp/numba \
+    NUMBA_CPU_NAME=generic \
+    MATMAP_NUMBA_CACHE_SEED=/opt/matmap/venv/numba-cache \
     MATMAP_HOST=0.0.0.0 \
     MATMAP_PORT=50051 \
     MATMAP_METRICS_HOST=0.0.0.0 \

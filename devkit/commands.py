@@ -133,7 +133,33 @@ def bench_map(
         _print_summary(result)
 
 
-BENCHES = ("model", "map", "service")
+def bench_startup(
+    json_out: bool = typer.Option(False, "--json", help="Print the results as JSON."),
+    out: Path = typer.Option(None, "--out", help="Write the JSON here (a file, or a folder -> bench_startup.json)."),
+    quick: bool = typer.Option(False, "--quick", help="One run of each kind."),
+    model_dir: Path = typer.Option(None, help="Model folder (default: the checkout's deploy/models/default)."),
+) -> None:
+    """Cold start to SERVING with a fresh numba cache dir: compiling vs the shipped kernel cache (target <= 10 s)."""
+    from matmap.devkit.bench_startup import run
+    from matmap.service.config import DEFAULT_MODEL_DIR
+    if model_dir is None and DEFAULT_MODEL_DIR is None:
+        raise typer.BadParameter("no default model outside a checkout: pass --model-dir", param_hint="--model-dir")
+    result = run(model_dir or DEFAULT_MODEL_DIR, repeats=1 if quick else 3, cold_repeats=1)
+    text = json.dumps(result, indent=2)
+    if out is not None:
+        path = out / "bench_startup.json" if (out.is_dir() or str(out).endswith("/")) else out
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text + "\n")
+    if json_out:
+        print(text)
+    else:
+        med = result["median_s"]
+        print(f"to SERVING: shipped kernel cache {med['shipped']:.2f} s, cold compile {med['cold']:.2f} s "
+              f"(ratio {result['shipped_over_cold']}; target <= {result['target_s']} s: "
+              f"{'met' if result['target_met'] else 'NOT met'}; load {result['load_avg_1m']})")
+
+
+BENCHES = ("model", "map", "service", "startup")
 
 
 def bench_all(
@@ -215,4 +241,5 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     app.command("export-bag")(bag_export.command)
     bench_app.command("service")(bench_service)
     bench_app.command("map")(bench_map)
+    bench_app.command("startup")(bench_startup)
     bench_app.command("all")(bench_all)

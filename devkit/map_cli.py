@@ -31,7 +31,8 @@ def loopback_server(model_dir: Optional[Path], snapshot_dir: Path, **overrides) 
     settings = Settings(host="127.0.0.1", port=0, metrics_port=0, model_dir=model_dir or DEFAULT_MODEL_DIR,
                         snapshot_dir=snapshot_dir, **overrides)
     server, port = create_server(settings)
-    server.start(load_in_background=False)
+    server.start(load_in_background=True)
+    _wait_loading(server)
     if not server.state.ready.is_set():
         server.stop()
         raise SystemExit(f"error: the model did not load: {server.state.load_error}")
@@ -39,6 +40,23 @@ def loopback_server(model_dir: Optional[Path], snapshot_dir: Path, **overrides) 
         yield f"127.0.0.1:{port}"
     finally:
         server.stop(grace_s=1.0)
+
+
+def _wait_loading(server) -> None:
+    """Say what the local server is doing from the first second (a cold mapper-kernel cache
+    compiles for ~40 s once), with the elapsed time, until it is ready or failed."""
+    import time
+    from matmap.mapper import kernel_cache
+
+    note = "" if kernel_cache.cached() else " (first run: compiling the mapper kernels, ~40 s once)"
+    console = Console(stderr=True)
+    console.print(f"starting a local matmap server: loading the model{note}")
+    t0 = time.perf_counter()
+    with console.status("", spinner="dots") as status:
+        while not server.state.ready.wait(0.25) and not server.state.load_error:
+            status.update(f"loading the model and mapper kernels{note}: {time.perf_counter() - t0:.0f} s")
+    if server.state.ready.is_set():
+        console.print(f"server ready in {time.perf_counter() - t0:.1f} s")
 
 
 def run(folder: Path, *, server: Optional[str], token: Optional[str], out: Path, voxel_size_m: float,
