@@ -50,7 +50,7 @@ def save_checkpoint(path: str | Path, *, segmenter: Segmenter | None = None, cla
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
     """Rebuild the networks of a checkpoint (no ImageNet load: the weights come from the file)."""
-    from matmap.export.models import build_classifier, build_segmenter
+    from matmap.export.models.builders import build_classifier, build_segmenter
 
     path = Path(path)
     if not path.is_file():
