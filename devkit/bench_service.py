@@ -36,7 +36,8 @@ from typing import Iterator, Optional
 import grpc
 import numpy as np
 
-from matmap.service.config import DEFAULT_MODEL_DIR, usable_cpus
+from matmap.devkit.model_dir import model_dir_or_default
+from matmap.service.config import usable_cpus
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 QHD_W, QHD_H = 960, 540
@@ -289,7 +290,7 @@ def run(*, levels: list[int], server: Optional[str], token: Optional[str], model
     from matmap.client import MatmapClient
     from matmap.service.inference import SegmenterEngine
 
-    model_dir = Path(model_dir or DEFAULT_MODEL_DIR)
+    model_dir = model_dir_or_default(model_dir)
     report: dict = {"machine": {"usable_cpus": usable_cpus(), "os_cpus": os.cpu_count()},
                     "model_dir": str(model_dir)}
     engine = SegmenterEngine(model_dir)  # the direct baseline (same threads as the server default)

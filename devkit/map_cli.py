@@ -25,10 +25,11 @@ from tqdm import tqdm
 @contextmanager
 def loopback_server(model_dir: Optional[Path], snapshot_dir: Path, **overrides) -> Iterator[str]:
     """A matmap server on 127.0.0.1:<free port> in this process; yields its address."""
-    from matmap.service.config import DEFAULT_MODEL_DIR, Settings
+    from matmap.devkit.model_dir import model_dir_or_default
+    from matmap.service.config import Settings
     from matmap.service.server import create_server
 
-    settings = Settings(host="127.0.0.1", port=0, metrics_port=0, model_dir=model_dir or DEFAULT_MODEL_DIR,
+    settings = Settings(host="127.0.0.1", port=0, metrics_port=0, model_dir=model_dir_or_default(model_dir),
                         snapshot_dir=snapshot_dir, **overrides)
     server, port = create_server(settings)
     server.start(load_in_background=True)

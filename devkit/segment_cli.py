@@ -40,9 +40,9 @@ def run(image: Path, *, depth: Optional[Path], depth_scale: float, server: Optio
             labels = result.labels
         where = f"server {server}"
     else:
-        from matmap.service.config import DEFAULT_MODEL_DIR
+        from matmap.devkit.model_dir import model_dir_or_default
         from matmap.service.inference import SegmenterEngine
-        engine = SegmenterEngine(model_dir or DEFAULT_MODEL_DIR)
+        engine = SegmenterEngine(model_dir_or_default(model_dir))
         labels = engine.segment(rgb, with_crf=with_crf).labels
         classes, palette = engine.classes, engine.palette
         where = f"local onnxruntime ({engine.model_path})"
