@@ -39,16 +39,25 @@ def skip_reason(response: mapping_pb2.IntegrateFrameResponse) -> str:
     return "NOT_KEYFRAME"
 
 
-def check_frame_ids(request: mapping_pb2.IntegrateFrameRequest, config: mapping_pb2.SessionConfig) -> None:
-    """A pose in another frame than the session's world frame, or an unknown camera, is refused."""
+def echo(request: mapping_pb2.IntegrateFrameRequest, response: mapping_pb2.IntegrateFrameResponse) -> None:
+    """The frame's ids and why it was not integrated, on its answer (every integrate RPC)."""
+    response.frame_id = request.frame.frame_id
+    response.camera = request.frame.camera
+    response.skip_reason = skip_reason(response)
+
+
+def check_frame_ids(request: mapping_pb2.IntegrateFrameRequest, config: mapping_pb2.SessionConfig,
+                    prefix: str = "") -> None:
+    """A pose in another frame than the session's world frame, or an unknown camera, is refused
+    (the servicer's _prepare runs it for every integrate RPC)."""
     world = config.world_frame_id or DEFAULT_WORLD_FRAME
     if request.camera_to_world.frame_id and request.camera_to_world.frame_id.lstrip("/") != world.lstrip("/"):
-        raise InvalidArgument("camera_to_world.frame_id",
+        raise InvalidArgument(f"{prefix}camera_to_world.frame_id",
                               f"{request.camera_to_world.frame_id!r} is not this session's world frame {world!r}; "
                               "transform the pose into it (or leave frame_id empty)")
     camera = request.frame.camera
     if camera and camera not in {c.name for c in config.cameras}:
-        raise InvalidArgument("frame.camera", f"{camera!r} is not one of this session's cameras "
+        raise InvalidArgument(f"{prefix}frame.camera", f"{camera!r} is not one of this session's cameras "
                               f"({sorted(c.name for c in config.cameras) or 'none besides the default'})")
 
 
@@ -95,16 +104,13 @@ def run(servicer, request_iterator, context) -> Iterator[mapping_pb2.IntegrateSt
 def _one(servicer, request: mapping_pb2.IntegrateFrameRequest, context) -> mapping_pb2.IntegrateFrameResponse:
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
-    prepared = servicer._prepare(request, context, "")
-    check_frame_ids(request, prepared.session.config)
+    prepared = servicer._prepare(request, context, "")  # validation incl. check_frame_ids
     if prepared.duplicate is not None:
         response = mapping_pb2.IntegrateFrameResponse()
         response.CopyFrom(prepared.duplicate)
     else:
         result = servicer._segment_in_slot(prepared, context, timings, False)
         response = servicer._fuse(prepared, result, context, timings, t0)
-    response.frame_id = request.frame.frame_id
-    response.camera = request.frame.camera
-    response.skip_reason = skip_reason(response)
+    echo(request, response)
     response.model.CopyFrom(model_ref(servicer.state.engine))
     return response

@@ -86,6 +86,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         session = self._session(request.session_id, context, f"{prefix}session_id")
         if not request.HasField("frame"):
             raise InvalidArgument(f"{prefix}frame", "required")
+        integrate_stream.check_frame_ids(request, session.config, prefix)  # pose frame, camera name
         frame = request.frame
         if not frame.HasField("color"):
             raise InvalidArgument(f"{prefix}frame.color", "required (the image to segment)")
@@ -175,6 +176,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             if frame.integrated:
                 session.touch()
             _frame_response(frame, response)
+            integrate_stream.echo(request, response)  # frame_id, camera, skip_reason
             response.stats.CopyFrom(session.stats())
             session.ledger.record(sequence, prepared.fingerprint, response)
         if request.return_labels:
