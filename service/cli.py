@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import typer
 
+from matmap.service import cli_errors
 from matmap.service import commands as service_commands
 
 app = typer.Typer(
@@ -49,8 +50,11 @@ else:
     export_train_cli.register(app, bench_app)
 
 
+cli_errors.add_version_option(app)
+
+
 def main() -> None:
-    app()
+    cli_errors.run(app)  # known mistakes: one line and a distinct exit code (service/cli_errors.py)
 
 
 if __name__ == "__main__":
