@@ -57,6 +57,7 @@ class Robot(threading.Thread):
         super().__init__(name=f"robot-{index}", daemon=True)
         self.index, self.target, self.sid, self.stop_event, self.pause_s = index, target, session_id, stop, pause_s
         self.acked: list[int] = []
+        self.latency_s: list[float] = []   # per acknowledged frame, retries included
         self.errors: list[tuple] = []
         self.last = None
         self.created = threading.Event()
@@ -78,11 +79,13 @@ class Robot(threading.Thread):
             i = 0
             while not self.stop_event.is_set():
                 rgb, depth, pose = robot_frame(self.index, i)
+                t0 = time.perf_counter()
                 try:
                     self.last = client.integrate_frame(self.sid, rgb, depth, camera_to_world=pose, retries=40)
                 except grpc.RpcError as exc:
                     self.errors.append((exc.code(), exc.details()))
                     return
+                self.latency_s.append(time.perf_counter() - t0)
                 self.acked.append(i)
                 i += 1
                 time.sleep(self.pause_s)
@@ -119,6 +122,17 @@ def holder(fleet: Fleet, sid: str) -> str:
     top = max(folder.glob("[0-9]*.json"))
     import json
     return json.loads(top.read_text())["holder"].split(".")[0]
+
+
+def report(name: str, fleet: Fleet, robots: list[Robot], **extra) -> None:
+    """Measured numbers of a phase (docs/fleet.md quotes them; run with -s to see)."""
+    import json
+    import numpy as np
+    ms = np.asarray([t for r in robots for t in r.latency_s]) * 1e3
+    takeovers = sum(1 for r in fleet.replicas for e in r.log if e.get("msg") == "session taken over")
+    print(json.dumps({"phase": name, "frames_acked": sum(len(r.acked) for r in robots),
+                      "p50_ms": round(float(np.percentile(ms, 50)), 1), "p99_ms": round(float(np.percentile(ms, 99)), 1),
+                      "max_ms": round(float(ms.max()), 1), "takeovers_so_far": takeovers, **extra}))
 
 
 def close_all(fleet: Fleet, robots: list[Robot]) -> None:
@@ -176,6 +190,7 @@ def test_rolling_restart_loses_no_session_and_no_frame(fleet, reference):
             time.sleep(0.5)
 
     robots = run_robots(fleet, [secrets.token_hex(16) for _ in range(ROBOTS)], restart_each)
+    report("rolling_restart", fleet, robots)
     check_exact(fleet, robots, reference)
     assert sum(len(r.acked) for r in robots) >= ROBOTS * 12
     close_all(fleet, robots)
@@ -198,6 +213,8 @@ def test_sigkill_loses_at_most_the_write_behind_window(fleet):
 
     robots = run_robots(fleet, sids, kill_busiest, min_frames=20)
     assert killed["robots"], "no session was on the killed replica"
+    report("sigkill", fleet, robots, killed_sessions=len(killed["robots"]),
+           lost=[len(r.acked) - r.last.stats.frames_received for r in robots])
     for robot in robots:
         assert not robot.errors, (robot.index, robot.errors)
         lost = len(robot.acked) - robot.last.stats.frames_received
@@ -230,6 +247,7 @@ def test_scale_up_moves_sessions_without_not_found_or_two_writers(fleet, referen
         time.sleep(1.0)
 
     robots = run_robots(fleet, sids, scale_up)
+    report("scale_up", fleet, robots, writers_checked=len(fleet.writers_per_epoch()))
     assert [holder(fleet, sid) for sid in sids[:3]] == ["r4"] * 3       # they did move
     check_exact(fleet, robots, reference)                               # no NOT_FOUND, 0 frames lost
     two_writers = {key: w for key, w in fleet.writers_per_epoch().items() if len(w) > 1}
