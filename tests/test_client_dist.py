@@ -4,6 +4,7 @@ numpy + grpcio (+ grpc's health stubs) + protobuf, <= 100 MB installed, and the 
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 import tomllib
@@ -50,7 +51,9 @@ def test_fresh_venv_with_only_the_client(tmp_path):
     bare_mb = _du_mb(venv)
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTHON", "VIRTUAL_ENV"))}
     env["PIP_DISABLE_PIP_VERSION_CHECK"] = "1"
-    install = subprocess.run([str(python), "-m", "pip", "install", "-q", str(CLIENT)], capture_output=True,
+    source = tmp_path / "client-src"  # a copy: building leaves build/ beside the sources
+    shutil.copytree(CLIENT, source, ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__", "cpp"))
+    install = subprocess.run([str(python), "-m", "pip", "install", "-q", str(source)], capture_output=True,
                              text=True, env=env, timeout=900)
     assert install.returncode == 0, install.stderr[-3000:]
     added_mb = _du_mb(venv) - bare_mb
