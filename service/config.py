@@ -8,13 +8,13 @@ environment variables (e.g. `MATMAP_PORT=50052`, `MATMAP_AUTH_TOKENS='{"tok": "r
 from __future__ import annotations
 
 import json
-import math
-import os
 from pathlib import Path
 from typing import Optional
 
 from pydantic import Field, PrivateAttr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from matmap.mapper.threads import usable_cpus  # noqa: F401 (service.config.usable_cpus: the one copy)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 # The default model ships with the repository checkout (editable installs), not in the wheel: the

@@ -1,5 +1,6 @@
 // matmap from C++, using only the generated code of protos/matmap/v1: GetModelInfo, Segment,
-// and a small mapping session (create, integrate a brick wall 1 m ahead, query, close).
+// and a small mapping session (create, integrate a brick wall 1 m ahead, stream three frames of
+// which one is refused, GetSession's map bounds, query, close).
 // Usage: matmap_example HOST:PORT ; prints one JSON object with what it saw (the same fields
 // as tests/node/client.js), exits 1 with the gRPC status on a failed call.
 #include <grpcpp/grpcpp.h>
@@ -48,6 +49,32 @@ v1::Image SolidRgb(uint32_t r, uint32_t g, uint32_t b) {
   }
   image.set_data(data);
   return image;
+}
+
+// A brick-coloured wall 1 m in front of the camera at the world origin; depth_scale 0 is a
+// client mistake the server must refuse for this frame only.
+v1::IntegrateFrameRequest WallFrame(const std::string& session_id, double depth_scale, uint64_t sequence,
+                                    const v1::Color& brick) {
+  v1::IntegrateFrameRequest request;
+  request.set_session_id(session_id);
+  // camera_to_world, row-major 4x4: the identity puts the camera at the world origin.
+  for (int i = 0; i < 16; ++i) request.mutable_camera_to_world()->add_matrix(i % 5 == 0 ? 1.0 : 0.0);
+  auto* frame = request.mutable_frame();
+  frame->set_sequence(sequence);
+  frame->set_frame_id("camera_color_optical_frame");
+  *frame->mutable_color() = SolidRgb(brick.r(), brick.g(), brick.b());
+  auto* depth = frame->mutable_depth();
+  depth->set_width(kWidth);
+  depth->set_height(kHeight);
+  depth->set_encoding(v1::ENCODING_DEPTH_16UC1);
+  depth->set_depth_scale(depth_scale);  // raw units per metre: 1000 = millimetres
+  std::string raw(kWidth * kHeight * 2, '\0');
+  for (int i = 0; i < kWidth * kHeight; ++i) {  // 1000 mm, little-endian
+    raw[2 * i] = static_cast<char>(1000 & 0xff);
+    raw[2 * i + 1] = static_cast<char>(1000 >> 8);
+  }
+  depth->set_data(raw);
+  return request;
 }
 
 // 32 lowercase hex digits, as CreateSessionRequest.session_id asks for.
@@ -130,27 +157,57 @@ int main(int argc, char** argv) {
 
   v1::IntegrateFrameResponse integrated;
   {
-    v1::IntegrateFrameRequest request;
-    request.set_session_id(session_id);
-    // camera_to_world, row-major 4x4: the identity puts the camera at the world origin.
-    for (int i = 0; i < 16; ++i) request.mutable_camera_to_world()->add_matrix(i % 5 == 0 ? 1.0 : 0.0);
-    auto* frame = request.mutable_frame();
-    *frame->mutable_color() = SolidRgb(brick.r(), brick.g(), brick.b());
-    auto* depth = frame->mutable_depth();
-    depth->set_width(kWidth);
-    depth->set_height(kHeight);
-    depth->set_encoding(v1::ENCODING_DEPTH_16UC1);
-    depth->set_depth_scale(1000);  // millimetres
-    std::string raw(kWidth * kHeight * 2, '\0');
-    for (int i = 0; i < kWidth * kHeight; ++i) {  // 1000 mm, little-endian
-      raw[2 * i] = static_cast<char>(1000 & 0xff);
-      raw[2 * i + 1] = static_cast<char>(1000 >> 8);
-    }
-    depth->set_data(raw);
+    v1::IntegrateFrameRequest request = WallFrame(session_id, 1000.0, 1, brick);
     grpc::ClientContext context;
     Prepare(&context, session_id);
     Check(mapping->IntegrateFrame(&context, request, &integrated), "IntegrateFrame");
   }
+
+  // Per-frame streaming: three frames, the middle one with an impossible depth scale. Each
+  // frame gets its own answer; the bad one an error with field violations, and the stream goes on.
+  std::ostringstream stream_json;
+  {
+    grpc::ClientContext context;  // no deadline on a whole stream: a robot streams for hours
+    if (!session_id.empty()) context.AddMetadata("x-matmap-session", session_id);
+    auto stream = mapping->IntegrateStream(&context);
+    const double scales[] = {1000.0, 0.0, 1000.0};
+    for (int i = 0; i < 3; ++i) {
+      v1::IntegrateStreamRequest request;
+      *request.mutable_frame() = WallFrame(session_id, scales[i], 10 + i, brick);
+      if (!stream->Write(request)) break;
+    }
+    stream->WritesDone();
+    v1::IntegrateStreamResponse answer;
+    stream_json << "[";
+    bool first_answer = true;
+    while (stream->Read(&answer)) {
+      stream_json << (first_answer ? "" : ", ") << "{\"index\": " << answer.index() << ", \"sequence\": "
+                  << answer.sequence();
+      if (answer.has_error()) {
+        stream_json << ", \"error\": \"" << answer.error().code_name() << "\", \"fields\": [";
+        for (int f = 0; f < answer.error().field_violations_size(); ++f)
+          stream_json << (f ? ", " : "") << "\"" << answer.error().field_violations(f).field() << "\"";
+        stream_json << "]";
+      } else {
+        stream_json << ", \"integrated\": " << (answer.result().integrated() ? "true" : "false")
+                    << ", \"frame_id\": \"" << answer.result().frame_id() << "\"";
+      }
+      stream_json << "}";
+      first_answer = false;
+    }
+    stream_json << "]";
+    Check(stream->Finish(), "IntegrateStream");
+  }
+
+  v1::GetSessionResponse described;
+  {
+    v1::GetSessionRequest request;
+    request.set_session_id(session_id);
+    grpc::ClientContext context;
+    Prepare(&context, session_id);
+    Check(mapping->GetSession(&context, request, &described), "GetSession");
+  }
+  const auto& stats = described.session().stats();
 
   v1::QueryRegionResponse answer;
   {
@@ -202,6 +259,10 @@ int main(int argc, char** argv) {
       << ", \"points\": " << integrated.points_integrated()
       << ", \"query\": {\"voxel_count\": " << answer.voxel_count() << ", \"dominant\": \""
       << answer.dominant_class_name() << "\", \"confidence\": " << answer.dominant_confidence() << "}"
+      << ", \"stream\": " << stream_json.str()
+      << ", \"frames_integrated\": " << stats.frames_integrated()
+      << ", \"has_bounds\": " << (stats.has_bounds() ? "true" : "false")
+      << ", \"bounds_min_z\": " << stats.bounds().min().z() << ", \"bounds_max_z\": " << stats.bounds().max().z()
       << ", \"bad_request_code\": \"" << bad_request_code << "\", \"closed\": true}";
   std::cout << out.str() << std::endl;
   return 0;

@@ -1,5 +1,6 @@
 """A C++ client built from protos/matmap/v1 alone (client/cpp, CMake + Debian's gRPC C++) drives
-the same path as the Node client: GetModelInfo, Segment, a mapping session, a refused request."""
+the same path as the Node client: GetModelInfo, Segment, a mapping session with a per-frame
+IntegrateStream (one frame refused), GetSession's map bounds, a refused request."""
 from __future__ import annotations
 
 import json
@@ -60,6 +61,16 @@ def test_cpp_client(example, tmp_path):
     assert seen["created"] and seen["integrated"] and seen["points"] == 80 * 60
     assert seen["query"]["voxel_count"] > 0 and seen["query"]["dominant"] == "brick"
     assert seen["query"]["confidence"] > 0.8
+    # IntegrateStream: the refused middle frame gets its own error, the others are fused.
+    assert [a["index"] for a in seen["stream"]] == [0, 1, 2]
+    assert [a["sequence"] for a in seen["stream"]] == [10, 11, 12]
+    assert seen["stream"][1]["error"] == "INVALID_ARGUMENT"
+    assert "frame.depth.depth_scale" in seen["stream"][1]["fields"]
+    assert [seen["stream"][i]["integrated"] for i in (0, 2)] == [True, True]
+    assert seen["stream"][0]["frame_id"] == "camera_color_optical_frame"
+    assert seen["frames_integrated"] == 3
+    # GetSession's bounds hold the wall at z = 1 m (outer faces of 5 cm voxels).
+    assert seen["has_bounds"] and seen["bounds_min_z"] <= 1.0 <= seen["bounds_max_z"]
     assert seen["bad_request_code"] == "INVALID_ARGUMENT"
     assert seen["closed"]
 
