@@ -196,18 +196,23 @@ def create_session_request(intrinsics: Any, *, session_id: str, voxel_size_m: fl
 def frame_request(session_id: str, rgb: np.ndarray | types_pb2.Image, depth: np.ndarray | types_pb2.Image, *,
                   camera_to_world: Any = None, depth_scale: float = 1000.0, color_encoding: int = E.RGB8,
                   depth_encoding: Optional[int] = None, return_labels: bool = False, sequence: int = 0,
-                  timestamp_ns: int = 0, segment_options: Optional[segmentation_pb2.SegmentOptions] = None
+                  timestamp_ns: int = 0, segment_options: Optional[segmentation_pb2.SegmentOptions] = None,
+                  frame_id: str = "", camera: str = "", world_frame_id: str = ""
                   ) -> mapping_pb2.IntegrateFrameRequest:
-    """depth: uint16 raw units (depth_scale per metre) or float32 metres."""
+    """depth: uint16 raw units (depth_scale per metre) or float32 metres. frame_id: the camera's
+    optical frame (ROS header.frame_id); world_frame_id: the frame camera_to_world is in (must be
+    the session's world frame when set); camera: a NamedCamera of the session (empty = default)."""
     color_msg = rgb if isinstance(rgb, types_pb2.Image) else images.color_image(rgb, color_encoding)
     depth_msg = depth if isinstance(depth, types_pb2.Image) else \
         images.depth_image(np.asarray(depth), depth_encoding, depth_scale)
     request = mapping_pb2.IntegrateFrameRequest(
         session_id=session_id, frame=types_pb2.Frame(color=color_msg, depth=depth_msg, sequence=sequence,
-                                                     timestamp_ns=timestamp_ns),
+                                                     timestamp_ns=timestamp_ns, frame_id=frame_id, camera=camera),
         return_labels=return_labels)
     if camera_to_world is not None:
         request.camera_to_world.CopyFrom(pose(camera_to_world))
+        request.camera_to_world.frame_id = world_frame_id
+        request.camera_to_world.child_frame_id = frame_id
     if segment_options is not None:
         request.segment_options.CopyFrom(segment_options)
     return request

@@ -36,6 +36,34 @@ class MatmapError(grpc.RpcError):
     def __str__(self) -> str:
         return self.args[0]
 
+    def status_details(self) -> dict:
+        """The google.rpc.Status details the server sent (issue 15): {"reason": ErrorInfo reason,
+        "field_violations": [(field, description)], "retry_after_s": float | None}. Needs
+        googleapis-common-protos (not a dependency of this client): {} without it or without details."""
+        try:
+            from google.rpc import error_details_pb2, status_pb2
+        except ImportError:
+            return {}
+        raw = next((v for k, v in (self._trailing or ()) if k == "grpc-status-details-bin"), None)
+        if raw is None:
+            return {}
+        status = status_pb2.Status.FromString(raw)
+        out: dict = {"reason": "", "field_violations": [], "retry_after_s": None}
+        for detail in status.details:
+            if detail.Is(error_details_pb2.ErrorInfo.DESCRIPTOR):
+                info = error_details_pb2.ErrorInfo()
+                detail.Unpack(info)
+                out["reason"] = info.reason
+            elif detail.Is(error_details_pb2.BadRequest.DESCRIPTOR):
+                bad = error_details_pb2.BadRequest()
+                detail.Unpack(bad)
+                out["field_violations"] = [(v.field, v.description) for v in bad.field_violations]
+            elif detail.Is(error_details_pb2.RetryInfo.DESCRIPTOR):
+                retry = error_details_pb2.RetryInfo()
+                detail.Unpack(retry)
+                out["retry_after_s"] = retry.retry_delay.ToNanoseconds() / 1e9
+        return out
+
     @classmethod
     def from_rpc(cls, exc: grpc.RpcError, method: str = "") -> "MatmapError":
         if isinstance(exc, MatmapError):

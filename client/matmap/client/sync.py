@@ -169,6 +169,38 @@ class MatmapClient:
         return _rpc("IntegrateFrames", self.mapping.IntegrateFrames, requests(),
                     **self._calls.kw(session_id, timeout_s, stream=True))
 
+    def integrate_stream(self, session_id: str, frames_iter: Iterable[tuple], *, timeout_s: Optional[float] = None,
+                         **kw: Any) -> Iterator[mapping_pb2.IntegrateStreamResponse]:
+        """Per-frame streaming (IntegrateStream): yields one answer per frame, in order, as soon as
+        the server fused it: `answer.result` (pose used, tracking, integrated / skip_reason) or
+        `answer.error` (a FrameError: code, reason, field_violations) for a refused frame; the
+        stream goes on after a refused frame. frames_iter as for integrate_frames; kw as for
+        integrate_frame (frame_id=, world_frame_id=, return_labels=, ...). No deadline unless given."""
+        def requests() -> Iterator[mapping_pb2.IntegrateStreamRequest]:
+            for item in frames_iter:
+                rgb, depth, camera_to_world = item[:3]
+                sequence = item[3] if len(item) > 3 else self.next_sequence(session_id)
+                yield mapping_pb2.IntegrateStreamRequest(frame=c.frame_request(
+                    session_id, rgb, depth, camera_to_world=camera_to_world, sequence=sequence, **kw))
+        answers = self.mapping.IntegrateStream(requests(), **self._calls.kw(session_id, timeout_s, stream=True))
+        try:
+            yield from answers
+        except grpc.RpcError as exc:
+            raise MatmapError.from_rpc(exc, "IntegrateStream") from exc
+
+    def get_session(self, session_id: str, *, timeout_s: Optional[float] = None) -> mapping_pb2.GetSessionResponse:
+        """The session's config, statistics and map bounds (session.stats.bounds, unset when empty)."""
+        return _rpc("GetSession", self.mapping.GetSession, mapping_pb2.GetSessionRequest(session_id=session_id),
+                    **self._calls.kw(session_id, timeout_s))
+
+    def map_bounds(self, session_id: str, **kw: Any):
+        """((xmin, ymin, zmin), (xmax, ymax, zmax)) in metres of every voxel, or None for an empty map."""
+        stats = self.get_session(session_id, **kw).session.stats
+        if not stats.HasField("bounds"):
+            return None
+        b = stats.bounds
+        return (b.min.x, b.min.y, b.min.z), (b.max.x, b.max.y, b.max.z)
+
     def query(self, session_id: str, request: mapping_pb2.QueryRegionRequest, *,
               timeout_s: Optional[float] = None) -> mapping_pb2.QueryRegionResponse:
         request.session_id = session_id
