@@ -45,7 +45,7 @@ $(BIN)/python:
 # server's pyproject depends on matmap-client, which no index has.
 $(STAMP_RUNTIME): pyproject.toml client/pyproject.toml $(LOCK) | $(BIN)/python sysdeps
 	$(BIN)/pip install -q -c $(LOCK) -e ./client
-	$(BIN)/pip install -q -c $(LOCK) -e .
+	$(BIN)/pip install -q -c $(LOCK) -e '.[devkit]'
 	touch $@
 
 $(STAMP_DEV): pyproject.toml client/pyproject.toml $(LOCK) | $(BIN)/python sysdeps
