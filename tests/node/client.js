@@ -1,5 +1,6 @@
 // Calls matmap from Node (@grpc/grpc-js + @grpc/proto-loader) using only protos/matmap/v1:
-// GetModelInfo, Segment, and a small mapping session (create, integrate, query, close).
+// GetModelInfo, Segment, and a small mapping session (create, integrate, the per-frame
+// IntegrateStream with one bad frame, GetSession bounds, query, close).
 // Usage: node client.js HOST:PORT PROTO_ROOT ; prints one JSON object with what it saw.
 'use strict';
 const path = require('path');
@@ -10,7 +11,7 @@ const protoLoader = require('@grpc/proto-loader');
 const [target, protoRoot] = process.argv.slice(2);
 const definition = protoLoader.loadSync(
   ['matmap/v1/segmentation.proto', 'matmap/v1/mapping.proto'].map((p) => path.join(protoRoot, p)),
-  { includeDirs: [protoRoot], keepCase: true, longs: Number, enums: String, defaults: true });
+  { includeDirs: [protoRoot], keepCase: true, longs: Number, enums: String, defaults: true, oneofs: true });
 const v1 = grpc.loadPackageDefinition(definition).matmap.v1;
 const options = { 'grpc.max_receive_message_length': 64 << 20, 'grpc.max_send_message_length': 64 << 20 };
 const credentials = grpc.credentials.createInsecure();
@@ -57,6 +58,29 @@ async function main() {
              depth: { width, height, encoding: 'ENCODING_DEPTH_16UC1', data: depth, depth_scale: 1000 } } }, md);
   out.integrated = frame.integrated;
   out.points = frame.points_integrated;
+  // IntegrateStream: three frames, the middle one with a bad depth_scale; every frame is answered.
+  const stream = mapping.IntegrateStream(md);
+  const answers = [];
+  const streamDone = new Promise((resolve, reject) => {
+    stream.on('data', (a) => answers.push(a));
+    stream.on('end', resolve);
+    stream.on('error', reject);
+  });
+  for (let i = 0; i < 3; i += 1) {
+    const pose = identity.slice(); pose[3] = 0.05 * i;
+    stream.write({ frame: { session_id: sessionId, camera_to_world: { matrix: pose, frame_id: 'map' },
+      frame: { sequence: i + 1, frame_id: 'camera_optical', color: solidRgb(width, height, [brick.r, brick.g, brick.b]),
+               depth: { width, height, encoding: 'ENCODING_DEPTH_16UC1', data: depth, depth_scale: i === 1 ? -1 : 1000 } } } });
+  }
+  stream.end();
+  await streamDone;
+  out.stream = answers.map((a) => (a.outcome === 'result'
+    ? { index: a.index, integrated: a.result.integrated, frame_id: a.result.frame_id, model: a.model.id !== '' }
+    : { index: a.index, error: a.error.code_name, reason: a.error.reason,
+        fields: a.error.field_violations.map((v) => v.field) }));
+  const got = await call(mapping, 'GetSession', { session_id: sessionId }, md);
+  const b = got.session.stats.bounds;
+  out.bounds = got.session.stats.bounds ? [b.min.z, b.max.z] : null;
   const answer = await call(mapping, 'QueryRegion', { session_id: sessionId,
     box: { min: { x: -2, y: -2, z: 0.9 }, max: { x: 2, y: 2, z: 1.1 } } }, md);
   out.query = { voxel_count: answer.voxel_count, dominant: answer.dominant_class_name,

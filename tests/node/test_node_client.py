@@ -1,5 +1,6 @@
 """A second language calls the service: Node's @grpc/grpc-js + @grpc/proto-loader (from npm)
-load protos/matmap/v1 at run time and drive GetModelInfo, Segment and a mapping session."""
+load protos/matmap/v1 at run time and drive GetModelInfo, Segment and a mapping session
+(IntegrateFrame, the per-frame IntegrateStream with one refused frame, GetSession bounds)."""
 from __future__ import annotations
 
 import json
@@ -53,4 +54,9 @@ def test_node_client(node_modules, tmp_path):
     assert seen["query"]["voxel_count"] > 0 and seen["query"]["dominant"] == "brick"
     assert seen["query"]["confidence"] > 0.8
     assert seen["bad_request_code"] == "INVALID_ARGUMENT"
+    assert seen["stream"] == [
+        {"index": 0, "integrated": True, "frame_id": "camera_optical", "model": True},
+        {"index": 1, "error": "INVALID_ARGUMENT", "reason": "INVALID_FIELD", "fields": ["frame.depth.depth_scale"]},
+        {"index": 2, "integrated": True, "frame_id": "camera_optical", "model": True}]
+    assert seen["bounds"][0] <= 1.0 < seen["bounds"][1]
     assert seen["closed"]
