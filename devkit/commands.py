@@ -45,7 +45,8 @@ def demo(
 def segment(
     image: Path = typer.Argument(..., exists=True, dir_okay=False, help="colour image (PNG/JPEG/PPM)"),
     depth: Optional[Path] = typer.Option(None, exists=True, dir_okay=False, help="registered 16-bit depth PNG"),
-    depth_scale: float = typer.Option(1000.0, help="depth units per metre (1000 = mm, 5000 = TUM)"),
+    depth_scale: Optional[float] = typer.Option(None, help="depth units per metre; default: 5000 in a TUM folder "
+                                                "(rgb.txt/depth.txt), else 1000 (16-bit mm); printed"),
     server: Optional[str] = typer.Option(None, help="host:port of a matmap server; local onnxruntime if absent"),
     token: Optional[str] = typer.Option(None, envvar="MATMAP_TOKEN", help="bearer token for --server"),
     model_dir: Optional[Path] = typer.Option(None, help="model folder for local runs"),
@@ -74,11 +75,18 @@ def map_sequence(
     world_frame: Optional[str] = typer.Option(None, help="bag: TF world frame (default: the camera tree's root)"),
     camera_frame: Optional[str] = typer.Option(None, help="bag: camera optical frame (default: depth frame_id)"),
     sync_tolerance: float = typer.Option(0.02, help="bag: max colour/depth/TF stamp gap in seconds"),
+    intrinsics: Optional[Path] = typer.Option(None, help="camera intrinsics JSON (Open3D PinholeCameraIntrinsic); "
+                                              "default: a JSON beside the images, else TUM/Kinect defaults"),
+    depth_scale: Optional[float] = typer.Option(None, help="depth units per metre; default: 5000 for TUM folders "
+                                                "(rgb.txt), else 1000 (16-bit mm)"),
+    trajectory: Optional[Path] = typer.Option(None, help="camera poses file (Redwood .log, or TUM "
+                                              "'t tx ty tz qx qy qz qw'); default: the folder's own"),
 ) -> None:
     """Stream a recorded RGB-D sequence or ROS 2 bag into a mapping session; write the PLY and a PNG view."""
     from matmap.devkit import map_cli
     map_cli.run(folder, server=server, token=token, out=out, voxel_size_m=voxel_size, max_frames=max_frames,
-                model_dir=model_dir, odometry=odometry,
+                model_dir=model_dir, odometry=odometry, intrinsics=intrinsics, depth_scale=depth_scale,
+                trajectory=trajectory,
                 bag_options=dict(color_topic=color_topic, depth_topic=depth_topic, camera_info_topic=camera_info_topic,
                                  world_frame=world_frame, camera_frame=camera_frame, tolerance_s=sync_tolerance))
 

@@ -36,7 +36,8 @@ def loopback_server(model_dir: Optional[Path], snapshot_dir: Path, **overrides) 
     _wait_loading(server)
     if not server.state.ready.is_set():
         server.stop()
-        raise SystemExit(f"error: the model did not load: {server.state.load_error}")
+        from matmap.service.cli_errors import MODEL, CliError
+        raise CliError(f"the model did not load: {server.state.load_error}", MODEL)
     try:
         yield f"127.0.0.1:{port}"
     finally:
@@ -60,26 +61,64 @@ def _wait_loading(server) -> None:
         console.print(f"server ready in {time.perf_counter() - t0:.1f} s")
 
 
+def open_input(folder: Path, *, intrinsics: Optional[Path], depth_scale: Optional[float],
+               trajectory: Optional[Path], bag_options: Optional[dict]) -> tuple:
+    """(sequence, inputs): the recording and what its camera, depth unit and poses came from
+    (printed, and recorded in summary.json). Unusable input is one CliError line."""
+    from matmap.devkit import depth_rules
+    from matmap.mapper.geometry import Intrinsics
+    from matmap.mapper.ros_bags import is_bag, open_recording  # a ROS 2 bag, or a TUM/Redwood folder
+    from matmap.mapper.sequences import open_sequence
+    from matmap.service.cli_errors import INPUT, USAGE, CliError
+
+    try:
+        if is_bag(folder):
+            if intrinsics or depth_scale or trajectory:
+                raise CliError("--intrinsics/--depth-scale/--trajectory are for image folders: a bag's CameraInfo, "
+                               "depth encoding (REP 118) and /tf give them", USAGE)
+            sequence = open_recording(folder, **(bag_options or {}))
+            return sequence, {"depth_scale": None, "depth_scale_source": "bag depth encoding (16UC1 mm, 32FC1 m)",
+                              "intrinsics_source": "bag CameraInfo", "trajectory": "bag /tf"}
+        k = Intrinsics.from_json(intrinsics) if intrinsics else None
+        scale, why = depth_rules.for_folder(Path(folder), depth_scale)
+        sequence = open_sequence(folder, intrinsics=k, depth_scale=scale, trajectory=trajectory)
+    except (ValueError, KeyError, OSError) as exc:
+        raise CliError(str(exc), INPUT) from None
+    inputs = {"depth_scale": scale, "depth_scale_source": why,
+              "intrinsics_source": f"--intrinsics {intrinsics}" if intrinsics else "found beside the images or default",
+              "trajectory": str(trajectory) if trajectory else ("from the folder" if sequence.has_poses else None)}
+    return sequence, inputs
+
+
 def run(folder: Path, *, server: Optional[str], token: Optional[str], out: Path, voxel_size_m: float,
         max_frames: int = 0, model_dir: Optional[Path] = None, odometry: bool = False,
-        bag_options: Optional[dict] = None) -> dict:
-    from matmap.mapper.ros_bags import open_recording  # a ROS 2 bag, or a TUM/Redwood folder
+        bag_options: Optional[dict] = None, intrinsics: Optional[Path] = None,
+        depth_scale: Optional[float] = None, trajectory: Optional[Path] = None) -> dict:
+    from matmap.devkit.depth_rules import sentence
+    from matmap.service.cli_errors import INPUT, CliError, require_reachable
 
     console = Console(width=None if sys.stdout.isatty() else 110)
-    sequence = open_recording(folder, **(bag_options or {}))
+    sequence, inputs = open_input(folder, intrinsics=intrinsics, depth_scale=depth_scale, trajectory=trajectory,
+                                  bag_options=bag_options)
+    k = sequence.intrinsics
+    inputs["intrinsics"] = {"width": k.width, "height": k.height, "fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy}
     count = len(sequence) if not max_frames else min(max_frames, len(sequence))
     if count == 0:
-        raise SystemExit(f"error: no frames in {folder}")
+        raise CliError(f"no frames in {folder}", INPUT)
     use_odometry = odometry or not sequence.has_poses
+    if inputs["depth_scale"] is not None:
+        console.print(sentence(inputs["depth_scale"], inputs["depth_scale_source"]) +
+                      f"; intrinsics {k.width}x{k.height} fx={k.fx:g} ({inputs['intrinsics_source']})")
     out.mkdir(parents=True, exist_ok=True)
     if server:
-        return _map(console, server, token, sequence, count, out, voxel_size_m, use_odometry)
+        require_reachable(server)  # seconds, not the 120 s wait for a loading server
+        return _map(console, server, token, sequence, count, out, voxel_size_m, use_odometry, inputs)
     with loopback_server(model_dir, out / "snapshots") as address:
-        return _map(console, address, token, sequence, count, out, voxel_size_m, use_odometry)
+        return _map(console, address, token, sequence, count, out, voxel_size_m, use_odometry, inputs)
 
 
 def _map(console: Console, address: str, token: Optional[str], sequence, count: int, out: Path,
-         voxel_size_m: float, use_odometry: bool) -> dict:
+         voxel_size_m: float, use_odometry: bool, inputs: Optional[dict] = None) -> dict:
     from matmap.client import MatmapClient
 
     with MatmapClient(address, token=token, timeout_s=None) as client:
@@ -117,7 +156,7 @@ def _map(console: Console, address: str, token: Optional[str], sequence, count: 
     report = {
         "sequence": str(sequence.root), "frames": int(summary.frames_received),
         "frames_integrated": int(summary.frames_integrated), "tracking_lost": lost,
-        "pose_source": "odometry" if use_odometry else "file", "voxel_size_m": voxel_size_m,
+        "pose_source": "odometry" if use_odometry else "file", "voxel_size_m": voxel_size_m, **(inputs or {}),
         "voxels": int(everything.voxel_count), "seconds": round(elapsed_s, 3),
         "frames_per_s": round(summary.frames_received / elapsed_s, 3) if elapsed_s > 0 else None,
         "ply": str(out / "map.ply"), "ply_bytes": len(ply), "png": str(rendered) if rendered else None,

@@ -11,5 +11,6 @@ from matmap.service.config import DEFAULT_MODEL_DIR, MODEL_DIR_HELP
 def model_dir_or_default(model_dir: Optional[Path | str]) -> Path:
     chosen = model_dir or DEFAULT_MODEL_DIR
     if chosen is None:
-        raise SystemExit(f"no model folder: {MODEL_DIR_HELP}")
+        from matmap.service.cli_errors import MODEL, CliError
+        raise CliError(f"no model folder: {MODEL_DIR_HELP}", MODEL)
     return Path(chosen)

@@ -20,16 +20,23 @@ from rich.table import Table
 def _read_rgb(path: Path) -> np.ndarray:
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
-        raise SystemExit(f"error: cannot decode image {path}")
+        from matmap.service.cli_errors import INPUT, CliError
+        raise CliError(f"cannot decode image {path} (PNG, JPEG, PPM, ...)", INPUT)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def run(image: Path, *, depth: Optional[Path], depth_scale: float, server: Optional[str], token: Optional[str],
-        model_dir: Optional[Path], out: Optional[Path], with_crf: bool) -> dict:
+def run(image: Path, *, depth: Optional[Path], depth_scale: Optional[float], server: Optional[str],
+        token: Optional[str], model_dir: Optional[Path], out: Optional[Path], with_crf: bool) -> dict:
+    from matmap.devkit import depth_rules
+    from matmap.service.cli_errors import INPUT, MODEL, CliError, require_reachable
+
     console = Console(width=None if sys.stdout.isatty() else 110)
     rgb = _read_rgb(image)
+    scale, scale_why = depth_rules.for_depth_image(depth, depth_scale) if depth is not None else (None, "")
+    network = "segmenter.onnx (with CRF-RNN)" if with_crf else "fcn.onnx (no CRF)"
     t0 = time.perf_counter()
     if server:
+        require_reachable(server)
         from matmap.v1 import types_pb2
         from matmap.client import MatmapClient
         encoding = types_pb2.JPEG if image.suffix.lower() in (".jpg", ".jpeg") else types_pb2.PNG
@@ -38,27 +45,34 @@ def run(image: Path, *, depth: Optional[Path], depth_scale: float, server: Optio
             result = client.segment(rgb, encoding=encoding, with_crf=with_crf)
             classes, palette = list(info.classes), [(c.r, c.g, c.b) for c in info.palette]
             labels = result.labels
-        where = f"server {server}"
+        where = f"server {server}, {network}"
     else:
         from matmap.devkit.model_dir import model_dir_or_default
         from matmap.service.inference import SegmenterEngine
         engine = SegmenterEngine(model_dir_or_default(model_dir))
+        if not with_crf and not engine.has_fcn:
+            raise CliError(f"--no-crf needs fcn.onnx beside {engine.model_path}", MODEL)
         labels = engine.segment(rgb, with_crf=with_crf).labels
         classes, palette = engine.classes, engine.palette
-        where = f"local onnxruntime ({engine.model_path})"
+        used = engine.model_path if with_crf else engine.model_path.parent / "fcn.onnx"
+        where = f"local onnxruntime ({used})"
     elapsed_ms = (time.perf_counter() - t0) * 1e3
 
     depth_m = None
     if depth is not None:
         raw = cv2.imread(str(depth), cv2.IMREAD_UNCHANGED)
         if raw is None or raw.ndim != 2:
-            raise SystemExit(f"error: {depth} is not a single-channel depth image")
+            raise CliError(f"{depth} is not a single-channel depth image", INPUT)
         if raw.shape != labels.shape:
             raw = cv2.resize(raw, (labels.shape[1], labels.shape[0]), interpolation=cv2.INTER_NEAREST)
-        depth_m = raw.astype(np.float32) / (depth_scale if raw.dtype == np.uint16 else 1.0)
+        if raw.dtype != np.uint16:  # float depth is in metres already
+            scale, scale_why = 1.0, "float depth image: metres"
+        depth_m = raw.astype(np.float32) / scale
 
     counts = np.bincount(labels.reshape(-1), minlength=len(classes))[:len(classes)]
     console.print(f"{image.name}: {labels.shape[1]}x{labels.shape[0]} via {where} in {elapsed_ms:.0f} ms")
+    if depth_m is not None:
+        console.print(depth_rules.sentence(scale, scale_why))
     table = Table()
     table.add_column("material")
     table.add_column("pixels %", justify="right")
@@ -81,4 +95,4 @@ def run(image: Path, *, depth: Optional[Path], depth_scale: float, server: Optio
                           ("overlay", blend(rgb, labels, palette))],
                     class_names=classes, palette=palette, legend_labels=[labels], title=image.name)
         console.print(f"wrote {out}")
-    return {"labels": labels, "rows": rows}
+    return {"labels": labels, "rows": rows, "depth_scale": scale, "depth_scale_source": scale_why}

@@ -172,7 +172,7 @@ def _nearest(stamps: np.ndarray, t: float) -> int:
 
 
 def open_tum(root: str | Path, *, intrinsics: Intrinsics | None = None, depth_scale: float = 5000.0,
-             max_time_diff_s: float = 0.02) -> Sequence:
+             max_time_diff_s: float = 0.02, trajectory: str | Path | None = None) -> Sequence:
     root = Path(root)
     rgb_list, depth_list = root / "rgb.txt", root / "depth.txt"
     if not rgb_list.exists() or not depth_list.exists():
@@ -192,7 +192,9 @@ def open_tum(root: str | Path, *, intrinsics: Intrinsics | None = None, depth_sc
     if not pairs:
         raise ValueError(f"{root}: no rgb/depth pair within {max_time_diff_s} s")
     poses: list = [None] * len(pairs)
-    gt = root / "groundtruth.txt"
+    gt = root / (trajectory or "groundtruth.txt")  # TUM format: timestamp tx ty tz qx qy qz qw
+    if trajectory and not gt.is_file():
+        raise ValueError(f"{gt}: trajectory file not found")
     if gt.exists():
         rows = np.array([[float(v) for v in r[:8]] for r in _read_list(gt)], np.float64)
         if rows.size:
@@ -215,15 +217,17 @@ def open_tum(root: str | Path, *, intrinsics: Intrinsics | None = None, depth_sc
 
 
 def open_sequence(root: str | Path, *, kind: str = "auto", intrinsics: Intrinsics | None = None,
-                  depth_scale: float | None = None) -> Sequence:
-    """Open a TUM or Redwood/Open3D folder (kind 'auto' decides by rgb.txt vs color/)."""
+                  depth_scale: float | None = None, trajectory: str | Path | None = None) -> Sequence:
+    """Open a TUM or Redwood/Open3D folder (kind 'auto' decides by rgb.txt vs color/); a
+    `trajectory` file (relative to the folder, or absolute) replaces the one found there."""
     root = Path(root)
     if not root.is_dir():
         raise ValueError(f"sequence folder {root} does not exist")
     if kind == "auto":
         kind = "tum" if (root / "rgb.txt").exists() else "redwood"
     if kind == "tum":
-        return open_tum(root, intrinsics=intrinsics, depth_scale=depth_scale or 5000.0)
+        return open_tum(root, intrinsics=intrinsics, depth_scale=depth_scale or 5000.0, trajectory=trajectory)
     if kind == "redwood":
-        return open_redwood(root, intrinsics=intrinsics, depth_scale=depth_scale or 1000.0)
+        return open_redwood(root, intrinsics=intrinsics, depth_scale=depth_scale or 1000.0,
+                            trajectory=str(trajectory) if trajectory else None)
     raise ValueError(f"sequence kind must be 'auto', 'tum' or 'redwood', got {kind!r}")

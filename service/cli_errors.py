@@ -73,8 +73,20 @@ def classify(exc: BaseException) -> Optional[CliError]:
 def require_reachable(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
     """Fail within `timeout_s` when nothing accepts connections at `address` (instead of the
     client's 120 s wait for SERVING, meant for a server that is still loading)."""
+    import socket
+
     import grpc
 
+    host, _, port = address.rpartition(":")
+    if host and port.isdigit() and not address.startswith(("unix:", "dns:", "ipv4:", "ipv6:")):
+        try:  # a refused TCP connect is known at once; gRPC's channel would retry until the timeout
+            socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+        except ConnectionRefusedError:
+            raise CliError(f"cannot reach a matmap server at {address}: connection refused "
+                           f"(is it running? check --server)", CONNECT) from None
+        except OSError as exc:
+            raise CliError(f"cannot reach a matmap server at {address}: {exc.strerror or exc} "
+                           f"(check --server)", CONNECT) from None
     channel = grpc.insecure_channel(address)
     try:
         grpc.channel_ready_future(channel).result(timeout=timeout_s)
@@ -95,19 +107,38 @@ def wide_help() -> None:
     typer.rich_utils.MAX_WIDTH = max(shutil.get_terminal_size((HELP_MIN_WIDTH, 24)).columns, HELP_MIN_WIDTH)
 
 
-def run(app: Callable[[], object]) -> None:
-    """Run the typer app; a known mistake ends as one line and its exit code."""
+def _fail(message: str, code: int) -> None:
+    print(f"matmap: error: {message}", file=sys.stderr, flush=True)
+    raise SystemExit(code)
+
+
+def run(app: Callable[..., object]) -> None:
+    """Run the typer app; a known mistake ends as one line and its exit code. Click's usage
+    errors too (typer would draw a usage line, a hint and a boxed message)."""
+    import typer
+    from typer import _click
+
     wide_help()
     try:
-        app()
+        rv = app(standalone_mode=False)
     except SystemExit:
         raise
+    except _click.exceptions.NoArgsIsHelpError as exc:  # bare `matmap` / `matmap bench`: the help
+        print(exc.ctx.get_help() if exc.ctx else exc.format_message())
+        raise SystemExit(0) from None
+    except _click.exceptions.UsageError as exc:
+        where = exc.ctx.command_path if exc.ctx else "matmap"
+        _fail(f"{exc.format_message().rstrip('.')} (see `{where} --help`)", USAGE)
+    except typer.Abort:
+        _fail("aborted", 130)
+    except _click.exceptions.ClickException as exc:
+        _fail(exc.format_message(), INPUT)
     except BaseException as exc:  # noqa: BLE001 - classified, or re-raised with its traceback
         known = classify(exc)
         if known is None:
             raise
-        print(f"matmap: error: {known.message}", file=sys.stderr, flush=True)
-        raise SystemExit(known.code) from None
+        _fail(known.message, known.code)
+    raise SystemExit(rv if isinstance(rv, int) else 0)
 
 
 def add_version_option(app) -> None:

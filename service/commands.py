@@ -54,6 +54,7 @@ def serve(
     """Run the gRPC server (flags > MATMAP_* environment > defaults)."""
     from pydantic import ValidationError
 
+    from matmap.service.cli_errors import MODEL, USAGE, CliError
     from matmap.service.config import Settings
     from matmap.service.server import serve as run_server
 
@@ -70,13 +71,13 @@ def serve(
             max_request_bytes=max_request_bytes, memory_budget_bytes=memory_budget_bytes,
             max_open_streams=max_open_streams, stream_read_timeout_s=stream_read_timeout_s, log_level=log_level,
             log_json=log_json, drain_grace_s=drain_grace_s, drain_notice_s=drain_notice_s)
-    except ValidationError as exc:
-        typer.echo(f"invalid configuration:\n{exc}", err=True)
-        raise typer.Exit(2)
+    except ValidationError as exc:  # one line: each field and what is wrong with it
+        wrong = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']} (got {e.get('input')!r})"
+                          for e in exc.errors())
+        raise CliError(f"invalid configuration: {wrong}", USAGE) from None
     problem = model_dir_problem(settings.model_dir)
     if problem:  # a server without its model would stay NOT_SERVING forever: say so and stop
-        typer.echo(f"matmap serve: {problem}", err=True)
-        raise typer.Exit(2)
+        raise CliError(problem, MODEL)
     raise typer.Exit(run_server(settings))
 
 

@@ -35,7 +35,7 @@ from grpc_reflection.v1alpha import reflection
 from matmap.mapper.kernels import warm_up as warm_mapper_kernels
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, segmentation_pb2, segmentation_pb2_grpc
 from matmap.service import admission, budgets, heap, logs, readiness
-from matmap.service import tracing
+from matmap.service import cli_errors, tracing
 from matmap.service.auth import AuthInterceptor
 from matmap.service.config import Settings
 from matmap.service.handoff import FleetSettings
@@ -389,8 +389,8 @@ def serve(settings: Settings) -> int:
     signal.signal(signal.SIGINT, on_signal)
     while not server.stopped.wait(0.5):
         if server.state.load_error:  # without its model the server would stay NOT_SERVING forever
-            print(f"matmap serve: cannot load the model from {settings.model_dir}: {server.state.load_error}",
+            print(f"matmap: error: cannot load the model from {settings.model_dir}: {server.state.load_error}",
                   file=sys.stderr, flush=True)
             server.stop()
-            return 1
+            return cli_errors.MODEL
     return server.exit_code

@@ -17,22 +17,22 @@ def _serve(model_dir: Path, tmp_path: Path, timeout_s: float = 120.0) -> tuple[s
     return result, time.monotonic() - t0
 
 
-def test_missing_model_dir_exits_2_naming_the_path(tmp_path):
+def test_missing_model_dir_exits_4_naming_the_path(tmp_path):
     missing = tmp_path / "nonexistent" / "model"
     result, took = _serve(missing, tmp_path)
-    assert result.returncode == 2, result.stderr[-2000:]
-    lines = [line for line in result.stderr.splitlines() if line.startswith("matmap serve:")]
+    assert result.returncode == 4, result.stderr[-2000:]  # service/cli_errors.MODEL
+    lines = [line for line in result.stderr.splitlines() if line.startswith("matmap: error:")]
     assert len(lines) == 1 and str(missing) in lines[0] and "MATMAP_MODEL_DIR" in lines[0], result.stderr
     assert took < 30, f"took {took:.1f} s"
 
 
-def test_corrupt_model_exits_1_after_the_load_fails(tmp_path):
+def test_corrupt_model_exits_4_after_the_load_fails(tmp_path):
     model = tmp_path / "model"
     model.mkdir()
     (model / "segmenter.onnx").write_bytes(b"not an onnx file")
     result, took = _serve(model, tmp_path)
-    assert result.returncode == 1, result.stderr[-2000:]
-    lines = [line for line in result.stderr.splitlines() if line.startswith("matmap serve:")]
+    assert result.returncode == 4, result.stderr[-2000:]  # service/cli_errors.MODEL
+    lines = [line for line in result.stderr.splitlines() if line.startswith("matmap: error:")]
     assert len(lines) == 1 and str(model) in lines[0] and "cannot load" in lines[0], result.stderr[-2000:]
     assert took < 60, f"took {took:.1f} s"
 
