@@ -63,7 +63,7 @@ $(STAMP_TOOLS): deploy/requirements-tools.txt
 # the image does the same in its build (mapper/kernel_cache.py).
 $(STAMP_KERNELS): mapper/kernels.py | $(BIN)/python
 	@echo "compiling the mapper kernels into numba's cache (once, ~40 s)"
-	$(BIN)/python -c "from matmap.mapper.kernels import warm_up; print(f'mapper kernels ready in {warm_up():.1f} s')"
+	$(BIN)/python -c "from matmap.mapper.voxel_map import warm_up_kernels; print(f'mapper kernels ready in {warm_up_kernels():.1f} s')"
 	touch $@
 
 demo: sysdeps $(STAMP_RUNTIME) $(STAMP_KERNELS)

@@ -80,10 +80,11 @@ def _service_frame(rgb, depth, k):
 def bench_integrate(repeats: int = 15) -> dict:
     import open3d as o3d
     import open3d.core as o3c
-    from matmap.mapper import kernels
+    from matmap.mapper.threads import mapper_threads
+    from matmap.mapper.voxel_map import warm_up_kernels
     from matmap.mapper.voxel_map import SemanticVoxelMap
     t0 = time.perf_counter()
-    kernels.warm_up()   # compiles, or loads the numba cache (see mapper/kernels.py)
+    warm_up_kernels()   # compiles, or loads the numba cache (see mapper/kernels.py)
     warm_up_s = time.perf_counter() - t0
     rgb, depth, k, source = _test_frame()
     probs = soft_probs(np.random.default_rng(0), depth.shape)
@@ -138,7 +139,7 @@ def bench_integrate(repeats: int = 15) -> dict:
         "classes": len(MINC_CLASSES), "voxel_size_m": 0.02,
         "points": int(np.count_nonzero((depth >= 0.1) & (depth <= 4.0))),
         "voxels_per_frame": len(vmap),
-        "mapper_threads": kernels.mapper_threads(), "jit_warm_up_s": warm_up_s,
+        "mapper_threads": mapper_threads(), "jit_warm_up_s": warm_up_s,
         "ours_update_existing": st["again"], "ours_into_empty_map": st["fresh"],
         "ours_stride2": st["stride2"], "numpy_reference_update_existing": st["numpy"],
         "ours_update_existing_1_thread": st["one_thread"],

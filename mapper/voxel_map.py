@@ -31,13 +31,15 @@ from matmap.mapper.config import MAP_DEFAULTS as _D
 from matmap.mapper.config import MapConfig
 from matmap.mapper.fusion import (LogCodec, aggregate_frame, aggregate_frame_planes, measurement_log_likelihood,
                            measurement_log_likelihood_cm, softmax_rows)
-from matmap.mapper import queries
+from matmap.mapper import kernels, queries
 from matmap.mapper.errors import OutOfRangeError
 from matmap.mapper.geometry import (Intrinsics, check_pixel_selection, check_pose, check_reach, max_ray_norm, ray_table,
                              valid_pixels)
 from matmap.mapper.queries import RegionAnswer
 from matmap.mapper.regions import Box, OrientedBox, Point, Region, Sphere
 from matmap.mapper.keys import COORD_MAX, COORD_MIN, EXTENT_VOXELS, X_OFFSET, keys_to_coords, sort_keys
+from matmap.mapper.threads import AUTO_THREADS, THREADS_ENV, mapper_threads
+from matmap.mapper.store_merge import insert_rows
 from matmap.mapper.voxel_store import COUNT_MAX, VoxelStore
 
 BACKENDS = ("numba", "numpy")
@@ -206,7 +208,7 @@ class SemanticVoxelMap:
         # integrate_frame's per-frame path: 'numba' (mapper.kernels, compiled, multi-threaded)
         # or 'numpy' (the reference it is tested against). threads=None: $MATMAP_MAPPER_THREADS,
         # else 1 or all the CPUs this process may use (affinity, cgroup quota), whichever has
-        # been faster for this frame geometry (kernels.mapper_threads, kernels.ThreadChooser)
+        # been faster for this frame geometry (mapper.threads.mapper_threads, ThreadChooser)
         self.backend = backend
         self.threads = None if threads is None else int(threads)
 
@@ -255,7 +257,7 @@ class SemanticVoxelMap:
         """Fuse one RGB-D frame. depth_m float32 [H,W] metres (0/NaN invalid), probs float32
         [C,h,w] at any size (each depth pixel reads its nearest probs pixel), color uint8
         [H,W,3] | None, camera_to_world 4x4. backend 'numba': mapper.kernels (the same map
-        as the numpy path, see docs/mapper.md); call kernels.warm_up() first to keep the JIT
+        as the numpy path, see docs/mapper.md); call warm_up_kernels() first to keep the JIT
         compile out of the first frame."""
         depth_m = np.asarray(depth_m)
         if depth_m.dtype not in (np.float32, np.float64) or depth_m.ndim != 2:
@@ -307,15 +309,14 @@ class SemanticVoxelMap:
                                   pose: np.ndarray, color: np.ndarray | None, *, min_depth: float,
                                   max_depth: float, stride: int) -> FrameStats:
         """integrate_frame through mapper.kernels (same semantics; arguments already checked)."""
-        from matmap.mapper import kernels
         check_pixel_selection(min_depth=min_depth, max_depth=max_depth, stride=stride)
         t0 = time.perf_counter()
-        threads = kernels.mapper_threads(self.threads)
+        threads = mapper_threads(self.threads)
         c, ph, pw = probs.shape
         auto = None
-        if self.threads is None and not os.environ.get(kernels.THREADS_ENV):  # 1 or all: the faster
+        if self.threads is None and not os.environ.get(THREADS_ENV):  # 1 or all: the faster
             auto = (depth_m.shape, (ph, pw), int(stride), len(self.store) > 0)
-            threads = kernels.AUTO_THREADS.pick(auto, threads)
+            threads = AUTO_THREADS.pick(auto, threads)
         x_n, y_n = ray_table(intrinsics)
         color_flat = _NO_COLOR if color is None else np.ascontiguousarray(color).reshape(-1)
         points, ukeys, meas, mean_color, nonfinite = kernels.frame_measurements(
@@ -335,7 +336,7 @@ class SemanticVoxelMap:
         stats = self._admit(keys_to_coords(ukeys), pos, rows, mean_color, pose[:3, 3],
                             hits=int(index.size - new.size))
         if auto is not None:
-            kernels.AUTO_THREADS.record(auto, threads, time.perf_counter() - t0)
+            AUTO_THREADS.record(auto, threads, time.perf_counter() - t0)
         self.frames += 1
         return FrameStats(points=points, **stats)
 
@@ -515,3 +516,20 @@ class SemanticVoxelMap:
         clone = copy.copy(self)
         clone.store = self.store.copy()
         return clone
+
+
+def warm_up_kernels() -> float:
+    """Compile (or load from the cache) every mapper kernel on a tiny frame: uint8 and float32
+    stores, colour and none, probs smaller than depth, float32 and float64 depth, new and
+    existing voxels. Returns the seconds it took. Call before serving the first frame."""
+    t0 = time.perf_counter()
+    k = Intrinsics(8, 6, 8.0, 8.0, 3.5, 2.5)
+    depth = np.full((6, 8), 1.0, np.float32)
+    probs = np.full((3, 3, 4), 1.0 / 3.0, np.float32)
+    rgb = np.zeros((6, 8, 3), np.uint8)
+    for storage in ("uint8", "float32"):
+        m = SemanticVoxelMap(("a", "b", "c"), 0.05, log_storage=storage, measurement_confidence=0.9)
+        for d, col in ((depth, rgb), (depth.astype(np.float64), None)):
+            m.integrate_frame(d, probs, k, np.eye(4), color=col)
+    insert_rows(np.zeros((2, 3), np.uint8), np.array([1]), np.ones((1, 3), np.uint8))
+    return time.perf_counter() - t0

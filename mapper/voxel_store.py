@@ -7,7 +7,7 @@ table (`slab_x`, `slab_start`). Voxels are kept sorted by (x, y, z), so
 
 - lookup of a batch of keys is one np.searchsorted per touched x slab;
 - a box query is a contiguous index range per slab (y range -> yz range), no scan;
-- insertion is a sorted merge (block copies, O(M) memcpy per frame: insert_rows), deletion
+- insertion is a sorted merge (block copies, O(M) memcpy per frame: mapper.store_merge), deletion
   a compress.
 
 Per voxel: yz uint32 (4 B) + log-probabilities [C] (uint8 quantised: C bytes, or float32
@@ -19,18 +19,11 @@ from __future__ import annotations
 import numpy as np
 
 from matmap.mapper.errors import OutOfRangeError
-from matmap.mapper.keys import (COORD_MAX, COORD_MIN, EXTENT_VOXELS, X_OFFSET, YZ_BITS,  # noqa: F401 (re-exported
-                                YZ_OFFSET, decode_yz, encode_yz, sort_keys)            # until kernels uses keys)
+from matmap.mapper.keys import COORD_MAX, COORD_MIN, YZ_BITS, YZ_OFFSET, decode_yz, encode_yz, sort_keys
+from matmap.mapper.store_merge import insert_rows
 
 BLOCK_SHIFT = 3  # 8x8x8-voxel blocks, for MapStats.blocks
 COUNT_MAX = np.iinfo(np.uint8).max  # observation counts saturate at 255
-
-
-def insert_rows(old: np.ndarray, pos: np.ndarray, new: np.ndarray) -> np.ndarray:
-    """np.insert(old, pos, new, axis=0) for nondecreasing positions (compiled block copies,
-    mapper.kernels.insert_rows; imported here lazily so loading a store needs no JIT)."""
-    from matmap.mapper.kernels import insert_rows as merge
-    return merge(old, pos, new)
 
 
 class VoxelStore:

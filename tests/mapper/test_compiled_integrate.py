@@ -5,10 +5,10 @@ log-probabilities within 1e-5 (float32 log/exp: libm there, numpy's SIMD routine
 import numpy as np
 import pytest
 
-from matmap.mapper import kernels
+from matmap.mapper import kernels, store_merge, threads
 from matmap.mapper.fusion import softmax_rows
 from matmap.mapper.geometry import Intrinsics
-from matmap.mapper.voxel_map import SemanticVoxelMap
+from matmap.mapper.voxel_map import SemanticVoxelMap, warm_up_kernels
 from mapper_test_frames import C, random_frame
 
 NAMES = [f"c{i}" for i in range(C)]
@@ -156,24 +156,24 @@ def test_empty_frame_and_argument_checks():
 def test_mapper_threads_from_argument_environment_and_affinity(monkeypatch):
     import numba
     import os
-    monkeypatch.delenv(kernels.THREADS_ENV, raising=False)
+    monkeypatch.delenv(threads.THREADS_ENV, raising=False)
     cpus = len(os.sched_getaffinity(0))
-    quota = kernels.cpu_quota() or cpus
-    assert kernels.mapper_threads() == min(cpus, quota, numba.config.NUMBA_NUM_THREADS)
-    assert kernels.mapper_threads(1) == 1
-    monkeypatch.setenv(kernels.THREADS_ENV, "1")
-    assert kernels.mapper_threads() == 1
-    monkeypatch.setenv(kernels.THREADS_ENV, "many")
-    with pytest.raises(ValueError, match=kernels.THREADS_ENV):
-        kernels.mapper_threads()
+    quota = threads.cpu_quota() or cpus
+    assert threads.mapper_threads() == min(cpus, quota, numba.config.NUMBA_NUM_THREADS)
+    assert threads.mapper_threads(1) == 1
+    monkeypatch.setenv(threads.THREADS_ENV, "1")
+    assert threads.mapper_threads() == 1
+    monkeypatch.setenv(threads.THREADS_ENV, "many")
+    with pytest.raises(ValueError, match=threads.THREADS_ENV):
+        threads.mapper_threads()
     with pytest.raises(ValueError, match="positive"):
-        kernels.mapper_threads(0)
+        threads.mapper_threads(0)
 
 
 def test_warm_up_compiles_every_kernel():
-    seconds = kernels.warm_up()
+    seconds = warm_up_kernels()
     assert seconds >= 0
-    for fn in (kernels._merge_rows, kernels._pixel_keys, kernels._assign_voxels, kernels._voxel_sums,
+    for fn in (store_merge._merge_rows, kernels._pixel_keys, kernels._assign_voxels, kernels._voxel_sums,
                kernels._voxel_measurements, kernels._find_sorted, kernels._apply_uint8, kernels._apply_float32):
         assert fn.signatures, fn.__name__
 
@@ -182,17 +182,17 @@ def test_cpu_quota_reads_cgroup_v2_and_v1(tmp_path):
     v2 = tmp_path / "v2"
     v2.mkdir()
     (v2 / "cpu.max").write_text("150000 100000\n")
-    assert kernels.read_cpu_quota(str(v2)) == 2
+    assert threads.read_cpu_quota(str(v2)) == 2
     (v2 / "cpu.max").write_text("max 100000\n")
-    assert kernels.read_cpu_quota(str(v2)) is None
+    assert threads.read_cpu_quota(str(v2)) is None
     v1 = tmp_path / "v1"
     (v1 / "cpu").mkdir(parents=True)
     (v1 / "cpu" / "cpu.cfs_quota_us").write_text("100000\n")
     (v1 / "cpu" / "cpu.cfs_period_us").write_text("100000\n")
-    assert kernels.read_cpu_quota(str(v1)) == 1
+    assert threads.read_cpu_quota(str(v1)) == 1
     (v1 / "cpu" / "cpu.cfs_quota_us").write_text("-1\n")
-    assert kernels.read_cpu_quota(str(v1)) is None
-    assert kernels.read_cpu_quota(str(tmp_path / "absent")) is None
+    assert threads.read_cpu_quota(str(v1)) is None
+    assert threads.read_cpu_quota(str(tmp_path / "absent")) is None
 
 
 @pytest.mark.parametrize("dtype,row", [(np.uint32, ()), (np.uint8, (23,)), (np.float32, (23,)),
@@ -203,7 +203,7 @@ def test_insert_rows_equals_np_insert(dtype, row):
         old = rng.integers(0, 200, (m,) + row).astype(dtype)
         new = rng.integers(0, 200, (n,) + row).astype(dtype)
         pos = np.sort(rng.integers(0, m + 1, n))
-        out = kernels.insert_rows(old, pos, new)
+        out = store_merge.insert_rows(old, pos, new)
         assert out.dtype == old.dtype and out.flags.c_contiguous
         assert np.array_equal(out, np.insert(old, pos, new, axis=0))
 
@@ -230,7 +230,7 @@ def test_hash_partitions_find_every_voxel_once(parts):
 
 
 def test_thread_chooser_uses_the_faster_count_and_keeps_probing():
-    chooser = kernels.ThreadChooser(probe_every=4, alpha=0.5)
+    chooser = threads.ThreadChooser(probe_every=4, alpha=0.5)
     key = ((480, 640), (480, 640), 1, True)
     times = {1: 0.020, 2: 0.050}             # a busy second core: 1 thread is faster
     picks = []

@@ -1,0 +1,25 @@
+"""numba's process-wide settings, applied before any matmap kernel is defined: OpenMP's wait
+policy, the threading layer order, and a cache folder for read-only installs. Imported by every
+module that defines compiled functions (mapper.kernels, mapper.store_merge), so each gets the
+same settings whichever is imported first.
+"""
+from __future__ import annotations
+
+import os
+
+import numba
+
+# libgomp's default wait policy spins, then sleeps in a way that cost 16 ms per parallel pass
+# on this shared 2-core machine (a whole frame: 68 ms vs 23 ms with PASSIVE or 1 thread);
+# PASSIVE threads sleep at once. Read when libgomp loads (numba's first parallel launch).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    # OpenMP first: Open3D ships an older TBB that numba refuses (with a warning) when it
+    # tries TBB first; 'workqueue' remains the fallback
+    numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
+
+if not numba.config.CACHE_DIR and not os.access(os.path.dirname(os.path.abspath(__file__)), os.W_OK):
+    # read-only install (a container image): numba would try ~/.cache next and, when that is
+    # not writable either, refuse to define cache=True functions at all
+    import tempfile
+    numba.config.CACHE_DIR = os.path.join(tempfile.gettempdir(), "matmap-numba-cache")
