@@ -136,16 +136,23 @@ class FramePipeline:
         return cls(voxel_map, intrinsics, config, tracker=tracker, tsdf=dense, **counters)
 
     # ------------------------------------------------------------------ checks before work
-    def check_camera(self, camera_to_world: np.ndarray, field: str = "camera_to_world") -> None:
-        """Bounded translation (OutOfRangeError naming `field`): all the camera sees fits the map."""
-        self.voxel_map.check_camera(camera_to_world, self.intrinsics, self.config.max_depth_m, field)
+    def check_camera(self, camera_to_world: np.ndarray, field: str = "camera_to_world",
+                     intrinsics: Optional[Intrinsics] = None) -> None:
+        """Bounded translation (OutOfRangeError naming `field`): all the camera sees fits the map.
+        intrinsics: another camera of the session (default: the pipeline's)."""
+        self.voxel_map.check_camera(camera_to_world, intrinsics or self.intrinsics, self.config.max_depth_m, field)
 
     # ------------------------------------------------------------------ the frame
     def process(self, rgb: np.ndarray, depth_m: np.ndarray, probs: Probs,
                 camera_to_world: Optional[np.ndarray] = None, *,
-                before_change: Optional[Callable[[], None]] = None) -> FrameResult:
+                before_change: Optional[Callable[[], None]] = None,
+                intrinsics: Optional[Intrinsics] = None) -> FrameResult:
         """Track, decide, fuse one frame; see the module docstring. rgb uint8 [H, W, 3] (any
-        size), depth_m float32 [h, w] metres at the intrinsics size."""
+        size), depth_m float32 [h, w] metres at the intrinsics size. intrinsics: the camera that
+        took this frame when the map has several (default: the pipeline's; no tracker then)."""
+        if intrinsics is not None and self.tracker is not None and intrinsics != self.intrinsics:
+            raise ValueError("odometry tracks one camera: a frame of another camera needs a client pose")
+        k = intrinsics or self.intrinsics
         seconds: dict[str, float] = {}
         depth_h, depth_w = depth_m.shape
         rgb_d = rgb if rgb.shape[:2] == (depth_h, depth_w) else \
@@ -173,18 +180,18 @@ class FramePipeline:
             t0 = time.perf_counter()
             probs = probs()
             seconds["segment"] = time.perf_counter() - t0
-        plan = self._tsdf_plan(depth_m, pose)  # refused before any map changes
+        plan = self._tsdf_plan(depth_m, pose, k)  # refused before any map changes
         if before_change is not None:
             before_change()
         c = self.config
         t0 = time.perf_counter()
-        stats = self.voxel_map.integrate_frame(depth_m, probs, self.intrinsics, pose, color=rgb_d,
+        stats = self.voxel_map.integrate_frame(depth_m, probs, k, pose, color=rgb_d,
                                                min_depth=c.min_depth_m, max_depth=c.max_depth_m,
                                                stride=int(c.pixel_stride))
         seconds["integrate"] = time.perf_counter() - t0
         if self.tsdf is not None:
             t0 = time.perf_counter()
-            self.tsdf.integrate(depth_m, rgb_d, self.intrinsics, pose, plan=plan)
+            self.tsdf.integrate(depth_m, rgb_d, k, pose, plan=plan)
             seconds["tsdf"] = time.perf_counter() - t0
         self.frames_integrated += 1
         self.last_keyframe_pose = pose
@@ -197,12 +204,12 @@ class FramePipeline:
                            skipped=skipped, frames_received=self.frames_received,
                            frames_integrated=self.frames_integrated, seconds=seconds, **counts)
 
-    def _tsdf_plan(self, depth_m: np.ndarray, pose: np.ndarray):
+    def _tsdf_plan(self, depth_m: np.ndarray, pose: np.ndarray, intrinsics: Optional[Intrinsics] = None):
         """The frame's TSDF blocks, refused (OverBudgetError) when the grid would pass
         max_tsdf_blocks: a moving camera must not grow the dense grid by gigabytes."""
         if self.tsdf is None:
             return None
-        plan = self.tsdf.plan(depth_m, self.intrinsics, pose)
+        plan = self.tsdf.plan(depth_m, intrinsics or self.intrinsics, pose)
         cap = self.config.max_tsdf_blocks
         if plan.coords is None or cap is None:  # no valid depth pixel: the grid cannot grow
             return plan

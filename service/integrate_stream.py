@@ -61,13 +61,6 @@ def check_frame_ids(request: mapping_pb2.IntegrateFrameRequest, config: mapping_
                               f"({sorted(c.name for c in config.cameras) or 'none besides the default'})")
 
 
-def check_cameras(config: mapping_pb2.SessionConfig) -> None:
-    """Several cameras in one session are not supported yet: refused with what to do instead."""
-    if len(config.cameras):
-        raise InvalidArgument("config.cameras", "several cameras per session are not supported by this server yet; "
-                              "open one session per camera (the same world_frame_id) and merge their answers")
-
-
 def _stream_level(exc: BaseException) -> bool:
     """Errors that are about the call, not the frame: they end the stream."""
     return isinstance(exc, (Cancelled, DeadlineExceeded, streams.StreamIdle))

@@ -101,7 +101,8 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                 raise InvalidArgument(f"{prefix}camera_to_world", "required: this session's pose_source is CLIENT")
             camera_to_world = validation.pose(request.camera_to_world, f"{prefix}camera_to_world")
             # bounded translation: everything the camera can see must fit the map (OUT_OF_RANGE)
-            session.pipeline.check_camera(camera_to_world, f"{prefix}camera_to_world.matrix")
+            session.pipeline.check_camera(camera_to_world, f"{prefix}camera_to_world.matrix",
+                                          camera_models.frame_intrinsics(session.config, request.frame.camera))
         prepared = _PreparedFrame(session, camera_to_world, request, prefix)
         if request.frame.sequence:
             # early answer for a retry of a processed frame (no slot, no inference); _fuse re-checks
@@ -118,7 +119,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         s, config = self.state.settings, session.config
         width, height = self.segmentation.working_size(request.segment_options)
         budgets.check_working_size(width, height, s, f"{prefix}segment_options")
-        k = config.intrinsics
+        k = camera_models.frame_camera(config, request.frame.camera)  # the frame's camera (issue 15)
         cost = budgets.frame_bytes(
             s, self.state.engine.num_classes, request.ByteSize(), budgets.image_pixels(request.frame.color, s.max_pixels),
             k.width * k.height, width * height, stride=int(config.pixel_stride or 1),
@@ -132,14 +133,13 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         frame, prefix, max_pixels = prepared.request.frame, prepared.prefix, self.state.settings.max_pixels
         with self.state.metrics.time_stage("decode", timings):
             prepared.depth_m = frames.decode_depth(frame.depth, f"{prefix}frame.depth", max_pixels)
-            k = prepared.session.config.intrinsics
+            k = camera_models.frame_camera(prepared.session.config, frame.camera)
             if prepared.depth_m.shape != (k.height, k.width):
                 raise InvalidArgument(f"{prefix}frame.depth",
                                       f"{prepared.depth_m.shape[1]}x{prepared.depth_m.shape[0]} does not match the "
                                       f"session intrinsics {k.width}x{k.height}")
             prepared.rgb = frames.decode_color(frame.color, f"{prefix}frame.color", max_pixels)
-            prepared.rgb, prepared.depth_m = camera_models.rectify(prepared.rgb, prepared.depth_m,
-                                                                   prepared.session.config.intrinsics)
+            prepared.rgb, prepared.depth_m = camera_models.rectify(prepared.rgb, prepared.depth_m, k)
 
     def _segment_frame(self, prepared: _PreparedFrame, context, timings: dict[str, float], *, stream: bool = False
                        ) -> SegmentResult:
@@ -170,7 +170,9 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                 try:  # the session's mapper.frame_pipeline.FramePipeline: track, keyframe, fuse, TSDF
                     frame = session.pipeline.process(prepared.rgb, prepared.depth_m, result.probs,
                                                      prepared.camera_to_world,
-                                                     before_change=lambda: _check_deadline(context, "integration"))
+                                                     before_change=lambda: _check_deadline(context, "integration"),
+                                                     intrinsics=camera_models.frame_intrinsics(session.config,
+                                                                                               request.frame.camera))
                 except OverBudgetError as exc:
                     raise ResourceExhausted(f"{prepared.prefix}{exc}") from None
             if frame.integrated:
@@ -202,7 +204,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         if not request.HasField("config"):
             raise InvalidArgument("config", "required")
         camera_models.session_distortion(request.config.intrinsics)  # unknown model / coefficients refused
-        integrate_stream.check_cameras(request.config)
+        camera_models.check_cameras(request.config, self.state.settings.max_pixels)
         s = self.state.settings
         config = validation.session_config(request.config, max_pixels=s.max_pixels,
                                            max_voxels_cap=s.default_max_voxels,

@@ -62,8 +62,8 @@ def _session(mapping, distortion_msg=None, **config):
     intr = types_pb2.CameraIntrinsics(**K)
     if distortion_msg is not None:
         intr.distortion.CopyFrom(distortion_msg)
-    cfg = mapping_pb2.SessionConfig(intrinsics=intr, voxel_size_m=0.02,
-                                    pose_source=mapping_pb2.POSE_SOURCE_CLIENT, **config)
+    config.setdefault("pose_source", mapping_pb2.POSE_SOURCE_CLIENT)
+    cfg = mapping_pb2.SessionConfig(intrinsics=intr, voxel_size_m=0.02, **config)
     return mapping.CreateSession(mapping_pb2.CreateSessionRequest(config=cfg)).session_id
 
 
@@ -193,8 +193,44 @@ def test_bad_distortion_is_refused_at_create_session(stubs):
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
     assert "config.intrinsics.distortion.coefficients" in err.value.details()
     with pytest.raises(grpc.RpcError) as err:
-        _session(mapping, cameras=[mapping_pb2.NamedCamera(name="left", intrinsics=types_pb2.CameraIntrinsics(**K))])
-    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "config.cameras" in err.value.details()
+        _session(mapping, cameras=[mapping_pb2.NamedCamera(name="left", intrinsics=types_pb2.CameraIntrinsics(**K))] * 2)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "config.cameras[1].name" in err.value.details()
+
+
+def test_named_cameras_share_one_map(stubs):
+    """A second camera (half the resolution) of the same session: its frames are checked and
+    back-projected with its own intrinsics and land on the default camera's voxels."""
+    mapping, _ = stubs
+    small = dict(width=W // 2, height=H // 2, fx=K["fx"] / 2, fy=K["fy"] / 2, cx=(K["cx"] + 0.5) / 2 - 0.5,
+                 cy=(K["cy"] + 0.5) / 2 - 0.5)
+    rgb, depth = _scene()
+    rgb_s, depth_s = rgb[::2, ::2].copy(), depth[::2, ::2].copy()  # point-sampled: every other pixel centre
+    sid = _session(mapping, cameras=[mapping_pb2.NamedCamera(name="small", frame_id="small_optical",
+                                                             intrinsics=types_pb2.CameraIntrinsics(**small))])
+    wrong = _request(sid, rgb_s, depth_s)  # no camera named: the default camera's size is expected
+    with pytest.raises(grpc.RpcError) as err:
+        mapping.IntegrateFrame(wrong)
+    assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "frame.depth" in err.value.details()
+    request = _request(sid, rgb_s, depth_s)
+    request.frame.camera = "small"
+    answer = mapping.IntegrateFrame(request)
+    assert answer.integrated and answer.points_integrated == (W // 2) * (H // 2) and answer.camera == "small"
+    from_small = {tuple(c) for c in _voxels(mapping, sid)["coords"]}
+    unknown = _request(sid, rgb_s, depth_s)
+    unknown.frame.camera = "nope"
+    with pytest.raises(grpc.RpcError) as err:
+        mapping.IntegrateFrame(unknown)
+    assert "frame.camera" in err.value.details()
+    mapping.CloseSession(mapping_pb2.CloseSessionRequest(session_id=sid))
+    sid = _session(mapping)
+    mapping.IntegrateFrame(_request(sid, rgb, depth))
+    from_default = {tuple(c) for c in _voxels(mapping, sid)["coords"]}
+    mapping.CloseSession(mapping_pb2.CloseSessionRequest(session_id=sid))
+    assert len(from_small & from_default) / len(from_small | from_default) > 0.9
+    with pytest.raises(grpc.RpcError) as err:
+        _session(mapping, cameras=[mapping_pb2.NamedCamera(name="small", intrinsics=types_pb2.CameraIntrinsics(**small))],
+                 pose_source=mapping_pb2.POSE_SOURCE_ODOMETRY)
+    assert "config.cameras" in err.value.details()
 
 
 def test_bounds_contain_every_exported_point_and_empty_regions_say_so(stubs):
