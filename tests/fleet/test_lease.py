@@ -163,22 +163,29 @@ def test_a_closed_session_is_not_resurrected_by_a_miss(two):
 
 
 def test_a_stale_owner_can_never_overwrite_a_newer_snapshot(two):
+    from matmap.service.handoff import LeaseLost
     folder, ((a, port_a), _) = two
     rgb, depth = wall_frame(1)
     with MatmapClient(f"127.0.0.1:{port_a}", timeout_s=30) as ca:
         sid = ca.create_session(INTRINSICS, voxel_size_m=0.05)
         ca.integrate_frame(sid, rgb, depth, camera_to_world=translation())
-        store = LeaseStore(folder)
-        lease_folder = store.folder(sid, ANONYMOUS)
-        (epoch,), _ = store.epochs(lease_folder)
-        newer = "e" * 32
-        # another replica claims the next epoch (as after a stall of a longer than its TTL)
-        assert store.claim(lease_folder, LeaseRecord(epoch + 1, "intruder", time.time_ns() + 10**10,
-                                                     snapshot_id=newer))
-        before = {p.name for p in folder.glob("*.map")}
-        with pytest.raises(grpc.RpcError) as err:
-            ca.save_session(sid)
-        assert err.value.code() == grpc.StatusCode.UNAVAILABLE and "lost its lease" in err.value.details()
-        assert {p.name for p in folder.glob("*.map")} == before      # its refused files were deleted
-        assert store.read(lease_folder, epoch + 1).snapshot_id == newer  # the newer record is untouched
-        assert a.state.sessions.count() == 0                          # and it dropped its copy
+    sessions = a.state.sessions
+    session = sessions.get(sid, ANONYMOUS)
+    sessions.fleet.agent.stop()    # a's loop would notice the newer epoch and drop first: here the write is fenced
+    sessions.fleet.renew(session)  # a still believes it holds a valid lease
+    store = LeaseStore(folder)
+    lease_folder = store.folder(sid, ANONYMOUS)
+    (epoch,), _ = store.epochs(lease_folder)
+    newer = "e" * 32
+    # another replica claims the next epoch (as after a stall of a longer than its TTL)
+    assert store.claim(lease_folder, LeaseRecord(epoch + 1, "intruder", time.time_ns() + 10**10, snapshot_id=newer))
+    before = {p.name for p in folder.glob("*.map")}
+    with pytest.raises(LeaseLost) as err:
+        sessions.save(session)
+    assert "lost its lease" in str(err.value)
+    assert {p.name for p in folder.glob("*.map")} == before          # its refused files were deleted
+    assert store.read(lease_folder, epoch + 1).snapshot_id == newer  # the newer record is untouched
+    assert store.read(lease_folder, epoch).snapshot_id != newer
+    assert sessions.count() == 0                                     # and it dropped its copy
+    with pytest.raises(Exception):
+        session.check_open()                                         # a frame still in flight is refused
