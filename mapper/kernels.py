@@ -24,26 +24,26 @@ in the same order, in a few passes over the pixels:
    previous key's place); `_apply_uint8` / `_apply_float32` (parallel over voxels) update existing voxels in place (decode, add,
    re-encode with the same LogCodec arithmetic, colour running mean, count) and encode the
    new voxels' rows; new voxels go in through VoxelStore.insert (a sorted merge; its block
-   copies are `_merge_rows` here).
+   copies are mapper.store_merge).
 
 The only result differences from the numpy reference are the float32 log/exp (libm here,
 numpy's SIMD routines there): up to 3 ulp apart (measured), which changes a uint8 code by at most one step on a
 tiny fraction of values (tests/mapper/test_compiled_integrate.py measures it).
 
-Threads: numba's pool, sized per call from `mapper_threads()`: the MATMAP_MAPPER_THREADS
+Threads: numba's pool, sized per call from mapper.threads.mapper_threads(): the MATMAP_MAPPER_THREADS
 environment variable (or SemanticVoxelMap(threads=...)), else the CPUs this process may run
-on (os.sched_getaffinity, and the cgroup CPU quota when there is one), capped at numba's pool
+on (mapper.threads.usable_cpus: affinity and cgroup CPU quota), capped at numba's pool
 size (NUMBA_NUM_THREADS). numba schedules prange statically: on a machine shared with other
 busy processes one slow thread holds up each parallel pass, so there 2 threads gain little
 over 1 (measured in docs/mapper.md). Kernel calls are serialised by a module lock (numba's
 fallback 'workqueue' threading layer aborts the process on concurrent launches).
 JIT: `cache=True` writes compiled code next to this file, or to $NUMBA_CACHE_DIR, or (read-only
-install) to <tmp>/matmap-numba-cache; call `warm_up()` once at start-up so the first frame
-does not pay the compile (~40 s cold on 2 busy cores, ~1 s from the cache).
+install) to <tmp>/matmap-numba-cache; call mapper.voxel_map.warm_up_kernels() once at start-up so the first frame
+does not pay the compile (~40 s cold on 2 busy cores, ~1 s from the cache). The image ships a
+built cache (mapper/kernel_cache.py, MATMAP_NUMBA_CACHE_SEED) that is copied in at import.
 """
 from __future__ import annotations
 
-import os
 import threading
 from functools import lru_cache
 
@@ -51,120 +51,13 @@ import numba
 import numpy as np
 from numba import njit, prange
 
-from matmap.mapper import kernel_cache
+from matmap.mapper import numba_env  # noqa: F401 (numba configured before any kernel is defined)
 from matmap.mapper.errors import OutOfRangeError
-from matmap.mapper.voxel_store import COORD_MIN, COORD_MAX, COUNT_MAX, X_OFFSET, YZ_BITS
-
-# libgomp's default wait policy spins, then sleeps in a way that cost 16 ms per parallel pass
-# on this shared 2-core machine (a whole frame: 68 ms vs 23 ms with PASSIVE or 1 thread);
-# PASSIVE threads sleep at once. Read when libgomp loads (numba's first parallel launch).
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-if "NUMBA_THREADING_LAYER" not in os.environ:
-    # OpenMP first: Open3D ships an older TBB that numba refuses (with a warning) when it
-    # tries TBB first; 'workqueue' remains the fallback
-    numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
-
-if not numba.config.CACHE_DIR and not os.access(os.path.dirname(os.path.abspath(__file__)), os.W_OK):
-    # read-only install (a container image): numba would try ~/.cache next and, when that is
-    # not writable either, refuse to define cache=True functions at all
-    import tempfile
-    numba.config.CACHE_DIR = os.path.join(tempfile.gettempdir(), "matmap-numba-cache")
-
-# a new container: start from the kernel cache shipped in the image (mapper/kernel_cache.py)
-kernel_cache.seed(numba.config.CACHE_DIR)
+from matmap.mapper.fusion import _ENC_LUT, _decode_lut
+from matmap.mapper.keys import COORD_MAX, COORD_MIN, X_OFFSET, YZ_BITS
+from matmap.mapper.voxel_store import COUNT_MAX
 
 _LOCK = threading.Lock()
-THREADS_ENV = "MATMAP_MAPPER_THREADS"
-
-
-@lru_cache(maxsize=1)
-def cpu_quota() -> int | None:
-    """read_cpu_quota() of this process's cgroup, read once per process."""
-    return read_cpu_quota()
-
-
-def read_cpu_quota(root: str = "/sys/fs/cgroup") -> int | None:
-    """CPUs allowed by the cgroup CPU quota under root (v2 cpu.max or v1 cfs_quota_us /
-    cfs_period_us), rounded up; None when there is no quota. A container limited to 2 CPUs
-    may still have every host core in its affinity mask."""
-    import math
-    try:
-        quota, period = open(f"{root}/cpu.max").read().split()[:2]
-        if quota == "max":
-            return None
-        return max(1, math.ceil(int(quota) / int(period)))
-    except (OSError, ValueError):
-        pass
-    try:
-        quota = int(open(f"{root}/cpu/cpu.cfs_quota_us").read())
-        period = int(open(f"{root}/cpu/cpu.cfs_period_us").read())
-        return max(1, math.ceil(quota / period)) if quota > 0 and period > 0 else None
-    except (OSError, ValueError):
-        return None
-
-
-def mapper_threads(requested: int | None = None) -> int:
-    """Threads for the kernels: requested, else $MATMAP_MAPPER_THREADS, else the CPUs this
-    process may use (its affinity mask and cgroup CPU quota, not the host's cores); capped at
-    numba's pool size (NUMBA_NUM_THREADS)."""
-    n = requested
-    if n is None:
-        env = os.environ.get(THREADS_ENV, "").strip()
-        if env:
-            try:
-                n = int(env)
-            except ValueError:
-                raise ValueError(f"{THREADS_ENV} must be a positive integer, got {env!r}") from None
-    if n is None:
-        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-        quota = cpu_quota()
-        if quota is not None:
-            n = min(n, quota)
-    if int(n) != n or n < 1:
-        raise ValueError(f"mapper threads must be a positive integer, got {n!r}")
-    return int(min(int(n), numba.config.NUMBA_NUM_THREADS))
-
-
-class ThreadChooser:
-    """Picks 1 or `most` threads per frame geometry from measured frame times.
-
-    Why: numba schedules prange statically and every frame has several parallel passes, so when
-    another process holds the second core each pass waits for the slower thread; on this
-    shared 2-core machine a frame took 15 ms with 2 threads and 23 ms with 1 when it was
-    quiet, but 50 ms with 2 and 23 ms with 1 while other jobs ran (docs/mapper.md). The
-    thread count never changes the result (tests/mapper/test_compiled_integrate.py), so it
-    is chosen for speed: an exponential moving average of the frame time per (geometry,
-    threads), the faster one used, the other re-measured every `probe_every` frames."""
-
-    def __init__(self, probe_every: int = 8, alpha: float = 0.5) -> None:
-        self.probe_every = int(probe_every)
-        self.alpha = float(alpha)
-        self._avg: dict[tuple, float] = {}
-        self._frames: dict[tuple, int] = {}
-        self._lock = threading.Lock()
-
-    def pick(self, key: tuple, most: int) -> int:
-        if most <= 1:
-            return 1
-        with self._lock:
-            n = self._frames.get(key, 0)
-            self._frames[key] = n + 1
-            t1, tn = self._avg.get(key + (1,)), self._avg.get(key + (most,))
-        if tn is None:
-            return most
-        if t1 is None:
-            return 1
-        best, other = (1, most) if t1 < tn else (most, 1)
-        return other if n % self.probe_every == self.probe_every - 1 else best
-
-    def record(self, key: tuple, threads: int, seconds: float) -> None:
-        with self._lock:
-            k = key + (threads,)
-            old = self._avg.get(k)
-            self._avg[k] = seconds if old is None else old + self.alpha * (seconds - old)
-
-
-AUTO_THREADS = ThreadChooser()
 
 
 # ---------------------------------------------------------------------------------- 1. keys
@@ -619,40 +512,6 @@ def _apply_float32(index, meas, mean_color, logp, color, count):
     return rows
 
 
-# ---------------------------------------------------------------------------------- store merge
-@njit(cache=True)
-def _merge_rows(old, pos, new):
-    """np.insert(old, pos, new, axis=0) for byte rows (uint8 [M,B], [n,B]) and nondecreasing
-    positions int64 [n], as block copies: one specialisation serves every store array (they
-    are viewed as bytes), and a 1 M-voxel store takes a few ms instead of np.insert's ~30."""
-    m, b = old.shape
-    n = new.shape[0]
-    out = np.empty((m + n, b), np.uint8)
-    i = 0
-    for j in range(n):
-        p = pos[j]
-        if p > i:
-            out[i + j:p + j] = old[i:p]
-            i = p
-        out[p + j] = new[j]
-    out[i + n:] = old[i:]
-    return out
-
-
-def insert_rows(old: np.ndarray, pos: np.ndarray, new: np.ndarray) -> np.ndarray:
-    """np.insert(old, pos, new, axis=0) for sorted positions (VoxelStore.insert), any dtype."""
-    new = np.ascontiguousarray(new, dtype=old.dtype)
-    if new.shape[0] == 0:
-        return old
-    if old.shape[0] == 0:
-        return new.copy()
-    row_bytes = old.dtype.itemsize * int(np.prod(old.shape[1:], dtype=np.int64))
-    merged = _merge_rows(np.ascontiguousarray(old).view(np.uint8).reshape(old.shape[0], row_bytes),
-                         np.ascontiguousarray(pos, dtype=np.int64),
-                         new.view(np.uint8).reshape(new.shape[0], row_bytes))
-    return merged.view(old.dtype).reshape((old.shape[0] + new.shape[0],) + old.shape[1:])
-
-
 # ---------------------------------------------------------------------------------- drivers
 @lru_cache(maxsize=16)
 def nearest_maps(h: int, w: int, ph: int, pw: int) -> tuple[np.ndarray, np.ndarray]:
@@ -720,29 +579,8 @@ def apply_measurements(store, codec, ukeys, meas, mean_color, threads):
         numba.set_num_threads(threads)
         index, pos = _find_sorted(ukeys, store.slab_x, store.slab_start, store.yz, chunks)
         if codec.kind == "uint8":
-            from matmap.mapper.fusion import _ENC_LUT, _decode_lut
             rows = _apply_uint8(index, meas, mean_color, store.logp, store.color, store.count,
                                 _decode_lut(codec.log_range), _ENC_LUT, np.float32(1.0 / codec.log_range))
         else:
             rows = _apply_float32(index, meas, mean_color, store.logp, store.color, store.count)
     return index, pos, rows
-
-
-def warm_up() -> float:
-    """Compile (or load from the cache) every kernel on a tiny frame: uint8 and float32
-    stores, colour and none, probs smaller than depth, float32 and float64 depth, new and
-    existing voxels. Returns the seconds it took. Call before serving the first frame."""
-    import time
-    from matmap.mapper.geometry import Intrinsics
-    from matmap.mapper.voxel_map import SemanticVoxelMap
-    t0 = time.perf_counter()
-    k = Intrinsics(8, 6, 8.0, 8.0, 3.5, 2.5)
-    depth = np.full((6, 8), 1.0, np.float32)
-    probs = np.full((3, 3, 4), 1.0 / 3.0, np.float32)
-    rgb = np.zeros((6, 8, 3), np.uint8)
-    for storage in ("uint8", "float32"):
-        m = SemanticVoxelMap(("a", "b", "c"), 0.05, log_storage=storage, measurement_confidence=0.9)
-        for d, col in ((depth, rgb), (depth.astype(np.float64), None)):
-            m.integrate_frame(d, probs, k, np.eye(4), color=col)
-    insert_rows(np.zeros((2, 3), np.uint8), np.array([1]), np.ones((1, 3), np.uint8))
-    return time.perf_counter() - t0

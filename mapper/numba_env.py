@@ -9,6 +9,8 @@ import os
 
 import numba
 
+from matmap.mapper import kernel_cache
+
 # libgomp's default wait policy spins, then sleeps in a way that cost 16 ms per parallel pass
 # on this shared 2-core machine (a whole frame: 68 ms vs 23 ms with PASSIVE or 1 thread);
 # PASSIVE threads sleep at once. Read when libgomp loads (numba's first parallel launch).
@@ -23,3 +25,6 @@ if not numba.config.CACHE_DIR and not os.access(os.path.dirname(os.path.abspath(
     # not writable either, refuse to define cache=True functions at all
     import tempfile
     numba.config.CACHE_DIR = os.path.join(tempfile.gettempdir(), "matmap-numba-cache")
+
+# a new container: start from the kernel cache shipped in the image (mapper/kernel_cache.py)
+kernel_cache.seed(numba.config.CACHE_DIR)

@@ -240,33 +240,3 @@ def is_loopback(host: str) -> bool:
         return False  # a host name or 0.0.0.0 / :: (all interfaces)
 
 
-def usable_cpus() -> int:
-    """CPUs this process may really use: min(sched_getaffinity, cgroup v2/v1 CPU quota).
-
-    onnxruntime sizes its pool from the host's cores and ignores container quotas, which
-    oversubscribes a pod limited to 2 CPUs on a 64-core node.
-    """
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cpus = os.cpu_count() or 1
-    quota = _cgroup_quota_cpus()
-    if quota is not None:
-        cpus = min(cpus, max(1, math.ceil(quota)))
-    return max(1, cpus)
-
-
-def _cgroup_quota_cpus() -> float | None:
-    try:  # cgroup v2: "max 100000" or "200000 100000"
-        text = Path("/sys/fs/cgroup/cpu.max").read_text().split()
-        if text and text[0] != "max":
-            return int(text[0]) / int(text[1])
-        return None
-    except (OSError, ValueError, IndexError):
-        pass
-    try:  # cgroup v1
-        quota = int(Path("/sys/fs/cgroup/cpu/cpu.cfs_quota_us").read_text())
-        period = int(Path("/sys/fs/cgroup/cpu/cpu.cfs_period_us").read_text())
-        return quota / period if quota > 0 and period > 0 else None
-    except (OSError, ValueError):
-        return None

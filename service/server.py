@@ -32,7 +32,7 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from matmap.mapper.kernels import warm_up as warm_mapper_kernels
+from matmap.mapper.voxel_map import warm_up_kernels as warm_mapper_kernels
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, segmentation_pb2, segmentation_pb2_grpc
 from matmap.service import admission, budgets, heap, logs, readiness
 from matmap.service import cli_errors, tracing
