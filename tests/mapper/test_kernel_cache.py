@@ -60,8 +60,8 @@ def test_a_seeded_fresh_cache_dir_loads_every_kernel_without_compiling(tmp_path)
     assert len([f for f in built if f.endswith(".nbi")]) >= 8
     fresh = tmp_path / "fresh"
     fresh.mkdir()
-    code = ("import time; t = time.perf_counter(); from matmap.mapper import kernels; "
-            "kernels.warm_up(); print(time.perf_counter() - t)")
+    code = ("import time; t = time.perf_counter(); from matmap.mapper.voxel_map import warm_up_kernels; "
+            "warm_up_kernels(); print(time.perf_counter() - t)")
     t0 = time.perf_counter()
     out = subprocess.run([sys.executable, "-c", code], check=True, timeout=600, capture_output=True, text=True,
                          env=dict(env, NUMBA_CACHE_DIR=str(fresh), **{kernel_cache.SEED_ENV: str(seed)}))
