@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from matmap.mapper.config import FRAME_DEFAULTS as _F
 from matmap.mapper.geometry import Intrinsics
 
 
@@ -34,8 +35,9 @@ class OdometryTracker:
     """Frame-to-keyframe RGB-D odometry. track() frames in order."""
 
     def __init__(self, intrinsics: Intrinsics, *, initial_pose: np.ndarray | None = None,
-                 keyframe_translation_m: float = 0.10, keyframe_rotation_deg: float = 10.0,
-                 min_depth: float = 0.1, max_depth: float = 4.0, max_depth_diff_m: float = 0.07,
+                 keyframe_translation_m: float = _F.keyframe_translation_m,
+                 keyframe_rotation_deg: float = _F.keyframe_rotation_deg,
+                 min_depth: float = _F.min_depth_m, max_depth: float = _F.max_depth_m, max_depth_diff_m: float = 0.07,
                  iterations=(50, 30, 15), max_jump_m: float = 0.5, max_jump_deg: float = 30.0,
                  min_valid_fraction: float = 0.05, min_fitness: float = 0.3) -> None:
         import open3d as o3d

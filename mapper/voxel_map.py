@@ -27,6 +27,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
+from matmap.mapper.config import FRAME_DEFAULTS as _F
 from matmap.mapper.config import MAP_DEFAULTS as _D
 from matmap.mapper.config import MapConfig
 from matmap.mapper.fusion import (LogCodec, aggregate_frame, aggregate_frame_planes, measurement_log_likelihood,
@@ -253,7 +254,8 @@ class SemanticVoxelMap:
     # ------------------------------------------------------------------ integration
     def integrate_frame(self, depth_m: np.ndarray, probs: np.ndarray, intrinsics: Intrinsics,
                         camera_to_world: np.ndarray, *, color: np.ndarray | None = None,
-                        min_depth: float = 0.1, max_depth: float = 4.0, stride: int = 1) -> FrameStats:
+                        min_depth: float = _F.min_depth_m, max_depth: float = _F.max_depth_m,
+                        stride: int = _F.pixel_stride) -> FrameStats:
         """Fuse one RGB-D frame. depth_m float32 [H,W] metres (0/NaN invalid), probs float32
         [C,h,w] at any size (each depth pixel reads its nearest probs pixel), color uint8
         [H,W,3] | None, camera_to_world 4x4. backend 'numba': mapper.kernels (the same map

@@ -13,6 +13,7 @@ import numpy as np
 
 from matmap.mapper import geometry
 from matmap.mapper.geometry import ROTATION_TOLERANCE  # noqa: F401 (the one tolerance, shared with the mapper)
+from matmap.mapper.config import FRAME_DEFAULTS, MAP_DEFAULTS
 from matmap.mapper.queries import check_filters
 from matmap.mapper.regions import Box, OrientedBox, Point, Region, Sphere
 from matmap.mapper.keys import EXTENT_VOXELS
@@ -21,12 +22,13 @@ from matmap.service.errors import InvalidArgument
 
 SESSION_ID_RE = re.compile(r"^[0-9a-f]{32}$")
 
-# Defaults applied to zero-valued SessionConfig fields (proto3 cannot tell unset from 0).
-DEFAULT_VOXEL_SIZE_M = 0.02
-DEFAULT_MIN_DEPTH_M = 0.1
-DEFAULT_MAX_DEPTH_M = 4.0
-DEFAULT_MEASUREMENT_CONFIDENCE = 1.0
-DEFAULT_PROBABILITY_FLOOR = 1e-3
+# Defaults applied to zero-valued SessionConfig fields (proto3 cannot tell unset from 0): the
+# mapper's, mapper.config.MapConfig / FrameConfig (the one source of map defaults).
+DEFAULT_VOXEL_SIZE_M = MAP_DEFAULTS.voxel_size_m
+DEFAULT_MIN_DEPTH_M = FRAME_DEFAULTS.min_depth_m
+DEFAULT_MAX_DEPTH_M = FRAME_DEFAULTS.max_depth_m
+DEFAULT_MEASUREMENT_CONFIDENCE = MAP_DEFAULTS.measurement_confidence
+DEFAULT_PROBABILITY_FLOOR = MAP_DEFAULTS.probability_floor
 
 
 def _finite(value: float, field: str) -> float:
