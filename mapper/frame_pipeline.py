@@ -44,7 +44,7 @@ from matmap.mapper.geometry import Intrinsics
 from matmap.mapper.voxel_map import SemanticVoxelMap
 
 Probs = Union[np.ndarray, Callable[[], np.ndarray]]
-TSDF_INITIAL_BLOCKS = 256   # Open3D VoxelBlockGrid capacity at start (~21 MB, not Open3D's ~330 MB)
+TSDF_INITIAL_BLOCKS = 256   # Open3D VoxelBlockGrid capacity at start, far below Open3D's usual (docs/mapper.md)
 
 
 class Tracking(str, enum.Enum):

@@ -231,8 +231,8 @@ def aggregate_frame(keys: np.ndarray, features: np.ndarray, feature_index: np.nd
     pixel of each voxel into N [V], mean features float32 [V,F], mean colour uint8 [V,3]|None).
 
     Why a sparse matrix product: numpy has no fast segmented sum (np.add.at / bincount per
-    class / reduceat cost 25-45 ms at 640x480 x 23 classes); scipy's CSR x dense kernel does
-    the same sums in one pass (~5 ms). For class-major [C,h,w] probabilities use
+    class / reduceat were several times slower at 640x480 x 23 classes); scipy's CSR x dense
+    kernel does the same sums in one pass (docs/mapper.md, "Measured"). For class-major [C,h,w] probabilities use
     aggregate_frame_planes (no layout change).
     """
     from scipy import sparse
@@ -270,8 +270,8 @@ def aggregate_frame_planes(keys: np.ndarray, planes: np.ndarray, plane_index: np
     keys [V], mean features float32 C-contiguous [F,V] (class-major), mean colour uint8
     [V,3] | None). Same sums in the same order as aggregate_frame, so the means are equal.
 
-    Why per-class products: moving 640x480x23 floats to rows (cv2.merge) cost ~12-15 ms
-    under load, more than the 23 CSR x vector products over the same pixels take; the
+    Why per-class products: moving 640x480x23 floats to rows (cv2.merge) cost, under load,
+    more than the 23 CSR x vector products over the same pixels take; the
     class-major output is also the layout the measurement and the codec work in.
     """
     from scipy import sparse

@@ -1,8 +1,8 @@
 """Compiled (numba) kernels for SemanticVoxelMap.integrate_frame's per-frame path.
 
 Why: the numpy path (fusion.aggregate_frame_planes + the class-major codec: a sort of all
-pixels, 23 CSR x vector products, ~10 whole-array numpy passes, one thread) took ~2x Open3D's
-two-threaded TSDF integrate of the same frame. These kernels do the same float32 operations
+pixels, 23 CSR x vector products, ~10 whole-array numpy passes, one thread) was slower than
+Open3D's two-threaded TSDF integrate of the same frame (measured: docs/mapper.md). These kernels do the same float32 operations
 in the same order, in a few passes over the pixels:
 
 1. `_pixel_keys` (parallel over image rows, branch-free so the row loop vectorises): valid
@@ -39,7 +39,7 @@ over 1 (measured in docs/mapper.md). Kernel calls are serialised by a module loc
 fallback 'workqueue' threading layer aborts the process on concurrent launches).
 JIT: `cache=True` writes compiled code next to this file, or to $NUMBA_CACHE_DIR, or (read-only
 install) to <tmp>/matmap-numba-cache; call mapper.voxel_map.warm_up_kernels() once at start-up so the first frame
-does not pay the compile (~40 s cold on 2 busy cores, ~1 s from the cache). The image ships a
+does not pay the compile (times in docs/mapper.md, "Measured"). The image ships a
 built cache (mapper/kernel_cache.py, MATMAP_NUMBA_CACHE_SEED) that is copied in at import.
 """
 from __future__ import annotations

@@ -11,9 +11,8 @@ import numba
 
 from matmap.mapper import kernel_cache
 
-# libgomp's default wait policy spins, then sleeps in a way that cost 16 ms per parallel pass
-# on this shared 2-core machine (a whole frame: 68 ms vs 23 ms with PASSIVE or 1 thread);
-# PASSIVE threads sleep at once. Read when libgomp loads (numba's first parallel launch).
+# libgomp's default wait policy spins, then sleeps in a way that cost a lot per parallel pass
+# on a shared machine (docs/mapper.md, "Measured"); PASSIVE threads sleep at once. Read when libgomp loads (numba's first parallel launch).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 if "NUMBA_THREADING_LAYER" not in os.environ:
     # OpenMP first: Open3D ships an older TBB that numba refuses (with a warning) when it

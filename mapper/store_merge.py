@@ -16,7 +16,7 @@ from matmap.mapper import numba_env  # noqa: F401 (numba configured before the f
 def _merge_rows(old, pos, new):
     """np.insert(old, pos, new, axis=0) for byte rows (uint8 [M,B], [n,B]) and nondecreasing
     positions int64 [n], as block copies: one specialisation serves every store array (they
-    are viewed as bytes), and a 1 M-voxel store takes a few ms instead of np.insert's ~30."""
+    are viewed as bytes), much faster than np.insert (docs/mapper.md, "Measured")."""
     m, b = old.shape
     n = new.shape[0]
     out = np.empty((m + n, b), np.uint8)

@@ -108,7 +108,7 @@ def _world_voxel_keys(cols: list[np.ndarray], pose: np.ndarray | None, voxel_siz
     cols = the X, Y, Z float32 columns of the points (camera frame, or world if pose is None).
 
     Written per component on contiguous columns: numpy's thin [N,3] @ [3,3] matmul goes
-    through BLAS threads and was 10x slower on a busy machine. Voxel coordinates go through
+    through BLAS threads and was much slower on a busy machine (docs/mapper.md). Voxel coordinates go through
     int32 (a SIMD conversion; float -> int64 is scalar without AVX-512) and y, z are packed in
     uint32 before the one widening to int64."""
     n = cols[0].shape[0]
@@ -407,8 +407,8 @@ class SemanticVoxelMap:
         idx = index[hit]
         all_hit = idx.size == hit.size
         if idx.size:
-            # class-major [C,K] throughout (the codec reduces across rows, ~10x faster than along
-            # a short row); np.take(axis=0): ~5x faster than fancy-indexing rows here
+            # class-major [C,K] throughout (the codec reduces across rows, faster than along a
+            # short row); np.take(axis=0) beats fancy-indexing rows here (docs/mapper.md)
             old = self.codec.decode_cm(np.take(store.logp, idx, axis=0))
             old += meas if all_hit else meas[:, hit]
             store.logp[idx] = self.codec.encode_cm(old).T

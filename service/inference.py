@@ -80,7 +80,7 @@ def share_cpu_arena() -> bool:
     """Register one CPU arena allocator with onnxruntime's process-wide environment (once),
     for every session created with `session.use_env_allocators`. Why: each session otherwise
     grows its own arena to its peak; the engine's four sessions (segmenter and fcn, for unary
-    calls and for streams) held 440 MB after one 500x500 run each, 225 MB sharing one arena.
+    calls and for streams) held about twice the memory apart (docs/service.md, "Measured").
     Returns False when onnxruntime refuses (e.g. another arena is registered already, which
     the sessions then share)."""
     global _arena_registered
@@ -105,7 +105,7 @@ class _Model:
         share_cpu_arena()
         options.add_session_config_entry("session.use_env_allocators", "1")
         # Spinning idle threads burn the cores the mapper (and the next request's decode) need:
-        # with it off, a 540x960 stream segmenting and integrating at once ran ~2x the frames/s.
+        # with it off, a stream segmenting and integrating at once ran faster (docs/service.md, "Measured").
         options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
         options.inter_op_num_threads = 1
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
@@ -127,7 +127,7 @@ class _Model:
 
     def run(self, batch: np.ndarray, probs: bool = True) -> tuple[np.ndarray, Optional[np.ndarray]]:
         """(labels, probs or None). probs=False fetches `labels` only: onnxruntime then copies
-        no [N, C, h, w] float32 tensor out (23 MB at 500x500), the main cost of a Segment call
+        no [N, C, h, w] float32 tensor out (C x h x w x 4 bytes), the main cost of a Segment call
         beyond the network itself (docs/service.md, "Transport overhead")."""
         if not probs:
             (labels,) = self.session.run(["labels"], {"image": batch})
