@@ -20,6 +20,8 @@ from typing import Optional
 import numpy as np
 import typer
 
+from matmap.mapper.geometry import metres_to_depth_units
+
 
 def _stamp_ns(sequence, i: int, frame) -> int:
     if hasattr(sequence, "stamp_ns"):
@@ -74,7 +76,7 @@ def _run(address, token, sequence, count, out, voxel_size_m, storage, odometry) 
             frame = sequence[i]
             t = _stamp_ns(sequence, i, frame)
             last = max(last, t)
-            depth_mm = np.clip(np.rint(frame.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+            depth_mm = metres_to_depth_units(frame.depth_m)
             answer = client.integrate_frame(sid, frame.rgb, depth_mm, depth_scale=1000.0, return_labels=True,
                                             camera_to_world=None if use_odometry else frame.camera_to_world,
                                             timestamp_ns=t)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from matmap.mapper.geometry import metres_to_depth_units
 from matmap.mapper.classes import MINC_CLASSES
 
 REDWOOD = "rgbd/redwood_livingroom"
@@ -107,7 +108,7 @@ def bench_integrate(repeats: int = 15) -> dict:
     dev = o3c.Device("CPU:0")
     grid = o3d.t.geometry.VoxelBlockGrid(("tsdf", "weight", "color"), (o3c.float32, o3c.float32, o3c.float32),
                                          ((1,), (1,), (3,)), 0.02, 16, 4000, dev)
-    depth_mm = np.rint(depth * 1000.0).astype(np.uint16)  # Open3D takes (uint16, uint8) or (float, float)
+    depth_mm = metres_to_depth_units(depth)  # Open3D takes (uint16, uint8) or (float, float)
     depth_img = o3d.t.geometry.Image(o3c.Tensor(depth_mm))
     color_img = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb)))
     kt = o3c.Tensor(k.matrix())

@@ -36,6 +36,7 @@ from typing import Iterator, Optional
 import grpc
 import numpy as np
 
+from matmap.mapper.geometry import metres_to_depth_units
 from matmap.devkit.model_dir import model_dir_or_default
 from matmap.service.config import usable_cpus
 
@@ -204,7 +205,7 @@ def qhd_frames(count: int) -> tuple[list, object]:
         out = []
         for pose in poses:
             frame = scene.render(pose, intrinsics)
-            out.append((frame.rgb, np.clip(np.rint(frame.depth_m * 1000), 0, 65535).astype(np.uint16), pose))
+            out.append((frame.rgb, metres_to_depth_units(frame.depth_m), pose))
         return out, intrinsics
     except ImportError:  # mapper.synthetic missing: a textured wall 1.5 m away
         rgb = test_image(QHD_W, QHD_H)

@@ -28,7 +28,7 @@ from rich.table import Table
 
 from matmap.devkit import render, synthetic
 from matmap.mapper.classes import IGNORE_INDEX
-from matmap.mapper.geometry import Intrinsics
+from matmap.mapper.geometry import Intrinsics, metres_to_depth_units
 from matmap.client import MatmapClient
 from matmap.service.frames import decode_labels
 from matmap.devkit.overlay import blend, colorize, save_panels
@@ -86,7 +86,7 @@ def wait_until_serving(client: MatmapClient, process: subprocess.Popen | None, t
 
 def _depth_mm(depth_m: np.ndarray) -> np.ndarray:
     """Depth as 16UC1 millimetres (the ROS convention, depth_scale 1000), invalid -> 0."""
-    return np.where(np.isfinite(depth_m), depth_m * 1000.0, 0).round().clip(0, 65535).astype(np.uint16)
+    return metres_to_depth_units(depth_m)
 
 
 def _object_query_box(region, voxel_size_m: float) -> tuple[np.ndarray, np.ndarray]:

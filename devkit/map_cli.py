@@ -21,6 +21,8 @@ from rich.console import Console
 from rich.table import Table
 from tqdm import tqdm
 
+from matmap.mapper.geometry import metres_to_depth_units
+
 
 @contextmanager
 def loopback_server(model_dir: Optional[Path], snapshot_dir: Path, **overrides) -> Iterator[str]:
@@ -132,7 +134,7 @@ def _map(console: Console, address: str, token: Optional[str], sequence, count: 
         def frames():
             for i in range(count):
                 frame = sequence[i]
-                depth_mm = np.clip(np.rint(frame.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+                depth_mm = metres_to_depth_units(frame.depth_m)
                 yield frame.rgb, depth_mm, None if use_odometry else frame.camera_to_world
                 progress.update(1)
 

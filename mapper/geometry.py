@@ -148,6 +148,16 @@ def depth_to_metres(depth: np.ndarray, depth_scale: float = 1000.0) -> np.ndarra
     raise ValueError(f"depth dtype must be uint16 (16UC1) or float32 (32FC1 metres), got {depth.dtype}")
 
 
+def metres_to_depth_units(depth_m: np.ndarray, depth_scale: float = 1000.0) -> np.ndarray:
+    """Inverse of depth_to_metres for 16UC1: uint16 [H,W] = round(metres x depth_scale) (1000:
+    millimetres), NaN/inf/negative -> 0 (invalid), clipped to 65535. The one server-side copy
+    (the light client has its own in matmap.client.images.depth_image)."""
+    if not (np.isfinite(depth_scale) and depth_scale > 0):
+        raise ValueError(f"depth_scale must be a positive number of units per metre, got {depth_scale!r}")
+    metres = np.nan_to_num(np.asarray(depth_m, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    return np.rint(np.clip(metres * depth_scale, 0.0, 65535.0)).astype(np.uint16)
+
+
 def check_pixel_selection(*, min_depth: float, max_depth: float, stride: int) -> None:
     """The argument checks of valid_pixels (shared with the compiled integrate path)."""
     if stride < 1 or int(stride) != stride:

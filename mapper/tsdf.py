@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from matmap.mapper.classes import palette_array
-from matmap.mapper.geometry import Intrinsics, check_pose
+from matmap.mapper.geometry import Intrinsics, check_pose, metres_to_depth_units
 
 
 @dataclass
@@ -75,9 +75,7 @@ class DenseGeometry:
         pose = check_pose(camera_to_world)
         if intrinsics.skew != 0:
             raise ValueError("DenseGeometry: Open3D's TSDF has no skew term (intrinsics.skew must be 0)")
-        # clipped in metres first: a huge float depth must not overflow (NaN, inf: invalid, 0)
-        metres = np.clip(np.nan_to_num(depth_m, nan=0.0, posinf=0.0, neginf=0.0), 0.0, 65.535)
-        depth_mm = np.rint(metres * 1000.0).astype(np.uint16)
+        depth_mm = metres_to_depth_units(depth_m, 1000.0)  # NaN, inf: invalid (0); clipped, no overflow
         depth = o3d.t.geometry.Image(o3c.Tensor(depth_mm))
         k = o3c.Tensor(intrinsics.matrix())
         ext = o3c.Tensor(np.linalg.inv(pose))

@@ -83,3 +83,14 @@ def test_transform_points_applies_camera_to_world():
     t[:3, 3] = [1, 2, 3]
     out = transform_points(np.array([[1.0, 0, 0]]), t)
     np.testing.assert_allclose(out, [[1, 3, 3]])
+
+
+def test_metres_to_depth_units_inverts_depth_to_metres_and_marks_invalid():
+    from matmap.mapper.geometry import depth_to_metres, metres_to_depth_units
+    d = np.array([[0.5, np.nan, -1.0, 1e9, np.inf, 1.2345]], np.float32)
+    raw = metres_to_depth_units(d)
+    assert raw.dtype == np.uint16 and raw.tolist() == [[500, 0, 0, 65535, 0, 1235]]
+    np.testing.assert_allclose(depth_to_metres(raw), [[0.5, 0, 0, 65.535, 0, 1.235]], atol=1e-6)
+    assert metres_to_depth_units(np.full((1, 1), 0.2, np.float32), 5000.0).tolist() == [[1000]]  # TUM
+    with pytest.raises(ValueError, match="depth_scale"):
+        metres_to_depth_units(d, 0.0)
