@@ -19,13 +19,18 @@ from matmap.v1 import mapping_pb2  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def client(tmp_path_factory):
+def target(tmp_path_factory):
     model = build_model_dir(tmp_path_factory.mktemp("model"))
     server, port = start_server(make_settings(model, tmp_path_factory.mktemp("snap")))
     assert server.wait_ready(60), server.state.load_error
-    with MatmapClient(f"127.0.0.1:{port}", timeout_s=30) as c:
-        yield c
+    yield f"127.0.0.1:{port}"
     server.stop()
+
+
+@pytest.fixture()
+def client(target):
+    with MatmapClient(target, timeout_s=30) as c:
+        yield c
 
 
 def test_integrate_stream_and_bounds(client):
@@ -57,3 +62,22 @@ def test_refused_call_carries_details(client):
     assert details["field_violations"][0][0] == "camera_to_world.frame_id"
     client.close_session(sid)
     assert mapping_pb2.IntegrateStreamResponse  # the stubs have the new messages
+
+
+def test_async_client_streams_per_frame(target):
+    import asyncio
+
+    from matmap.client import AsyncMatmapClient
+
+    async def main():
+        async with AsyncMatmapClient(target, timeout_s=30) as aclient:
+            sid = await aclient.create_session(INTRINSICS, voxel_size_m=0.05)
+            rgb, depth = wall_frame(3)
+            answers = [a async for a in aclient.integrate_stream(sid, [(rgb, depth, translation()),
+                                                                       (rgb, depth[:5, :5], translation())])]
+            info = await aclient.get_session(sid)
+            await aclient.close_session(sid)
+            return answers, info
+    answers, info = asyncio.run(main())
+    assert answers[0].result.integrated and answers[1].error.field_violations[0].field == "frame.depth"
+    assert info.session.stats.frames_integrated == 1 and info.session.stats.HasField("bounds")

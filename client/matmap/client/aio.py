@@ -139,6 +139,28 @@ class AsyncMatmapClient:
         return await _rpc("IntegrateFrames", self.mapping.IntegrateFrames(
             requests(), **self._calls.kw(session_id, timeout_s, stream=True)))
 
+    async def integrate_stream(self, session_id: str, frames_iter: Union[Iterable[tuple], AsyncIterable[tuple]], *,
+                               timeout_s: Optional[float] = None, **kw: Any) -> AsyncIterator[mapping_pb2.IntegrateStreamResponse]:
+        """Per-frame streaming (as MatmapClient.integrate_stream): one answer per frame, in order."""
+        async def requests() -> AsyncIterator[mapping_pb2.IntegrateStreamRequest]:
+            async for item in _aiter(frames_iter):
+                rgb, depth, camera_to_world = item[:3]
+                sequence = item[3] if len(item) > 3 else self.next_sequence(session_id)
+                yield mapping_pb2.IntegrateStreamRequest(frame=c.frame_request(
+                    session_id, rgb, depth, camera_to_world=camera_to_world, sequence=sequence, **kw))
+        call = self.mapping.IntegrateStream(requests(), **self._calls.kw(session_id, timeout_s, stream=True))
+        try:
+            async for answer in call:
+                yield answer
+        except grpc.RpcError as exc:
+            raise MatmapError.from_rpc(exc, "IntegrateStream") from exc
+
+    async def get_session(self, session_id: str, *,
+                          timeout_s: Optional[float] = None) -> mapping_pb2.GetSessionResponse:
+        """The session's config, statistics and map bounds (session.stats.bounds, unset when empty)."""
+        return await _rpc("GetSession", self.mapping.GetSession(mapping_pb2.GetSessionRequest(session_id=session_id),
+                                                                **self._calls.kw(session_id, timeout_s)))
+
     async def query(self, session_id: str, request: mapping_pb2.QueryRegionRequest, *,
                     timeout_s: Optional[float] = None) -> mapping_pb2.QueryRegionResponse:
         request.session_id = session_id
