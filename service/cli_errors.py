@@ -120,7 +120,7 @@ def run(app: Callable[..., object]) -> None:
 
     wide_help()
     try:
-        rv = app(standalone_mode=False)
+        rv = app(standalone_mode=False, prog_name="matmap")
     except SystemExit:
         raise
     except _click.exceptions.NoArgsIsHelpError as exc:  # bare `matmap` / `matmap bench`: the help
