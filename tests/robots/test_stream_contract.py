@@ -155,15 +155,19 @@ def test_status_details_field_violation_and_retry_info(stubs):
         mapping.CloseSession(mapping_pb2.CloseSessionRequest(session_id=s.session_id))
 
 
-def test_distorted_camera_maps_like_its_rectified_equivalent(stubs):
+@pytest.mark.parametrize("model,coefficients", [
+    ("plumb_bob", [-0.12, 0.02, 0.001, -0.0015, 0.0]),
+    ("rational_polynomial", [-0.1, 0.01, 0.001, -0.001, 0.0, 0.03, 0.0, 0.0])])
+def test_distorted_camera_maps_like_its_rectified_equivalent(stubs, model, coefficients):
     """ACCEPTANCE: images of a plumb_bob camera (known coefficients), undistorted by the server,
     give the voxels of the pinhole images within 1%; without the coefficients they do not."""
     mapping, _ = stubs
     rgb, depth = _scene()
-    coefficients = [-0.12, 0.02, 0.001, -0.0015, 0.0]
-    d = distortion("plumb_bob", coefficients)
+    d = distortion(model, coefficients)
     rgb_d, depth_d = _scene(d)
-    msg = types_pb2.Distortion(model=types_pb2.DISTORTION_MODEL_PLUMB_BOB, coefficients=coefficients)
+    msg = types_pb2.Distortion(model={"plumb_bob": types_pb2.DISTORTION_MODEL_PLUMB_BOB,
+                                      "rational_polynomial": types_pb2.DISTORTION_MODEL_RATIONAL_POLYNOMIAL}[model],
+                               coefficients=coefficients)
     results = {}
     for name, sid, images in (("pinhole", _session(mapping), (rgb, depth)),
                               ("distorted", _session(mapping, msg), (rgb_d, depth_d)),
@@ -182,7 +186,7 @@ def test_distorted_camera_maps_like_its_rectified_equivalent(stubs):
             assert differ < limit, f"{name}: {differ:.4%} of voxels differ"
             same = sum(base[c] == other[c] for c in set(base) & set(other)) / len(set(base) & set(other))
             assert same > 0.99
-    print(f"distorted vs pinhole: {len(set(base) ^ set(results['distorted']))} of "
+    print(f"{model}: distorted vs pinhole: {len(set(base) ^ set(results['distorted']))} of "
           f"{len(set(base) | set(results['distorted']))} voxels differ")
 
 
