@@ -12,7 +12,9 @@ its deadline passed, no message within stream_read_timeout_s (STREAM_IDLE), more
 max_stream_frames frames, a stream quota. Frames run through the Mapping servicer's own
 per-frame path (validation, admission slot, decode, segmentation, the session's
 mapper.frame_pipeline.FramePipeline under the session lock), one at a time; frames of several
-sessions may share one stream.
+sessions may share one stream. One at a time on purpose: each answer leaves as soon as its frame
+is fused, so a client that waits for an answer before sending the next frame never stalls
+(IntegrateFrames overlaps the segmentation of later frames instead, for throughput).
 """
 from __future__ import annotations
 
