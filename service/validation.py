@@ -11,6 +11,7 @@ import re
 
 import numpy as np
 
+from matmap.client._common import pose as client_pose
 from matmap.mapper import geometry
 from matmap.mapper.geometry import ROTATION_TOLERANCE  # noqa: F401 (the one tolerance, shared with the mapper)
 from matmap.mapper.config import FRAME_DEFAULTS, MAP_DEFAULTS
@@ -70,7 +71,8 @@ def pose(msg: types_pb2.Pose, field: str) -> np.ndarray:
 
 
 def pose_message(matrix: np.ndarray) -> types_pb2.Pose:
-    return types_pb2.Pose(matrix=[float(v) for v in np.asarray(matrix, np.float64).reshape(16)])
+    """float64 4x4 -> Pose (row-major): the client's conversion (matmap.client), one copy."""
+    return client_pose(matrix)
 
 
 def session_config(config: mapping_pb2.SessionConfig, *, max_pixels: int, max_voxels_cap: int,
