@@ -141,15 +141,19 @@ class Fleet:
             time.sleep(min(0.05, self.settings.poll_s))
 
     # ----------------------------------------------------------------------- holding
-    def commit(self, session: "Session", snapshot_id: str) -> None:
-        """Record a written snapshot in the session's lease, only while its epoch is the
-        highest; else Unavailable (the caller deletes the files and drops the session)."""
+    def commit(self, session: "Session", snapshot_id: str, frames: int, recorded=lambda: None) -> None:
+        """Record a written snapshot (taken at `frames` frames) in the session's lease, only while
+        its epoch is the highest (else LeaseLost: the caller deletes the files and drops the
+        session) and only if no newer save was recorded meanwhile (else StaleSave)."""
         with session.record_lock:
             epochs, _ = self.store.epochs(session.lease_folder)
             highest = epochs[-1] if epochs else 0
             if not leases.may_write(session.lease.epoch, highest):
                 raise LeaseLost(session, highest)
+            if frames < session.saved_frames or session.closed:  # newer save, or released meanwhile
+                raise StaleSave(snapshot_id)
             self._write_record(session, snapshot_id=snapshot_id)
+            recorded()
 
     def renew(self, session: "Session") -> None:
         with session.record_lock:
@@ -181,6 +185,9 @@ class Fleet:
             return
         with session.record_lock:
             self.release(session.lease_folder, session.lease, closed=closed)
+            session.lease = leases.LeaseRecord(session.lease.epoch, session.lease.holder,
+                                               session.lease.expires_unix_ns, released=True, closed=closed,
+                                               snapshot_id=session.lease.snapshot_id)
 
     def guard(self, session: "Session") -> None:
         """Before a frame is fused (caller holds session.lock)."""
@@ -209,6 +216,10 @@ class LeaseLost(Unavailable):
     def __init__(self, session: "Session", highest: int) -> None:
         super().__init__(f"session_id {session.session_id}: replica lost its lease (epoch {session.lease.epoch}, "
                          f"epoch {highest} is newer); not written; retry (another replica holds it)")
+
+
+class StaleSave(Exception):
+    """A write-behind snapshot finished after a newer save of the same session was recorded."""
 
 
 class Agent:
@@ -262,10 +273,8 @@ class Agent:
             return
         if fleet.due(session, now):
             t0 = time.perf_counter()
-            with session.lock:
-                if not session.closed and fleet.due(session, time.monotonic()):
-                    manager._save_locked(session, auto=True)
-                    self.saves += 1
+            if manager.save_behind(session):
+                self.saves += 1
             self.save_seconds += time.perf_counter() - t0
         elif now - session.lease_renewed >= fleet.settings.lease_ttl_s / 3:
             fleet.renew(session)

@@ -366,11 +366,23 @@ class SessionManager:
         """Caller holds session.lock. In fleet mode the snapshot carries the lease epoch and is
         recorded only while that epoch is the highest (service.handoff.Fleet.commit); auto
         (write-behind) snapshots replace the previous auto one."""
+        return self._write_snapshot(session, self._capture(session, auto), locked=True)
+
+    def save_behind(self, session: Session) -> str:
+        """Write-behind (fleet agent): the map is serialized under the session lock, then written
+        outside it, so the session's frames wait only for the copy, not for the disk."""
+        with session.lock:
+            if session.closed:
+                return ""
+            captured = self._capture(session, auto=True)
+        return self._write_snapshot(session, captured, locked=False)
+
+    def _capture(self, session: Session, auto: bool) -> dict:
+        """Everything a snapshot holds, taken at one instant (caller holds session.lock)."""
         if session.moved:
             raise Unavailable(f"session_id {session.session_id}: moved to another replica; retry")
-        snapshot_id = new_id()
-        snapshots.make_dirs(self.snapshot_dir)
         from matmap.mapper.persistence import map_to_bytes
+        snapshot_id = new_id()
         data = map_to_bytes(session.voxel_map)
         sha = hashlib.sha256(data).hexdigest()
         meta = {
@@ -381,30 +393,47 @@ class SessionManager:
             "last_pose": None if session.last_keyframe_pose is None else session.last_keyframe_pose.reshape(-1).tolist(),
             "ledger": session.ledger.to_json(),   # retries after a resume are still recognised
         }
-        pointer: dict = {"snapshot_id": snapshot_id}
         if session.lease is not None:
             meta.update(epoch=session.lease.epoch, writer=session.lease.holder, auto=auto)
-            pointer["epoch"] = session.lease.epoch
+        return {"id": snapshot_id, "data": data, "sha": sha, "meta": meta, "auto": auto,
+                "frames": session.frames_received}
+
+    def _write_snapshot(self, session: Session, cap: dict, *, locked: bool) -> str:
+        snapshot_id, data = cap["id"], cap["data"]
+        snapshots.make_dirs(self.snapshot_dir)
         _atomic_write(self.snapshot_dir / f"{snapshot_id}.map", data)
-        _atomic_write(self.snapshot_dir / f"{snapshot_id}.json", json.dumps(meta, indent=1).encode())
+        _atomic_write(self.snapshot_dir / f"{snapshot_id}.json", json.dumps(cap["meta"], indent=1).encode())
+        pointer: dict = {"snapshot_id": snapshot_id}
+
+        def recorded() -> None:  # under the record lock (fleet) so concurrent saves keep order
+            session.last_snapshot = (snapshot_id, len(data), cap["sha"])
+            session.saved_frames, session.saved_mono = cap["frames"], time.monotonic()
+            if cap["auto"] and session.lease is not None:
+                previous, session.auto_snapshot = session.auto_snapshot, snapshot_id
+                if previous:
+                    self._delete_snapshot(previous)
         if session.lease is not None:
-            from matmap.service.handoff import LeaseLost
-            try:
-                self.fleet.commit(session, snapshot_id)  # the fence: refused unless our epoch is the highest
+            from matmap.service.handoff import LeaseLost, StaleSave
+            pointer["epoch"] = session.lease.epoch
+            try:  # the fence: refused unless our epoch is the highest
+                self.fleet.commit(session, snapshot_id, cap["frames"], recorded)
+            except StaleSave:  # a newer save of this session was recorded meanwhile
+                self._delete_snapshot(snapshot_id)
+                return session.last_snapshot[0]
             except LeaseLost:
                 self._delete_snapshot(snapshot_id)
-                self.drop(session, "lease lost (write refused)")
+                if locked:
+                    self.drop(session, "lease lost (write refused)")
+                else:
+                    with session.lock:
+                        self.drop(session, "lease lost (write refused)")
                 raise
+        else:
+            recorded()
         # Written last: the pointer only ever names a complete snapshot.
         latest = self._latest_path(session.session_id, session.owner)
         snapshots.make_dirs(latest.parent)
         _atomic_write(latest, json.dumps(pointer).encode())
-        session.last_snapshot = (snapshot_id, len(data), sha)
-        session.saved_frames, session.saved_mono = session.frames_received, time.monotonic()
-        if session.lease is not None:
-            previous, session.auto_snapshot = session.auto_snapshot, (snapshot_id if auto else session.auto_snapshot)
-            if auto and previous:
-                self._delete_snapshot(previous)
         log.info("session saved", extra={"fields": {"session": session.session_id, "snapshot": snapshot_id,
                                                     "bytes": len(data)}})
         return snapshot_id

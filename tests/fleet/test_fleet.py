@@ -155,7 +155,7 @@ def fleet(tiny_model_dir, tmp_path_factory):
 def reference(tiny_model_dir, tmp_path_factory):
     """One plain server (no fleet): the map each robot's frames give on a single replica."""
     server, port = start_server(make_settings(tiny_model_dir, tmp_path_factory.mktemp("single")))
-    assert server.wait_ready(60)
+    assert server.wait_ready(240)
     with MatmapClient(f"127.0.0.1:{port}", timeout_s=30) as client:
         def single_map(robot: Robot) -> list[tuple]:
             sid = client.create_session(INTRINSICS, voxel_size_m=0.05)

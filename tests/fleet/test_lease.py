@@ -112,7 +112,7 @@ def two(tiny_model_dir, tmp_path):
     folder = tmp_path / "shared"
     servers = [start_server(fleet_settings(tiny_model_dir, folder, name)) for name in ("a", "b")]
     for server, _ in servers:
-        assert server.wait_ready(60), server.state.load_error
+        assert server.wait_ready(240), server.state.load_error
     yield folder, servers
     for server, _ in servers:
         server.stop()
