@@ -23,15 +23,13 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 from concurrent import futures
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Optional
+from typing import Optional
 
 import grpc
 import numpy as np
@@ -40,7 +38,6 @@ from matmap.mapper.geometry import metres_to_depth_units
 from matmap.devkit.model_dir import model_dir_or_default
 from matmap.service.config import usable_cpus
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
 QHD_W, QHD_H = 960, 540
 
 
@@ -65,45 +62,11 @@ def rss_mb(pid: int) -> dict:
     return {"rss_mb": fields.get("VmRSS"), "peak_rss_mb": fields.get("VmHWM")}
 
 
-@contextmanager
-def server_process(model_dir: Path, **flags) -> Iterator[tuple[str, int]]:
-    """`matmap serve` on 127.0.0.1:<free port> as a subprocess; yields (address, pid)."""
-    snapshot_dir = tempfile.mkdtemp(prefix="matmap-bench-")
-    cmd = [sys.executable, "-m", "matmap.service.cli", "serve", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "0",
-           "--model-dir", str(model_dir), "--snapshot-dir", snapshot_dir, "--log-json"]
-    for key, value in flags.items():
-        cmd += [f"--{key.replace('_', '-')}", str(value)]
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MATMAP_")}
-    proc = subprocess.Popen(cmd, cwd=REPO_ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    port: list[int] = []
-    ready = threading.Event()
-    tail: list[str] = []
-
-    def read() -> None:
-        for line in proc.stderr:
-            tail.append(line)
-            del tail[:-20]
-            try:
-                entry = json.loads(line)
-            except ValueError:
-                continue
-            if entry.get("msg") == "listening":
-                port.append(int(entry["port"]))
-            elif entry.get("msg") == "model ready":
-                ready.set()
-    threading.Thread(target=read, daemon=True).start()
-    try:
-        deadline = time.monotonic() + 180
-        while not ready.wait(0.2):
-            if proc.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError("bench server did not start:\n" + "".join(tail))
-        yield f"127.0.0.1:{port[0]}", proc.pid
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+def server_process(model_dir: Path, **flags):
+    """`matmap serve` on a free loopback port as a subprocess; yields (address, pid)
+    (service.launch.serve_subprocess, the one copy)."""
+    from matmap.service.launch import serve_subprocess
+    return serve_subprocess(model_dir, **flags)
 
 
 def test_image(width: int = 500, height: int = 500, seed: int = 0) -> np.ndarray:

@@ -29,12 +29,11 @@ def loopback_server(model_dir: Optional[Path], snapshot_dir: Path, **overrides) 
     """A matmap server on 127.0.0.1:<free port> in this process; yields its address."""
     from matmap.devkit.model_dir import model_dir_or_default
     from matmap.service.config import Settings
-    from matmap.service.server import create_server
+    from matmap.service.launch import start_local
 
     settings = Settings(host="127.0.0.1", port=0, metrics_port=0, model_dir=model_dir_or_default(model_dir),
                         snapshot_dir=snapshot_dir, **overrides)
-    server, port = create_server(settings)
-    server.start(load_in_background=True)
+    server, port = start_local(settings)  # the model loads in the background
     _wait_loading(server)
     if not server.state.ready.is_set():
         server.stop()

@@ -7,7 +7,7 @@ import numpy as np
 
 from svc_tiny_model import palette_image
 from matmap.service.config import Settings
-from matmap.service.server import create_server
+from matmap.service.launch import start_local
 
 WIDTH, HEIGHT = 80, 60
 INTRINSICS = {"width": WIDTH, "height": HEIGHT, "fx": 70.0, "fy": 70.0, "cx": 39.5, "cy": 29.5}
@@ -28,9 +28,8 @@ def make_settings(model_dir, snapshot_dir, **overrides) -> Settings:
 
 
 def start_server(settings: Settings, **kw):
-    server, port = create_server(settings, **kw)
-    server.start()
-    return server, port
+    """(server, port), the model loading in the background (service.launch.start_local)."""
+    return start_local(settings, **kw)
 
 
 def wall_frame(class_index: int, depth_m: float = 1.0):
