@@ -41,7 +41,11 @@ def export_bag(source: Path, out: Path, *, server: Optional[str] = None, token: 
 
     if out.exists():
         raise SystemExit(f"error: {out} exists; export-bag writes a new bag")
-    sequence = open_recording(source, **(bag_options or {}))
+    try:
+        sequence = open_recording(source, **(bag_options or {}))
+    except (ValueError, OSError) as exc:  # mapper.ros_bags.BagError / a bad folder: one line, exit 3
+        from matmap.service.cli_errors import INPUT, CliError
+        raise CliError(str(exc), INPUT) from None
     try:
         count = len(sequence) if not max_frames else min(max_frames, len(sequence))
         if count == 0:

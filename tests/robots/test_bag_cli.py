@@ -3,6 +3,7 @@ Redwood frames gives the folder's voxels, and the exported bag reads back into t
 from __future__ import annotations
 
 import io
+import json
 import sys
 from pathlib import Path
 
@@ -75,3 +76,33 @@ def test_map_and_export_bag_match_the_folder(tmp_path):
         topics = {c.topic: c.msgcount for c in reader.connections}
     assert topics["/matmap/labels"] == topics["/matmap/overlay"] == topics["/matmap/camera_info"] == len(folder)
     assert topics["/tf"] == len(folder) and topics["/matmap/map"] == 1
+
+
+def test_cli_options_reach_the_bag_reader(tmp_path):
+    """`matmap map BAG --depth-topic ... --world-frame ...` and `matmap export-bag` parse and run
+    (typer wiring), and a wrong topic is a one-line error naming the topics."""
+    from typer.testing import CliRunner
+
+    from matmap.service.cli import app
+    from bag_fixtures import write_rgbd_bag as write
+    from test_bags import K_SMALL, _frames
+
+    bag = write(tmp_path / "small_mcap", _frames(2), K_SMALL)
+    model = build_model_dir(tmp_path / "model")
+    runner = CliRunner()
+    done = runner.invoke(app, ["map", str(bag), "--out", str(tmp_path / "m"), "--model-dir", str(model),
+                               "--depth-topic", "/camera/aligned_depth_to_color/image_raw", "--world-frame", "map",
+                               "--voxel-size", "0.05"])
+    assert done.exit_code == 0, done.output
+    report = json.loads((tmp_path / "m" / "summary.json").read_text())
+    assert report["frames_integrated"] == 2 and report["voxels"] > 0
+    done = runner.invoke(app, ["export-bag", str(bag), str(tmp_path / "out"), "--model-dir", str(model),
+                               "--storage", "sqlite3", "--voxel-size", "0.05"])
+    assert done.exit_code == 0, done.output
+    (cloud,) = read_clouds(tmp_path / "out")
+    assert cloud["labels"].size == report["voxels"]
+    from matmap.service.cli_errors import INPUT, CliError
+    for command in (["map", str(bag), "--out", str(tmp_path / "x")], ["export-bag", str(bag), str(tmp_path / "y")]):
+        done = runner.invoke(app, command + ["--model-dir", str(model), "--depth-topic", "/nope"])
+        assert isinstance(done.exception, CliError) and done.exception.code == INPUT, done.output
+        assert "depth topic '/nope' is not in the bag" in done.exception.message
