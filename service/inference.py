@@ -50,8 +50,10 @@ class SegmentResult:
         return conf
 
     def class_fractions(self, num_classes: int) -> np.ndarray:
-        counts = np.bincount(self.labels.reshape(-1), minlength=num_classes)[:num_classes]
-        return counts.astype(np.float64) / max(1, self.labels.size)
+        """Fraction of pixels per class [num_classes] (a 256-bin histogram of the uint8 labels:
+        cv2.calcHist reads them in place, where np.bincount first widens them to int64)."""
+        counts = cv2.calcHist([np.ascontiguousarray(self.labels, np.uint8)], [0], None, [256], [0, 256]).ravel()
+        return counts[:num_classes].astype(np.float64) / max(1, self.labels.size)
 
 
 def _sha256(path: Path) -> str:
