@@ -79,14 +79,17 @@ class Fleet:
             return self._takeover_locks.setdefault((owner, session_id), threading.Lock())
 
     def claim_new(self, session_id: str, owner: str) -> tuple[leases.LeaseRecord, float]:
-        """CreateSession / LoadSession into an id: claim its next epoch, refused (ALREADY_EXISTS)
-        while another live replica holds it."""
+        """CreateSession / LoadSession into an id: claim its next epoch. ALREADY_EXISTS while the
+        id names a session of the fleet that was not closed (held, or released with its snapshot:
+        any call of it resumes it; a new empty session must not replace it silently)."""
         from matmap.service.errors import AlreadyExists
         folder = self.store.folder(session_id, owner)
         for _ in range(8):
             top = self.store.top(folder)
-            if not leases.claimable(top, time.time_ns(), self.me):
-                raise AlreadyExists(f"session_id {session_id} is held by replica {top.holder} (epoch {top.epoch})")
+            if top is not None and not top.closed:
+                raise AlreadyExists(f"session_id {session_id} is already in use (epoch {top.epoch}, replica "
+                                    f"{top.holder}{', released' if top.released else ''}); its calls resume it, "
+                                    "CloseSession frees the id")
             claimed = self._claim(folder, (top.epoch if top else 0) + 1, "")
             if claimed is not None:
                 return claimed

@@ -189,3 +189,19 @@ def test_a_stale_owner_can_never_overwrite_a_newer_snapshot(two):
     assert sessions.count() == 0                                     # and it dropped its copy
     with pytest.raises(Exception):
         session.check_open()                                         # a frame still in flight is refused
+
+
+def test_an_id_in_use_in_the_fleet_cannot_be_created_again(two):
+    _, ((a, port_a), (_, port_b)) = two
+    with MatmapClient(f"127.0.0.1:{port_a}", timeout_s=30) as ca, MatmapClient(f"127.0.0.1:{port_b}", timeout_s=30) as cb:
+        sid = ca.create_session(INTRINSICS, voxel_size_m=0.05)
+        with pytest.raises(grpc.RpcError) as err:
+            cb.create_session(INTRINSICS, voxel_size_m=0.05, session_id=sid)   # held by a
+        assert err.value.code() == grpc.StatusCode.ALREADY_EXISTS
+        a.state.sessions.snapshot_all()                                         # a drains: released, not closed
+        with pytest.raises(grpc.RpcError) as err:
+            cb.create_session(INTRINSICS, voxel_size_m=0.05, session_id=sid)
+        assert err.value.code() == grpc.StatusCode.ALREADY_EXISTS and "released" in err.value.details()
+        assert cb.query_sphere(sid, [0, 0, 1], 0.1).voxel_count == 0           # a call resumes it instead
+        cb.close_session(sid)
+        assert cb.create_session(INTRINSICS, voxel_size_m=0.05, session_id=sid) == sid  # closed: free again
