@@ -104,7 +104,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--model-dir", type=Path, default=REPO / "deploy" / "models" / "default")
     parser.add_argument("--replicas", type=int, default=3)
-    parser.add_argument("--frames", type=int, default=60, help="frames per robot")
+    parser.add_argument("--frames", type=int, default=150, help="frames per robot")
     parser.add_argument("--concurrency", default="1,6")
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path, default=None, help="folder for fleet.json")
