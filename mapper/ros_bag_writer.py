@@ -90,6 +90,23 @@ class BagWriter:
             step=w * channels * a.itemsize, data=np.frombuffer(a.tobytes(), np.uint8))
         self.write(topic, "sensor_msgs/msg/Image", msg, stamp_ns)
 
+    def compressed_image(self, topic: str, stamp_ns: int, frame_id: str, array: np.ndarray, fmt: str) -> None:
+        """A sensor_msgs/CompressedImage: fmt "jpeg" / "png" for RGB colour, or "16UC1; compressedDepth png"
+        for uint16 depth (the compressed_depth_image_transport layout: 12-byte header + PNG)."""
+        import cv2
+
+        if "compresseddepth" in fmt.lower():
+            ok, buf = cv2.imencode(".png", np.ascontiguousarray(array, np.uint16))
+            data = b"\x00" * 12 + buf.tobytes()
+        else:
+            ok, buf = cv2.imencode(".jpg" if fmt == "jpeg" else ".png", np.ascontiguousarray(array[:, :, ::-1]))
+            data = buf.tobytes()
+        if not ok:
+            raise ValueError(f"cannot encode {fmt}")
+        msg = self.types["sensor_msgs/msg/CompressedImage"](header=self._header(stamp_ns, frame_id), format=fmt,
+                                                           data=np.frombuffer(data, np.uint8))
+        self.write(topic, "sensor_msgs/msg/CompressedImage", msg, stamp_ns)
+
     def camera_info(self, topic: str, stamp_ns: int, frame_id: str, k: Intrinsics,
                     distortion: Distortion | None = None) -> None:
         t = self.types

@@ -4,9 +4,11 @@ Why: robot data lives in bags; this turns one into the same `SequenceFrame`s the
 reader (mapper.sequences) yields, so `matmap map BAG` and the mapper need no ROS install.
 
 What is read:
-- colour: a sensor_msgs/Image topic, encodings rgb8, bgr8, rgba8, bgra8, mono8;
+- colour: a sensor_msgs/Image topic, encodings rgb8, bgr8, rgba8, bgra8, mono8, or a
+  sensor_msgs/CompressedImage (jpeg / png, image_transport "compressed");
 - depth: a sensor_msgs/Image topic, 16UC1 (or mono16) in millimetres (depth_scale 1000, the
-  ROS rule) or 32FC1 in metres; 0 / NaN / negative = invalid. Depth registered to the colour
+  ROS rule) or 32FC1 in metres, or a CompressedImage "16UC1; compressedDepth" (the
+  compressed_depth_image_transport PNG; its 32FC1 form is refused); 0 / NaN / negative = invalid. Depth registered to the colour
   camera (e.g. aligned_depth_to_color); a colour image of another size is resized to the
   depth size as the folder reader does;
 - sensor_msgs/CameraInfo of the depth topic (K, distortion_model + D). A distorted camera
@@ -35,6 +37,7 @@ from matmap.mapper.tf_tree import TfLookupError, TfTree
 from matmap.mapper.undistort import Distortion, distortion, rectify_color, rectify_depth
 
 IMAGE = "sensor_msgs/msg/Image"
+COMPRESSED = "sensor_msgs/msg/CompressedImage"
 CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 TF = "tf2_msgs/msg/TFMessage"
 COLOR_ENCODINGS = {"rgb8", "bgr8", "rgba8", "bgra8", "mono8"}
@@ -75,7 +78,31 @@ def image_array(msg) -> np.ndarray:
     return array.reshape(h, w, channels) if channels > 1 else array.reshape(h, w)
 
 
+def _compressed_kind(msg) -> str:
+    """'depth16' for "16UC1; compressedDepth ...", 'depth32' for its 32FC1 form, else 'color'."""
+    fmt = msg.format.lower()
+    if "compresseddepth" in fmt:
+        return "depth32" if fmt.startswith("32fc1") else "depth16"
+    return "color"
+
+
+COMPRESSED_DEPTH_HEADER = 12  # compressed_depth_image_transport ConfigHeader: int32 format + float32[2]
+
+
+def _decode_compressed(msg, flags: int) -> np.ndarray:
+    data = np.asarray(msg.data, np.uint8)
+    if _compressed_kind(msg) != "color":
+        data = data[COMPRESSED_DEPTH_HEADER:]
+    array = cv2.imdecode(data, flags)
+    if array is None:
+        raise BagError(f"CompressedImage ({msg.format!r}): undecodable data")
+    return array
+
+
 def color_rgb(msg) -> np.ndarray:
+    if not hasattr(msg, "encoding"):  # CompressedImage
+        bgr = _decode_compressed(msg, cv2.IMREAD_COLOR)
+        return np.ascontiguousarray(bgr[:, :, ::-1])
     a = image_array(msg)
     enc = msg.encoding.lower()
     if enc == "mono8":
@@ -92,6 +119,14 @@ def color_rgb(msg) -> np.ndarray:
 
 
 def depth_metres(msg) -> np.ndarray:
+    if not hasattr(msg, "encoding"):  # CompressedImage, compressedDepth
+        if _compressed_kind(msg) != "depth16":
+            raise BagError(f"CompressedImage format {msg.format!r} is not 16UC1 compressedDepth (32FC1 compressedDepth "
+                           "is quantised: record 16UC1 or raw 32FC1)")
+        raw = _decode_compressed(msg, cv2.IMREAD_UNCHANGED)
+        if raw.dtype != np.uint16 or raw.ndim != 2:
+            raise BagError(f"compressedDepth PNG must be 16-bit grey, got {raw.dtype} {raw.shape}")
+        return depth_to_metres(raw, 1000.0)
     enc = msg.encoding.lower()
     if enc not in DEPTH_ENCODINGS:
         raise BagError(f"depth topic has encoding {msg.encoding!r}; use 16UC1 (mm) or 32FC1 (m)")
@@ -217,7 +252,10 @@ def _index(reader, conn) -> tuple[list[_Entry], str]:
         rank = rank + 1 if log_time == last_log else 0
         last_log = log_time
         entries.append(_Entry(stamp_ns(msg.header), int(log_time), rank))
-        first_encoding = first_encoding or msg.encoding.lower()
+        if not first_encoding:
+            kind = _compressed_kind(msg) if c.msgtype == COMPRESSED else ""
+            first_encoding = {"depth16": "16uc1", "depth32": "32fc1-compressed", "color": "rgb8"}.get(
+                kind, getattr(msg, "encoding", "").lower())
     return entries, first_encoding
 
 
@@ -246,7 +284,7 @@ def open_bag(path: str | Path, *, color_topic: str | None = None, depth_topic: s
 
 def _open(path, reader, color_topic, depth_topic, camera_info_topic, world_frame, camera_frame, tolerance_ns):
     conns = {c.topic: c for c in reader.connections}
-    images = [t for t, c in conns.items() if c.msgtype == IMAGE]
+    images = [t for t, c in conns.items() if c.msgtype in (IMAGE, COMPRESSED)]
     indexed = {}
     for topic in images if not (color_topic and depth_topic) else [color_topic, depth_topic]:
         if topic in conns:
@@ -264,7 +302,10 @@ def _open(path, reader, color_topic, depth_topic, camera_info_topic, world_frame
 
     infos = [t for t, c in conns.items() if c.msgtype == CAMERA_INFO]
     if camera_info_topic is None:
-        sibling = depth_topic.rsplit("/", 1)[0] + "/camera_info"
+        base = depth_topic
+        for suffix in ("/compressedDepth", "/compressed"):  # image_transport sub-topics
+            base = base[:-len(suffix)] if base.endswith(suffix) else base
+        sibling = base.rsplit("/", 1)[0] + "/camera_info"
         camera_info_topic = sibling if sibling in infos else (infos[0] if len(infos) == 1 else None)
         if camera_info_topic is None:
             raise BagError(f"{path}: no CameraInfo beside {depth_topic} (CameraInfo topics: {infos}); "
@@ -291,7 +332,8 @@ def _open(path, reader, color_topic, depth_topic, camera_info_topic, world_frame
                      (q.x, q.y, q.z, q.w), static=c.topic == "/tf_static")
             has_tf = True
 
-    first_depth = reader.deserialize(next(reader.messages(connections=[conns[depth_topic]]))[2], IMAGE)
+    first_depth = reader.deserialize(next(reader.messages(connections=[conns[depth_topic]]))[2],
+                                     conns[depth_topic].msgtype)
     camera_frame = (camera_frame or first_depth.header.frame_id or camera.frame_id).lstrip("/")
     if has_tf:
         if camera_frame not in tree.frames():

@@ -24,6 +24,7 @@ def stamp(i: int) -> int:
 
 def write_rgbd_bag(path: Path, frames, intrinsics, *, storage: str = "mcap", depth_encoding: str = "16UC1",
                    color_encoding: str = "rgb8", distortion=None, tf: bool = True, skew_ns: int = 0,
+                   compressed: bool = False,
                    color_topic: str = "/camera/color/image_raw",
                    depth_topic: str = "/camera/aligned_depth_to_color/image_raw") -> Path:
     """frames: SequenceFrame-like (rgb, depth_m, camera_to_world). The optical frame's pose in
@@ -38,12 +39,18 @@ def write_rgbd_bag(path: Path, frames, intrinsics, *, storage: str = "mcap", dep
             t = stamp(i)
             rgb = np.asarray(f.rgb)
             color = {"rgb8": rgb, "bgr8": rgb[:, :, ::-1], "mono8": rgb[:, :, 0]}[color_encoding]
-            bag.image(color_topic, t + skew_ns, OPTICAL, color, color_encoding)
+            if compressed:  # image_transport "compressed" / "compressedDepth" topics
+                bag.compressed_image(color_topic + "/compressed", t + skew_ns, OPTICAL, rgb, "png")
+            else:
+                bag.image(color_topic, t + skew_ns, OPTICAL, color, color_encoding)
             if depth_encoding == "16UC1":
                 depth = np.clip(np.rint(np.asarray(f.depth_m, np.float64) * 1000.0), 0, 65535).astype(np.uint16)
             else:
                 depth = np.asarray(f.depth_m, np.float32)
-            bag.image(depth_topic, t, OPTICAL, depth, depth_encoding)
+            if compressed:
+                bag.compressed_image(depth_topic + "/compressedDepth", t, OPTICAL, depth, "16UC1; compressedDepth png")
+            else:
+                bag.image(depth_topic, t, OPTICAL, depth, depth_encoding)
             bag.camera_info(depth_topic.rsplit("/", 1)[0] + "/camera_info", t, OPTICAL, intrinsics, distortion)
             if tf and f.camera_to_world is not None:
                 bag.transform(t, WORLD, BASE, np.asarray(f.camera_to_world, np.float64) @ invert(chain))

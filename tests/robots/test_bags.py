@@ -68,6 +68,17 @@ def test_colour_encodings(tmp_path, encoding):
     assert np.array_equal(rgb, want)
 
 
+def test_compressed_topics(tmp_path):
+    """image_transport topics: PNG colour (CompressedImage) and 16UC1 compressedDepth decode exactly."""
+    frames = _frames(2)
+    path = write_rgbd_bag(tmp_path / "b", frames, K_SMALL, compressed=True)
+    with open_bag(path) as seq:
+        assert len(seq) == 2 and seq.has_poses
+        for f, g in zip(frames, seq):
+            assert np.array_equal(f.rgb, g.rgb)
+            np.testing.assert_allclose(g.depth_m, np.rint(f.depth_m * 1000) / 1000, atol=1e-6)
+
+
 def test_time_sync_tolerance(tmp_path):
     frames = _frames(3)
     path = write_rgbd_bag(tmp_path / "b", frames, K_SMALL, skew_ns=15_000_000)  # colour 15 ms late
