@@ -8,7 +8,7 @@ Phases (all ratios come from this one run, on this machine):
    reported beside it (`rtt.rgb8`).
 2. sweep: for each --concurrency level, that many closed-loop clients (one channel each) send
    Segment calls; throughput and p50/p90/p99 per level, errors by status code.
-3. stream: 540x960 RGB-D frames (mapper.synthetic views) streamed with IntegrateFrames,
+3. stream: 540x960 RGB-D frames (devkit/synthetic.py views) streamed with IntegrateFrames,
    segmented at 500x500 and integrated. Target: >= 8 frames/s. Own server only: the same
    stream against a `--stream-window 1` server (the one-frame-ahead pipeline), as the
    baseline of this run (`frames_per_s_over_window_1`).
@@ -170,7 +170,7 @@ def qhd_frames(count: int) -> tuple[list, object]:
             frame = scene.render(pose, intrinsics)
             out.append((frame.rgb, metres_to_depth_units(frame.depth_m), pose))
         return out, intrinsics
-    except ImportError:  # mapper.synthetic missing: a textured wall 1.5 m away
+    except ImportError:  # devkit synthetic scene unavailable: a textured wall 1.5 m away
         rgb = test_image(QHD_W, QHD_H)
         depth = np.full((QHD_H, QHD_W), 1500, np.uint16)
         return [(rgb, depth, np.eye(4))] * count, intrinsics

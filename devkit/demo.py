@@ -2,7 +2,7 @@
 
 1. starts `matmap serve` (a real server process on a loopback port) with the default model,
 2. renders a synthetic RGB-D sequence with known per-pixel materials and camera poses
-   (mapper.synthetic: an Open3D ray-cast scene textured with real photos),
+   (devkit/synthetic.py: an Open3D ray-cast scene textured with real photos),
 3. streams every frame into a mapping session (IntegrateFrame with the client's pose),
 4. asks region questions about each object of the scene (QueryRegion with a box),
 5. prints a table with the honest accuracy against the scene's ground truth, and

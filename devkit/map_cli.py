@@ -3,7 +3,7 @@
 Streams a recorded RGB-D sequence (TUM RGB-D or Redwood/Open3D folder, read with
 mapper.sequences, or a ROS 2 bag read with mapper.ros_bags) into one mapping session over gRPC (IntegrateFrames, client streaming) with
 a progress bar, then writes `map.ply` (ExportMap POINTS_PLY), `map.png` (a rendered view
-coloured by material, mapper.render) and `summary.json`. Without --server it starts a
+coloured by material, devkit/render.py) and `summary.json`. Without --server it starts a
 loopback server in this process. Frames without a file pose use server-side odometry.
 """
 from __future__ import annotations

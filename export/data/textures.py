@@ -2,7 +2,7 @@
 
 skimage.data.brick() -> brick, grass() -> foliage, gravel() -> stone. They are 512x512
 grayscale photos; `texture_rgb` tints them (random per call) so the model learns the
-texture, not one colour. matmap's demo scene (mapper.synthetic) is textured with the same
+texture, not one colour. matmap's demo scene (devkit/synthetic.py) is textured with the same
 photos, so the default model knows those materials.
 """
 from __future__ import annotations
