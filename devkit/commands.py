@@ -167,7 +167,18 @@ def bench_startup(
               f"{'met' if result['target_met'] else 'NOT met'}; load {result['load_avg_1m']})")
 
 
-BENCHES = ("model", "map", "service", "startup")
+def bench_fleet(
+    json_out: bool = typer.Option(False, "--json", help="Print the results as JSON."),
+    out: Path = typer.Option(None, "--out", help="Folder for fleet.json."),
+    quick: bool = typer.Option(False, "--quick", help="Fewer frames (a smoke run)."),
+) -> None:
+    """IntegrateFrame through HAProxy (3 fleet replicas) vs direct to one replica, same run (needs haproxy)."""
+    from matmap.devkit import bench_fleet as fleet_bench
+    args = ["--frames", "30" if quick else "150"] + (["--json"] if json_out else [])
+    raise typer.Exit(fleet_bench.main(args + (["--out", str(out)] if out is not None else [])))
+
+
+BENCHES = ("model", "map", "service", "startup", "fleet")
 
 
 def bench_all(
@@ -250,4 +261,5 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     bench_app.command("service")(bench_service)
     bench_app.command("map")(bench_map)
     bench_app.command("startup")(bench_startup)
+    bench_app.command("fleet")(bench_fleet)
     bench_app.command("all")(bench_all)
