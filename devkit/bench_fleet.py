@@ -109,6 +109,10 @@ def main(argv=None) -> int:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--out", type=Path, default=None, help="folder for fleet.json")
     args = parser.parse_args(argv)
+    from matmap.devkit.fleet import haproxy_binary
+    if haproxy_binary() is None:  # bench all goes on; the reason is in the JSON
+        print(json.dumps({"bench": "fleet", "skipped": "haproxy is not installed (make sysdeps-test)"}))
+        return 0
     result = bench(args.model_dir, replicas=args.replicas, frames_each=args.frames,
                    concurrency=tuple(int(c) for c in args.concurrency.split(",")))
     text = json.dumps(result, indent=1)
