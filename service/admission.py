@@ -25,7 +25,7 @@ from typing import Iterator, Optional
 
 from matmap.service.errors import ResourceExhausted
 
-STREAM_RPCS = frozenset({"StreamSegment", "IntegrateFrames"})
+STREAM_RPCS = frozenset({"StreamSegment", "IntegrateFrames", "IntegrateStream"})
 # Never limited by these quotas (cheap, and what operators and balancers need to see):
 FREE_RPCS = frozenset({"GetModelInfo", "ListSessions"})
 

@@ -262,3 +262,47 @@ def test_bounds_contain_every_exported_point_and_empty_regions_say_so(stubs):
     seg = segmentation.Segment(segmentation_pb2.SegmentRequest(image=color_image(rgb)))
     assert seg.model.id == info.model.id and seg.model.version
     mapping.CloseSession(mapping_pb2.CloseSessionRequest(session_id=sid))
+
+
+def test_stream_level_problems_end_it_with_a_status(tmp_path):
+    """An idle IntegrateStream ends DEADLINE_EXCEEDED with reason STREAM_IDLE after answering
+    the frames it had; it counts as a stream against the per-client stream quota."""
+    import queue
+    import threading
+
+    model = build_model_dir(tmp_path / "model")
+    server, port = start_server(make_settings(model, tmp_path / "snap", working_width=W, working_height=H,
+                                              stream_read_timeout_s=1.0, max_streams_per_client=1))
+    assert server.wait_ready(60), server.state.load_error
+    channel = grpc.insecure_channel(f"127.0.0.1:{port}")
+    mapping = mapping_pb2_grpc.MappingStub(channel)
+    try:
+        sid = _session(mapping)
+        rgb, depth = _scene()
+        feed: queue.Queue = queue.Queue()
+        feed.put(mapping_pb2.IntegrateStreamRequest(frame=_request(sid, rgb, depth)))
+        release = threading.Event()
+
+        def requests():
+            yield feed.get()
+            release.wait(30)  # then idle: no more messages
+
+        call = mapping.IntegrateStream(requests(), timeout=60)
+        first = next(call)
+        assert first.result.integrated
+        # a second stream of the same client while the first is open: refused by the quota
+        with pytest.raises(grpc.RpcError) as err:
+            list(mapping.IntegrateStream(iter([]), timeout=10))
+        assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED
+        with pytest.raises(grpc.RpcError) as err:
+            next(call)
+        release.set()
+        assert err.value.code() == grpc.StatusCode.DEADLINE_EXCEEDED
+        status = rpc_status.from_call(err.value)
+        info = [d for d in status.details if d.Is(error_details_pb2.ErrorInfo.DESCRIPTOR)]
+        unpacked = error_details_pb2.ErrorInfo()
+        info[0].Unpack(unpacked)
+        assert unpacked.reason == "STREAM_IDLE"
+    finally:
+        channel.close()
+        server.stop()
