@@ -1,7 +1,7 @@
 """gRPC servicer of the matmap.v1 Mapping service: sessions, frames, queries, exports.
 
-Shares `ServiceState` and the `_rpc` wrapper (status mapping, metrics, one log line per call)
-with service.servicers. A frame is validated (session, fields, pose) before admission, decoded
+Uses `ServiceState` and the `rpc` wrapper of service.rpc (status mapping, metrics, one log line
+per call), as service.servicers does. A frame is validated (session, fields, pose) before admission, decoded
 and segmented inside an admission slot, and fused under the session's lock after a last
 deadline check, so a refused or late request never changes a map.
 
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
@@ -29,8 +28,8 @@ from matmap.mapper.frame_pipeline import FrameResult, Tracking
 from matmap.mapper.regions import voxel_bound
 from matmap.service.inference import SegmentResult
 from matmap.service.ordered_window import InOrderWindow
-from matmap.service.servicers import (SegmentationServicer, ServiceState, _check_deadline, _rpc, _time_remaining,
-                               _timings)
+from matmap.service.rpc import ServiceState, check_deadline, rpc, stage_timings, time_remaining
+from matmap.service.servicers import SegmentationServicer
 from matmap.service.sessions import Session, valid_requested_id
 
 MAX_QUERY_VOXELS = 500_000          # default of Settings.max_query_voxels (QueryRegion return_voxels cap)
@@ -72,7 +71,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
     def _map_slot(self, context, cost: int = 0, what: str = "this call"):
         """A slot of the map-call limiter (max_concurrent_map_requests + max_map_queue) holding the
         call's memory estimate: queries, exports, snapshots, session create/load/close."""
-        return self.state.map_limiter.slot(_time_remaining(context), cost_bytes=cost, what=what)
+        return self.state.map_limiter.slot(time_remaining(context), cost_bytes=cost, what=what)
 
     def _refresh_gauges(self) -> None:
         sessions = self.state.sessions
@@ -147,7 +146,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         sessions (one of several frames segmented at once)."""
         options = prepared.request.segment_options
         self._decode(prepared, timings)
-        _check_deadline(context, "inference")
+        check_deadline(context, "inference")
         with self.state.metrics.time_stage("inference", timings):
             return self.state.engine.segment(prepared.rgb, working_size=self.segmentation.working_size(options),
                                              with_crf=not options.disable_crf, stream=stream)
@@ -170,7 +169,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                 try:  # the session's mapper.frame_pipeline.FramePipeline: track, keyframe, fuse, TSDF
                     frame = session.pipeline.process(prepared.rgb, prepared.depth_m, result.probs,
                                                      prepared.camera_to_world,
-                                                     before_change=lambda: _check_deadline(context, "integration"),
+                                                     before_change=lambda: check_deadline(context, "integration"),
                                                      intrinsics=camera_models.frame_intrinsics(session.config,
                                                                                                request.frame.camera))
                 except OverBudgetError as exc:
@@ -183,18 +182,18 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             session.ledger.record(sequence, prepared.fingerprint, response)
         if request.return_labels:
             response.labels.CopyFrom(frames.encode_labels(result.labels, request.segment_options.label_encoding))
-        response.timings.CopyFrom(_timings(timings, t0))
+        response.timings.CopyFrom(stage_timings(timings, t0))
         return response
 
     def _segment_in_slot(self, prepared: _PreparedFrame, context, timings: dict[str, float], stream: bool):
-        _check_deadline(context, "decode")
-        with self.state.limiter.slot(_time_remaining(context), wait_beyond_queue=True, cost_bytes=prepared.cost,
+        check_deadline(context, "decode")
+        with self.state.limiter.slot(time_remaining(context), wait_beyond_queue=True, cost_bytes=prepared.cost,
                                      what=f"{prepared.prefix}frame"):
             return self._segment_frame(prepared, context, timings, stream=stream)
 
 
     # --------------------------------------------------------------------------- RPCs
-    @_rpc("CreateSession")
+    @rpc("CreateSession")
     def CreateSession(self, request, context):
         sessions = self.state.require_sessions()
         requested = valid_requested_id(request.session_id)
@@ -216,22 +215,22 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         self._refresh_gauges()
         return session.info()
 
-    @_rpc("IntegrateFrame")
+    @rpc("IntegrateFrame")
     def IntegrateFrame(self, request, context):
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
         prepared = self._prepare(request, context, "")
         if prepared.duplicate is not None:  # a retry of a processed frame: the first answer again
             return prepared.duplicate
-        _check_deadline(context, "decode")
-        with self.state.limiter.slot(_time_remaining(context), cost_bytes=prepared.cost,
+        check_deadline(context, "decode")
+        with self.state.limiter.slot(time_remaining(context), cost_bytes=prepared.cost,
                                      what="this frame"):  # one slot: decode, inference, fusion
             result = self._segment_frame(prepared, context, timings)
             response = self._fuse(prepared, result, context, timings, t0)
         self._refresh_gauges()
         return response
 
-    @_rpc("IntegrateFrames")
+    @rpc("IntegrateFrames")
     def IntegrateFrames(self, request_iterator, context):
         """Pipeline, in order: up to `stream_frames_in_flight()` frames are decoded and segmented
         at once (each holding an admission slot, on helper threads, on the engine's stream
@@ -299,7 +298,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                        f"{summary.frames_integrated} earlier frames stay integrated: {exc.message}")
         return exc
 
-    @_rpc("QueryRegion")
+    @rpc("QueryRegion")
     def QueryRegion(self, request, context):
         session = self._session(request.session_id, context)
         region = validation.region(request)  # a typed mapper.regions region, validated once
@@ -321,7 +320,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                     answer = session.voxel_map.query(region, **filters, return_voxels=True)
             return region_response(answer, request.return_voxels, s.max_query_voxels)
 
-    @_rpc("ExportMap")
+    @rpc("ExportMap")
     def ExportMap(self, request, context):
         session = self._session(request.session_id, context)
         limit = self.state.settings.max_message_bytes - 4096
@@ -352,14 +351,14 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         finally:
             self.state.memory.release_call(total)
 
-    @_rpc("SaveSession")
+    @rpc("SaveSession")
     def SaveSession(self, request, context):
         session = self._session(request.session_id, context)
         with self._map_slot(context, 2 * int(session.voxel_map.stats().bytes), "this snapshot"):
             snapshot_id, size, sha = self.state.sessions.save(session)
         return mapping_pb2.SaveSessionResponse(snapshot_id=snapshot_id, bytes=size, sha256=sha)
 
-    @_rpc("LoadSession")
+    @rpc("LoadSession")
     def LoadSession(self, request, context):
         sessions = self.state.require_sessions()
         if request.snapshot_id or not request.session_id:
@@ -371,7 +370,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         self._refresh_gauges()
         return session.info()
 
-    @_rpc("CloseSession")
+    @rpc("CloseSession")
     def CloseSession(self, request, context):
         session = self._session(request.session_id, context)
         cost = 2 * int(session.voxel_map.stats().bytes) if request.save else 0
@@ -380,19 +379,20 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         self._refresh_gauges()
         return mapping_pb2.CloseSessionResponse(snapshot_id=snapshot)
 
-    @_rpc("GetSession")
+    @rpc("GetSession")
     def GetSession(self, request, context):
         session = self._session(request.session_id, context)
         with session.lock:
             info = session.info()
             map_bounds.fill(info.stats, session.voxel_map)
+        info.config.world_frame_id = info.config.world_frame_id or integrate_stream.DEFAULT_WORLD_FRAME
         return mapping_pb2.GetSessionResponse(session=info)
 
-    @_rpc("IntegrateStream")
+    @rpc("IntegrateStream")
     def IntegrateStream(self, request_iterator, context):
         yield from integrate_stream.run(self, request_iterator, context)
 
-    @_rpc("ListSessions")
+    @rpc("ListSessions")
     def ListSessions(self, request, context):
         sessions = self.state.require_sessions()
         return mapping_pb2.ListSessionsResponse(sessions=[s.info() for s in sessions.list(self._owner(context))])
@@ -418,7 +418,7 @@ def _check_active(context) -> None:
     would retry, which would fuse the frame twice."""
     if context.is_active():
         return
-    remaining = _time_remaining(context)
+    remaining = time_remaining(context)
     if remaining is not None and remaining <= 0:
         raise DeadlineExceeded("deadline passed before integration; the frame was not fused")
     raise Cancelled("the client cancelled the call before integration; the frame was not fused")

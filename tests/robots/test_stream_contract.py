@@ -243,6 +243,7 @@ def test_bounds_contain_every_exported_point_and_empty_regions_say_so(stubs):
     sid = _session(mapping)
     info = mapping.GetSession(mapping_pb2.GetSessionRequest(session_id=sid))
     assert not info.session.stats.HasField("bounds") and info.model.id
+    assert info.session.config.world_frame_id == "map"  # the default, said explicitly
     rgb, depth = _scene()
     for i in range(3):
         mapping.IntegrateFrame(_request(sid, rgb, depth, x=0.05 * i))
