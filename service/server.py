@@ -44,7 +44,8 @@ from matmap.service.limiter import Limiter
 from matmap.service.grpc_metrics import GrpcMetricsInterceptor
 from matmap.service.metrics import Metrics
 from matmap.service.mapping_servicer import MappingServicer
-from matmap.service.servicers import SegmentationServicer, ServiceState
+from matmap.service.rpc import ServiceState
+from matmap.service.servicers import SegmentationServicer
 from matmap.service.sessions import SessionManager
 from matmap.service.snapshots import STALE_TMP_S, SnapshotLimits, clean_temp_files
 
