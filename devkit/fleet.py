@@ -215,6 +215,16 @@ class Fleet:
                 pass
         return metas
 
+    def logged_writers(self) -> dict[tuple[str, int], set]:
+        """(session id, epoch) -> replica processes that logged a recorded save under it: every
+        save ever made (superseded write-behind files are deleted, the log lines stay)."""
+        writers: dict[tuple[str, int], set] = {}
+        for replica in self.replicas:
+            for entry in list(replica.log):
+                if entry.get("msg") == "session saved" and entry.get("epoch"):
+                    writers.setdefault((entry["session"], entry["epoch"]), set()).add(entry["replica"])
+        return writers
+
     def writers_per_epoch(self) -> dict[tuple[str, int], set]:
         """(session id, epoch) -> replicas that wrote a snapshot recorded under it. Superseded
         write-behind snapshots are deleted, so the lease records are read too."""

@@ -435,7 +435,7 @@ class SessionManager:
         snapshots.make_dirs(latest.parent)
         _atomic_write(latest, json.dumps(pointer).encode())
         log.info("session saved", extra={"fields": {"session": session.session_id, "snapshot": snapshot_id,
-                                                    "bytes": len(data)}})
+                                                    "bytes": len(data), "epoch": cap["meta"].get("epoch", 0)}})
         return snapshot_id
 
     def _delete_snapshot(self, snapshot_id: str) -> None:

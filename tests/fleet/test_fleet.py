@@ -247,9 +247,14 @@ def test_scale_up_moves_sessions_without_not_found_or_two_writers(fleet, referen
         time.sleep(1.0)
 
     robots = run_robots(fleet, sids, scale_up)
-    report("scale_up", fleet, robots, writers_checked=len(fleet.writers_per_epoch()))
+    report("scale_up", fleet, robots, epochs_on_disk=len(fleet.writers_per_epoch()),
+           saves_logged=sum(1 for r in fleet.replicas for e in r.log if e.get("msg") == "session saved"),
+           epochs_logged=len(fleet.logged_writers()))
     assert [holder(fleet, sid) for sid in sids[:3]] == ["r4"] * 3       # they did move
     check_exact(fleet, robots, reference)                               # no NOT_FOUND, 0 frames lost
     two_writers = {key: w for key, w in fleet.writers_per_epoch().items() if len(w) > 1}
-    assert not two_writers
+    assert not two_writers                               # from the epochs in the surviving snapshots/records
+    logged = fleet.logged_writers()                      # and from every save any replica ever recorded
+    assert logged and not {key: w for key, w in logged.items() if len(w) > 1}
+    assert {sid for sid, _ in logged} >= set(sids)
     close_all(fleet, robots)
