@@ -307,3 +307,22 @@ def test_stream_level_problems_end_it_with_a_status(tmp_path):
     finally:
         channel.close()
         server.stop()
+
+
+def test_snapshot_keeps_the_camera_contract(stubs):
+    """world_frame_id, distortion and named cameras survive SaveSession / LoadSession."""
+    mapping, _ = stubs
+    msg = types_pb2.Distortion(model=types_pb2.DISTORTION_MODEL_PLUMB_BOB, coefficients=[-0.1, 0.01, 0, 0, 0])
+    small = types_pb2.CameraIntrinsics(width=W // 2, height=H // 2, fx=150, fy=150, cx=79.5, cy=59.5)
+    sid = _session(mapping, msg, world_frame_id="odom", cameras=[mapping_pb2.NamedCamera(name="small", intrinsics=small)])
+    rgb, depth = _scene()
+    request = _request(sid, rgb, depth)
+    request.camera_to_world.frame_id = "odom"
+    assert mapping.IntegrateFrame(request).integrated
+    snapshot = mapping.SaveSession(mapping_pb2.SaveSessionRequest(session_id=sid)).snapshot_id
+    mapping.CloseSession(mapping_pb2.CloseSessionRequest(session_id=sid))
+    loaded = mapping.LoadSession(mapping_pb2.LoadSessionRequest(snapshot_id=snapshot)).session_id
+    config = mapping.GetSession(mapping_pb2.GetSessionRequest(session_id=loaded)).session.config
+    assert config.world_frame_id == "odom" and list(config.intrinsics.distortion.coefficients) == [-0.1, 0.01, 0, 0, 0]
+    assert [c.name for c in config.cameras] == ["small"] and config.cameras[0].intrinsics == small
+    mapping.CloseSession(mapping_pb2.CloseSessionRequest(session_id=loaded))
