@@ -205,3 +205,30 @@ def test_an_id_in_use_in_the_fleet_cannot_be_created_again(two):
         assert cb.query_sphere(sid, [0, 0, 1], 0.1).voxel_count == 0           # a call resumes it instead
         cb.close_session(sid)
         assert cb.create_session(INTRINSICS, voxel_size_m=0.05, session_id=sid) == sid  # closed: free again
+
+
+def test_a_stream_survives_its_session_moving_away_with_a_resend(two):
+    """A stream is pinned to one replica; when another takes the session over mid-stream, the
+    stream's frames either take it back or end UNAVAILABLE; resending every frame with the same
+    sequences leaves each fused exactly once."""
+    _, ((a, port_a), (b, port_b)) = two
+    rgb, depth = wall_frame(2)
+    with MatmapClient(f"127.0.0.1:{port_a}", timeout_s=30) as ca, MatmapClient(f"127.0.0.1:{port_b}", timeout_s=30) as cb:
+        sid = ca.create_session(INTRINSICS, voxel_size_m=0.05)
+        items = [(rgb, depth, translation(), ca.next_sequence(sid)) for _ in range(8)]
+
+        def slow():
+            for i, item in enumerate(items):
+                if i == 3:  # the ring moved: b gets a call of the session
+                    assert cb.query_sphere(sid, [0, 0, 1], 0.1).voxel_count > 0
+                yield item
+                time.sleep(0.05)
+        try:
+            ca.integrate_frames(sid, slow())
+        except grpc.RpcError as exc:
+            assert exc.code() == grpc.StatusCode.UNAVAILABLE, exc
+        summary = cb.integrate_frames(sid, iter(items))   # the resend, same sequences, to the ring's owner
+        assert summary.frames_received == 8
+        info = cb.query_sphere(sid, [0, 0, 1], 0.1, return_voxels=True)
+        assert info.voxels and all(v.observations == 8 for v in info.voxels)
+        assert b.state.sessions.count() == 1 and a.state.sessions.count() == 0
