@@ -81,12 +81,15 @@ def map_sequence(
                                                 "(rgb.txt), else 1000 (16-bit mm)"),
     trajectory: Optional[Path] = typer.Option(None, help="camera poses file (Redwood .log, or TUM "
                                               "'t tx ty tz qx qy qz qw'); default: the folder's own"),
+    rerun: Optional[str] = typer.Option(None, help="live view in rerun (view extra): FILE.rrd to record, "
+                                        "'spawn' (native viewer) or 'web'; frames are also labelled for it"),
+    rerun_color: str = typer.Option("material", help="colour the map by 'material' or 'confidence'"),
 ) -> None:
     """Stream a recorded RGB-D sequence or ROS 2 bag into a mapping session; write the PLY and a PNG view."""
     from matmap.devkit import map_cli
     map_cli.run(folder, server=server, token=token, out=out, voxel_size_m=voxel_size, max_frames=max_frames,
                 model_dir=model_dir, odometry=odometry, intrinsics=intrinsics, depth_scale=depth_scale,
-                trajectory=trajectory,
+                trajectory=trajectory, rerun=rerun, rerun_color=rerun_color,
                 bag_options=dict(color_topic=color_topic, depth_topic=depth_topic, camera_info_topic=camera_info_topic,
                                  world_frame=world_frame, camera_frame=camera_frame, tolerance_s=sync_tolerance))
 
@@ -178,6 +181,15 @@ def bench_fleet(
     raise typer.Exit(fleet_bench.main(args + (["--out", str(out)] if out is not None else [])))
 
 
+def view(
+    recording: Path = typer.Argument(..., help="a .rrd written by `matmap map --rerun FILE.rrd`"),
+    web: bool = typer.Option(False, "--web", help="open rerun's web viewer instead of the native one"),
+) -> None:
+    """Open a recorded mapping run (frames, labels, poses, voxel map, region boxes) in rerun."""
+    from matmap.devkit.live_view import open_recording
+    open_recording(recording, web=web)
+
+
 BENCHES = ("model", "map", "service", "startup", "fleet")
 
 
@@ -256,6 +268,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     app.command("demo")(demo)
     app.command("segment")(segment)
     app.command("map")(map_sequence)
+    app.command("view")(view)
     from matmap.devkit import bag_export  # ROS 2 bag out (issue 15)
     app.command("export-bag")(bag_export.command)
     bench_app.command("service")(bench_service)

@@ -94,7 +94,8 @@ def open_input(folder: Path, *, intrinsics: Optional[Path], depth_scale: Optiona
 def run(folder: Path, *, server: Optional[str], token: Optional[str], out: Path, voxel_size_m: float,
         max_frames: int = 0, model_dir: Optional[Path] = None, odometry: bool = False,
         bag_options: Optional[dict] = None, intrinsics: Optional[Path] = None,
-        depth_scale: Optional[float] = None, trajectory: Optional[Path] = None) -> dict:
+        depth_scale: Optional[float] = None, trajectory: Optional[Path] = None,
+        rerun: Optional[str] = None, rerun_color: str = "material") -> dict:
     from matmap.devkit.depth_rules import sentence
     from matmap.service.cli_errors import INPUT, CliError, require_reachable
 
@@ -113,13 +114,16 @@ def run(folder: Path, *, server: Optional[str], token: Optional[str], out: Path,
     out.mkdir(parents=True, exist_ok=True)
     if server:
         require_reachable(server)  # seconds, not the 120 s wait for a loading server
-        return _map(console, server, token, sequence, count, out, voxel_size_m, use_odometry, inputs)
+        return _map(console, server, token, sequence, count, out, voxel_size_m, use_odometry, inputs,
+                    rerun=rerun, rerun_color=rerun_color)
     with loopback_server(model_dir, out / "snapshots") as address:
-        return _map(console, address, token, sequence, count, out, voxel_size_m, use_odometry, inputs)
+        return _map(console, address, token, sequence, count, out, voxel_size_m, use_odometry, inputs,
+                    rerun=rerun, rerun_color=rerun_color)
 
 
 def _map(console: Console, address: str, token: Optional[str], sequence, count: int, out: Path,
-         voxel_size_m: float, use_odometry: bool, inputs: Optional[dict] = None) -> dict:
+         voxel_size_m: float, use_odometry: bool, inputs: Optional[dict] = None, *,
+         rerun: Optional[str] = None, rerun_color: str = "material") -> dict:
     from matmap.client import MatmapClient
 
     with MatmapClient(address, token=token, timeout_s=None) as client:
@@ -129,10 +133,18 @@ def _map(console: Console, address: str, token: Optional[str], sequence, count: 
                                     pose_source="odometry" if use_odometry else "client",
                                     name=f"matmap map {sequence.root.name}")
         progress = tqdm(total=count, unit="frame", desc=f"mapping {sequence.root.name}")
+        view = None
+        if rerun:  # the live view (devkit/live_view.py): frames with their labels, poses, then the map
+            from matmap.devkit.live_view import MapView
+            view = MapView(rerun, classes=list(info.classes), palette=[(c.r, c.g, c.b) for c in info.palette],
+                           recording_name=f"matmap map {sequence.root.name}")
 
         def frames():
             for i in range(count):
                 frame = sequence[i]
+                if view is not None:
+                    view.frame(i, frame.rgb, None if use_odometry else frame.camera_to_world, sequence.intrinsics,
+                               labels=client.segment(frame.rgb).labels)
                 depth_mm = metres_to_depth_units(frame.depth_m)
                 yield frame.rgb, depth_mm, None if use_odometry else frame.camera_to_world
                 progress.update(1)
@@ -145,6 +157,10 @@ def _map(console: Console, address: str, token: Optional[str], sequence, count: 
         voxels = np.load(io.BytesIO(client.export_map(sid, "voxels_npz")))
         everything = client.query_box(sid, [-1e4] * 3, [1e4] * 3)
         client.close_session(sid)
+    if view is not None:
+        view.voxel_map(voxels["centers"], voxels["labels"], voxels["confidence"], voxel_size_m, color_by=rerun_color)
+        view.regions(voxels["centers"], voxels["labels"], voxel_size_m)
+        view.close()
 
     palette = [(c.r, c.g, c.b) for c in info.palette]
     rendered = None
@@ -161,6 +177,7 @@ def _map(console: Console, address: str, token: Optional[str], sequence, count: 
         "voxels": int(everything.voxel_count), "seconds": round(elapsed_s, 3),
         "frames_per_s": round(summary.frames_received / elapsed_s, 3) if elapsed_s > 0 else None,
         "ply": str(out / "map.ply"), "ply_bytes": len(ply), "png": str(rendered) if rendered else None,
+        "rerun": rerun,
         "classes": [{"class": c.class_name, "voxels": int(c.voxel_count), "volume_m3": round(c.volume_m3, 6),
                      "mean_posterior": round(c.mean_posterior, 4)} for c in everything.classes],
     }
