@@ -326,3 +326,51 @@ def test_snapshot_keeps_the_camera_contract(stubs):
     assert config.world_frame_id == "odom" and list(config.intrinsics.distortion.coefficients) == [-0.1, 0.01, 0, 0, 0]
     assert [c.name for c in config.cameras] == ["small"] and config.cameras[0].intrinsics == small
     mapping.CloseSession(mapping_pb2.CloseSessionRequest(session_id=loaded))
+
+
+def test_a_stream_of_malformed_frames_is_answered_frame_by_frame(stubs):
+    """200 randomly broken frames (sizes, encodings, bytes, scales, poses, ids) in one stream:
+    every one is answered, none INTERNAL, and the map is still usable afterwards."""
+    mapping, _ = stubs
+    sid = _session(mapping)
+    rgb, depth = _scene()
+    rng = np.random.default_rng(7)
+    good = _request(sid, rgb, depth)
+
+    def broken(i):
+        r = mapping_pb2.IntegrateFrameRequest()
+        r.CopyFrom(good)
+        r.frame.sequence = i + 1
+        kind = i % 10
+        if kind == 0:
+            r.frame.depth.data = rng.bytes(int(rng.integers(0, 500)))
+        elif kind == 1:
+            r.frame.color.encoding = int(rng.integers(0, 20))
+        elif kind == 2:
+            r.frame.depth.depth_scale = float(rng.choice([0.0, -1.0, np.inf, np.nan, 1e-300]))
+        elif kind == 3:
+            del r.camera_to_world.matrix[:]
+            r.camera_to_world.matrix.extend(rng.normal(size=int(rng.integers(0, 17))).tolist())
+        elif kind == 4:
+            r.camera_to_world.matrix[3] = float(rng.choice([1e9, np.nan, -1e12]))
+        elif kind == 5:
+            r.frame.depth.width = int(rng.integers(0, 2000))
+        elif kind == 6:
+            r.session_id = "".join(rng.choice(list("0123456789abcdefXYZ"), size=int(rng.integers(0, 40))))
+        elif kind == 7:
+            r.frame.camera = "left"
+        elif kind == 8:
+            r.frame.color.data = b"\x89PNG\r\n\x1a\n" + rng.bytes(64)
+            r.frame.color.encoding = types_pb2.ENCODING_PNG
+        else:
+            r.frame.ClearField("depth")
+        return mapping_pb2.IntegrateStreamRequest(frame=r)
+
+    answers = list(mapping.IntegrateStream(iter([broken(i) for i in range(200)]), timeout=120))
+    assert len(answers) == 200 and [a.index for a in answers] == list(range(200))
+    codes = {a.error.code_name for a in answers if a.WhichOneof("outcome") == "error"}
+    assert "INTERNAL" not in codes and codes <= {"INVALID_ARGUMENT", "OUT_OF_RANGE", "NOT_FOUND"}
+    assert sum(a.WhichOneof("outcome") == "error" for a in answers) >= 180
+    ok = mapping.IntegrateFrame(_request(sid, rgb, depth))
+    assert ok.integrated
+    mapping.CloseSession(mapping_pb2.CloseSessionRequest(session_id=sid))
