@@ -192,10 +192,38 @@ class Fleet:
                                                session.lease.expires_unix_ns, released=True, closed=closed,
                                                snapshot_id=session.lease.snapshot_id)
 
+    def reclaim(self, session: "Session") -> bool:
+        """A lease that lapsed here (renewals late: a stall, slow storage) and that nobody took
+        over: claim the next epoch for the copy in memory, which is then the newest state (no
+        other replica can have held the session since: its epoch would be the highest). False
+        when another replica claimed first: the copy must be dropped."""
+        with session.record_lock:
+            epochs, _ = self.store.epochs(session.lease_folder)
+            if not epochs or epochs[-1] != session.lease.epoch:
+                return False
+            claimed = self._claim(session.lease_folder, session.lease.epoch + 1, session.lease.snapshot_id)
+            if claimed is None:
+                return False
+            session.lease, session.lease_valid_until = claimed
+            session.lease_renewed = time.monotonic()
+        log.warning("lease lapsed and re-claimed", extra={"fields": {"session": session.session_id,
+                                                                     "epoch": session.lease.epoch}})
+        return True
+
+    def keep_or_drop(self, session: "Session") -> bool:
+        """Caller holds session.lock and saw the lease lapsed: re-claim it, or drop the copy."""
+        try:
+            if self.reclaim(session):
+                return True
+        except Exception as exc:  # noqa: BLE001 - storage trouble: the copy cannot be kept safely
+            log.warning("lease re-claim failed", extra={"fields": {"session": session.session_id,
+                                                                   "error": str(exc)}})
+        self.manager.drop(session, "lease lapsed")
+        return False
+
     def guard(self, session: "Session") -> None:
         """Before a frame is fused (caller holds session.lock)."""
-        if time.monotonic() > session.lease_valid_until:
-            self.manager.drop(session, "lease lapsed")
+        if time.monotonic() > session.lease_valid_until and not self.keep_or_drop(session):
             raise Unavailable(f"session_id {session.session_id}: this replica's lease lapsed (storage slow or "
                               "unreachable); the frame was not fused; retry")
         if session.frames_received - session.saved_frames >= self.settings.hard_cap_frames:
@@ -272,8 +300,9 @@ class Agent:
         now = time.monotonic()
         if now > session.lease_valid_until:
             with session.lock:
-                manager.drop(session, "lease lapsed")
-            return
+                if session.closed or not fleet.keep_or_drop(session):
+                    return
+            now = time.monotonic()
         if fleet.due(session, now):
             t0 = time.perf_counter()
             if manager.save_behind(session):

@@ -270,7 +270,8 @@ class SessionManager:
             if self.fleet is None or time.monotonic() <= session.lease_valid_until:
                 return session
             with session.lock:
-                self.drop(session, "lease lapsed")
+                if not session.closed and self.fleet.keep_or_drop(session):
+                    return session
         with self.fleet.takeover_lock(owner, session_id):
             try:  # a concurrent call of the same session may have loaded it meanwhile
                 return self.get(session_id, owner)

@@ -232,3 +232,27 @@ def test_a_stream_survives_its_session_moving_away_with_a_resend(two):
         info = cb.query_sphere(sid, [0, 0, 1], 0.1, return_voxels=True)
         assert info.voxels and all(v.observations == 8 for v in info.voxels)
         assert b.state.sessions.count() == 1 and a.state.sessions.count() == 0
+
+
+def test_a_lapsed_lease_nobody_took_is_reclaimed_with_the_copy_in_memory(two):
+    _, ((a, port_a), _) = two
+    rgb, depth = wall_frame(1)
+    with MatmapClient(f"127.0.0.1:{port_a}", timeout_s=30) as ca:
+        sid = ca.create_session(INTRINSICS, voxel_size_m=0.05)
+        ca.integrate_frame(sid, rgb, depth, camera_to_world=translation())
+        sessions = a.state.sessions
+        sessions.fleet.agent.stop()
+        session = sessions.get(sid, ANONYMOUS)
+        epoch = session.lease.epoch
+        session.lease_valid_until = 0.0          # renewals were late (a stall): lapsed here, nobody claimed
+        answer = ca.integrate_frame(sid, rgb, depth, camera_to_world=translation())
+        assert answer.stats.frames_received == 2 and session.lease.epoch == epoch + 1  # same copy, next epoch
+        # lapsed again, and this time another replica claimed first: the copy is dropped, the frame refused
+        store = LeaseStore(sessions.snapshot_dir)
+        assert store.claim(session.lease_folder, LeaseRecord(epoch + 2, "intruder", time.time_ns() + 10**10))
+        session.lease_valid_until = 0.0
+        with MatmapClient(f"127.0.0.1:{port_a}", timeout_s=30, retry=None) as once:  # no gRPC-level retry
+            with pytest.raises(grpc.RpcError) as err:
+                once.query_sphere(sid, [0, 0, 1], 0.1)  # the miss path waits for the intruder: UNAVAILABLE
+        assert err.value.code() == grpc.StatusCode.UNAVAILABLE
+        assert session.moved and sessions.count() == 0
