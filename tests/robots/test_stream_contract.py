@@ -374,3 +374,65 @@ def test_a_stream_of_malformed_frames_is_answered_frame_by_frame(stubs):
     ok = mapping.IntegrateFrame(_request(sid, rgb, depth))
     assert ok.integrated
     mapping.CloseSession(mapping_pb2.CloseSessionRequest(session_id=sid))
+
+
+def test_a_refused_stream_ends_at_once_while_the_client_still_sends(tmp_path):
+    """max_stream_frames passed: the status comes at once, not after the read timeout, even
+    though the client keeps its side of the stream open."""
+    import threading
+    import time
+
+    model = build_model_dir(tmp_path / "model")
+    server, port = start_server(make_settings(model, tmp_path / "snap", working_width=W, working_height=H,
+                                              max_stream_frames=2, stream_read_timeout_s=30.0))
+    assert server.wait_ready(60), server.state.load_error
+    channel = grpc.insecure_channel(f"127.0.0.1:{port}")
+    mapping = mapping_pb2_grpc.MappingStub(channel)
+    hold = threading.Event()
+    try:
+        sid = _session(mapping)
+        rgb, depth = _scene()
+
+        def requests():
+            for _ in range(3):
+                yield mapping_pb2.IntegrateStreamRequest(frame=_request(sid, rgb, depth))
+            hold.wait(30)  # keep the stream open
+
+        t0 = time.monotonic()
+        call = mapping.IntegrateStream(requests(), timeout=60)
+        got = []
+        with pytest.raises(grpc.RpcError) as err:
+            for answer in call:
+                got.append(answer)
+        assert err.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED and len(got) == 2
+        assert time.monotonic() - t0 < 15
+    finally:
+        hold.set()
+        channel.close()
+        server.stop()
+
+
+def test_lockstep_client_gets_each_answer_before_sending_the_next(stubs):
+    """A robot that sends a frame and waits for its answer before the next one never stalls
+    (the server answers a fused frame without waiting for the next request)."""
+    import queue
+    import time
+
+    mapping, _ = stubs
+    sid = _session(mapping)
+    rgb, depth = _scene()
+    answered: queue.Queue = queue.Queue()
+
+    def requests():
+        for i in range(4):
+            if i:
+                answered.get(timeout=20)  # the previous frame's answer first
+            yield mapping_pb2.IntegrateStreamRequest(frame=_request(sid, rgb, depth, x=0.01 * i, sequence=i + 1))
+
+    t0 = time.monotonic()
+    seen = []
+    for answer in mapping.IntegrateStream(requests(), timeout=60):
+        seen.append(answer.index)
+        answered.put(answer.index)
+    assert seen == [0, 1, 2, 3] and time.monotonic() - t0 < 15
+    mapping.CloseSession(mapping_pb2.CloseSessionRequest(session_id=sid))
