@@ -124,6 +124,16 @@ def test_fresh_venv_has_the_locked_set_and_no_torch(image):
                            capture_output=True, text=True, env=image.env, cwd=image.cwd)
     assert where.returncode == 0, where.stderr
     assert where.stdout.strip().startswith(str(_venv(image))), where.stdout
+    # the image holds run time only: `matmap` offers serve, no tool command (no devkit extra there)
+    cli = subprocess.run([str(_venv(image) / "bin" / "matmap"), "--help"], capture_output=True, text=True,
+                         env=image.env | {"COLUMNS": "200"}, cwd=image.cwd, timeout=120)
+    assert cli.returncode == 0, cli.stderr
+    commands = {line.strip("│ ").split()[0] for line in cli.stdout.splitlines() if line.startswith("│ ") and
+                line.strip("│ ")[:1].isalpha()}
+    assert "serve" in commands and not commands & {"demo", "segment", "map"}, cli.stdout
+    tools = subprocess.run([str(python), "-c", "import matplotlib"], capture_output=True, text=True,
+                           env=image.env, cwd=image.cwd)
+    assert tools.returncode != 0 and "No module named 'matplotlib'" in tools.stderr
 
 
 def _read_only_tree(image: replay.Replay) -> dict[str, tuple[int, int]]:
