@@ -3,7 +3,7 @@
 Why: a robot's log must say which model produced a label or a map without a second call.
 id = the model's metadata "model_id" (else its arch), version = metadata "model_version" (else
 the first 12 hex digits of the segmenter's sha256). `stamp` fills a response's `model` field
-when it has one and it is unset (servicers._rpc does it for every response).
+when it has one and it is unset (the service.rpc wrapper does it for every response).
 """
 from __future__ import annotations
 
