@@ -27,9 +27,10 @@ sysdeps:
 	fi
 
 # Test-only system tools: the C++ client example (tests/cpp), the HAProxy fleet (tests/fleet) and
-# promtool (package prometheus: tests/deploy/test_monitoring.py checks deploy/monitoring with it).
+# promtool (package prometheus: tests/deploy/test_monitoring.py checks deploy/monitoring with it) and
+# chromium (tests/devkit/test_live_view_screenshot.py: rerun's web viewer, headless).
 # Without them those tests skip with the reason, so a failed install does not stop `make test`.
-TEST_DEBS := cmake g++ pkg-config libgrpc++-dev protobuf-compiler-grpc haproxy prometheus
+TEST_DEBS := cmake g++ pkg-config libgrpc++-dev protobuf-compiler-grpc haproxy prometheus chromium
 sysdeps-test:
 	@missing=$$(for p in $(TEST_DEBS); do dpkg -s $$p >/dev/null 2>&1 || echo $$p; done); \
 	if [ -n "$$missing" ]; then echo "installing" $$missing "(test tools)"; \
