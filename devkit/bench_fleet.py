@@ -41,6 +41,17 @@ def frames(count: int, seed: int) -> list[tuple]:
     return out
 
 
+def merge(a: dict, b: dict) -> dict:
+    """Two runs of one path as one: frames/s over both, percentiles of all latencies."""
+    ms = np.asarray(a["latencies_ms"] + b["latencies_ms"])
+    frames_count, wall = a["frames"] + b["frames"], a["wall_s"] + b["wall_s"]
+    return {"robots": a["robots"], "frames": frames_count, "errors": a["errors"] + b["errors"],
+            "wall_s": round(wall, 3), "frames_per_s": round(frames_count / wall, 2),
+            "p50_ms": round(float(np.percentile(ms, 50)), 2) if len(ms) else None,
+            "p99_ms": round(float(np.percentile(ms, 99)), 2) if len(ms) else None,
+            "runs_frames_per_s": [a["frames_per_s"], b["frames_per_s"]]}
+
+
 def run(target: str, robots: int, frames_each: int) -> dict:
     from matmap.client import MatmapClient
     latencies: list[float] = []
@@ -74,7 +85,8 @@ def run(target: str, robots: int, frames_each: int) -> dict:
     return {"robots": robots, "frames": len(latencies), "errors": len(errors), "wall_s": round(wall, 3),
             "frames_per_s": round(len(latencies) / wall, 2),
             "p50_ms": round(float(np.percentile(ms, 50)), 2) if len(ms) else None,
-            "p99_ms": round(float(np.percentile(ms, 99)), 2) if len(ms) else None}
+            "p99_ms": round(float(np.percentile(ms, 99)), 2) if len(ms) else None,
+            "latencies_ms": [round(float(v), 3) for v in ms]}
 
 
 def bench(model_dir: Path, *, replicas: int = 3, concurrency=(1, 6), frames_each: int = 60,
@@ -89,9 +101,11 @@ def bench(model_dir: Path, *, replicas: int = 3, concurrency=(1, 6), frames_each
         direct = f"127.0.0.1:{fleet.replicas[0].port}"
         run(direct, 1, 10)  # warm both paths
         run(fleet.target, 1, 10)
-        for robots in concurrency:
-            d = run(direct, robots, frames_each)
-            h = run(fleet.target, robots, frames_each)
+        for robots in concurrency:  # A B B A: drifts of a shared machine's load hit both paths alike
+            half = max(1, frames_each // 2)
+            d1, h1, h2, d2 = (run(direct, robots, half), run(fleet.target, robots, half),
+                              run(fleet.target, robots, half), run(direct, robots, half))
+            d, h = merge(d1, d2), merge(h1, h2)
             results["levels"].append({
                 "robots": robots, "direct": d, "haproxy": h,
                 "throughput_ratio": round(h["frames_per_s"] / d["frames_per_s"], 3) if d["frames_per_s"] else None,
