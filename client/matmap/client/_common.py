@@ -8,7 +8,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import grpc
 import numpy as np
@@ -151,16 +151,18 @@ def intrinsics_message(intrinsics: Any) -> types_pb2.CameraIntrinsics:
     Intrinsics), a dict with those keys, or the proto itself."""
     if isinstance(intrinsics, types_pb2.CameraIntrinsics):
         return intrinsics
-    get = intrinsics.get if isinstance(intrinsics, dict) else lambda k, d=None: getattr(intrinsics, k, d)
+    get: Callable[..., Any] = intrinsics.get if isinstance(intrinsics, dict) else \
+        (lambda k, d=None: getattr(intrinsics, k, d))
     return types_pb2.CameraIntrinsics(width=int(get("width")), height=int(get("height")), fx=float(get("fx")),
                                       fy=float(get("fy")), cx=float(get("cx")), cy=float(get("cy")),
                                       skew=float(get("skew", 0.0) or 0.0))
 
 
-def segment_request(image: np.ndarray | types_pb2.Image, *, encoding: int = E.RGB8, with_crf: bool = True,
-                    return_probabilities: bool = False, return_confidence: bool = False,
-                    working_size: Optional[tuple[int, int]] = None, label_encoding: int = E.LABELS_8UC1,
-                    sequence: int = 0, timestamp_ns: int = 0) -> segmentation_pb2.SegmentRequest:
+def segment_request(image: np.ndarray | types_pb2.Image, *, encoding: "types_pb2.Encoding" = E.RGB8,
+                    with_crf: bool = True, return_probabilities: bool = False, return_confidence: bool = False,
+                    working_size: Optional[tuple[int, int]] = None,
+                    label_encoding: "types_pb2.Encoding" = E.LABELS_8UC1, sequence: int = 0,
+                    timestamp_ns: int = 0) -> segmentation_pb2.SegmentRequest:
     msg = image if isinstance(image, types_pb2.Image) else images.color_image(image, encoding)
     options = segmentation_pb2.SegmentOptions(label_encoding=label_encoding, disable_crf=not with_crf,
                                               return_probabilities=return_probabilities,
@@ -194,8 +196,9 @@ def create_session_request(intrinsics: Any, *, session_id: str, voxel_size_m: fl
 
 
 def frame_request(session_id: str, rgb: np.ndarray | types_pb2.Image, depth: np.ndarray | types_pb2.Image, *,
-                  camera_to_world: Any = None, depth_scale: float = 1000.0, color_encoding: int = E.RGB8,
-                  depth_encoding: Optional[int] = None, return_labels: bool = False, sequence: int = 0,
+                  camera_to_world: Any = None, depth_scale: float = 1000.0,
+                  color_encoding: "types_pb2.Encoding" = E.RGB8, depth_encoding: Optional["types_pb2.Encoding"] = None,
+                  return_labels: bool = False, sequence: int = 0,
                   timestamp_ns: int = 0, segment_options: Optional[segmentation_pb2.SegmentOptions] = None,
                   frame_id: str = "", camera: str = "", world_frame_id: str = ""
                   ) -> mapping_pb2.IntegrateFrameRequest:

@@ -58,7 +58,7 @@ class AsyncMatmapClient:
         return self._calls.timeout_s
 
     async def close(self) -> None:
-        await self.channel.close()
+        await self.channel.close(grace=None)
 
     async def __aenter__(self) -> "AsyncMatmapClient":
         return self

@@ -33,14 +33,14 @@ def encoding_name(value: int) -> str:
         return f"unknown({value})"
 
 
-def image_file(data: bytes, encoding: int) -> types_pb2.Image:
+def image_file(data: bytes, encoding: "types_pb2.Encoding") -> types_pb2.Image:
     """An already encoded PNG or JPEG file as an Image (no decoding here)."""
     if encoding not in (E.PNG, E.JPEG):
         raise ValueError(f"image_file takes PNG or JPEG bytes, not {encoding_name(encoding)}")
     return types_pb2.Image(encoding=encoding, data=bytes(data))
 
 
-def color_image(rgb: np.ndarray, encoding: int = E.RGB8, jpeg_quality: int = 90) -> types_pb2.Image:
+def color_image(rgb: np.ndarray, encoding: "types_pb2.Encoding" = E.RGB8, jpeg_quality: int = 90) -> types_pb2.Image:
     """An RGB uint8 [H, W, 3] array as RGB8, BGR8, PNG or JPEG."""
     rgb = np.ascontiguousarray(rgb, np.uint8)
     if rgb.ndim != 3 or rgb.shape[2] != 3:
@@ -62,7 +62,8 @@ def color_image(rgb: np.ndarray, encoding: int = E.RGB8, jpeg_quality: int = 90)
     return types_pb2.Image(width=width, height=height, encoding=encoding, data=data)
 
 
-def depth_image(depth: np.ndarray, encoding: Optional[int] = None, depth_scale: float = 1000.0) -> types_pb2.Image:
+def depth_image(depth: np.ndarray, encoding: Optional["types_pb2.Encoding"] = None,
+                depth_scale: float = 1000.0) -> types_pb2.Image:
     """Depth as DEPTH_16UC1 (uint16 input or metres * depth_scale), DEPTH_32FC1 or 16-bit PNG.
 
     float input defaults to DEPTH_32FC1 (metres), uint16 input to DEPTH_16UC1 (raw units).
