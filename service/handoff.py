@@ -237,9 +237,11 @@ class Fleet:
             now_mono - session.saved_mono >= self.settings.write_behind_s
 
     def handoff_epoch(self, folder: Path) -> int:
-        try:
-            return int(json.loads((folder / leases.HANDOFF_NAME).read_bytes()[:4096]).get("epoch", -1))
-        except (OSError, ValueError, AttributeError, TypeError):
+        from matmap.service import snapshots
+        try:  # bounded, no symlinks (service.snapshots): the volume is not trusted
+            data = snapshots._read(folder / leases.HANDOFF_NAME, leases.MAX_RECORD_BYTES, "handoff request")
+            return int(json.loads(data).get("epoch", -1))
+        except Exception:  # noqa: BLE001 - a bad request is no request
             return -1
 
 

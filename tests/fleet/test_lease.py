@@ -256,3 +256,19 @@ def test_a_lapsed_lease_nobody_took_is_reclaimed_with_the_copy_in_memory(two):
                 once.query_sphere(sid, [0, 0, 1], 0.1)  # the miss path waits for the intruder: UNAVAILABLE
         assert err.value.code() == grpc.StatusCode.UNAVAILABLE
         assert session.moved and sessions.count() == 0
+
+
+def test_a_symlinked_or_garbage_handoff_request_is_no_request(tmp_path):
+    from matmap.service.handoff import Fleet
+    store = LeaseStore(tmp_path)
+    folder = store.folder("0" * 32, "robot")
+    folder.mkdir(parents=True)
+    outside = tmp_path / "outside.json"
+    outside.write_text(json.dumps({"epoch": 1}))
+    (folder / leases.HANDOFF_NAME).symlink_to(outside)
+    assert Fleet.handoff_epoch(None, folder) == -1
+    (folder / leases.HANDOFF_NAME).unlink()
+    (folder / leases.HANDOFF_NAME).write_bytes(b"[[[" * 5000)
+    assert Fleet.handoff_epoch(None, folder) == -1
+    store.request_handoff(folder, "b", 7)
+    assert Fleet.handoff_epoch(None, folder) == 7
