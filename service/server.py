@@ -147,9 +147,7 @@ class MatmapServer:
         tokens = settings.tokens
         # Outermost first: gRPC metrics (so refused calls count too), tracing (OTEL_* only), auth.
         interceptors: list = [GrpcMetricsInterceptor(self.metrics.grpc)]
-        otel = tracing.server_interceptor()
-        if otel is not None:
-            interceptors.append(otel)
+        interceptors += tracing.server_interceptors()  # [] unless OTEL_* configures tracing
         if tokens:
             interceptors.append(AuthInterceptor(tokens))
         self.grpc_server = grpc.server(

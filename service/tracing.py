@@ -41,6 +41,70 @@ def _make_provider(env: Mapping[str, str]):
     return provider
 
 
+def _record_status(context) -> None:
+    """Put the call's status on the active (server) span: opentelemetry-instrumentation-grpc
+    0.66 records context.abort() but not abort_with_status(), which service.errors uses for
+    rich error details, so a NOT_FOUND span read OK without this."""
+    import grpc
+    from opentelemetry import trace
+    from opentelemetry.semconv.trace import SpanAttributes
+    from opentelemetry.trace import Status, StatusCode
+
+    raw = getattr(context, "_servicer_context", context)
+    code = raw.code() if hasattr(raw, "code") else None
+    if isinstance(code, grpc.StatusCode) and code != grpc.StatusCode.OK:
+        span = trace.get_current_span()
+        span.set_attribute(SpanAttributes.RPC_GRPC_STATUS_CODE, code.value[0])
+        span.set_status(Status(StatusCode.ERROR, f"{code.name}: {raw.details() or ''}"))
+
+
+class _StatusInterceptor:
+    """Inside the OpenTelemetry interceptor: after a handler ends in an error, _record_status."""
+
+    def __new__(cls):
+        import grpc
+
+        class Interceptor(grpc.ServerInterceptor):
+            def intercept_service(self, continuation, details):
+                handler = continuation(details)
+                if handler is None:
+                    return None
+                for attr in ("unary_unary", "unary_stream", "stream_unary", "stream_stream"):
+                    behavior = getattr(handler, attr)
+                    if behavior is not None:
+                        wrap = _wrap_stream if handler.response_streaming else _wrap_unary
+                        return handler._replace(**{attr: wrap(behavior)})
+                return handler
+
+        return Interceptor()
+
+
+def _wrap_unary(behavior):
+    def wrapped(request, context):
+        try:
+            return behavior(request, context)
+        except BaseException:
+            _record_status(context)
+            raise
+    return wrapped
+
+
+def _wrap_stream(behavior):
+    def wrapped(request, context):
+        try:
+            yield from behavior(request, context)
+        except BaseException:
+            _record_status(context)
+            raise
+    return wrapped
+
+
+def server_interceptors(env: Mapping[str, str] = os.environ) -> list:
+    """[OpenTelemetry's server interceptor, the status recorder] when tracing is configured."""
+    otel = server_interceptor(env)
+    return [] if otel is None else [otel, _StatusInterceptor()]
+
+
 def server_interceptor(env: Mapping[str, str] = os.environ) -> Optional[object]:
     """The OpenTelemetry gRPC server interceptor when tracing is configured, else None. A
     configured endpoint without the extra installed logs one warning and serves untraced."""

@@ -145,7 +145,10 @@ def test_otel_spans_of_rpcs(tiny_model_dir, tmp_path, monkeypatch):  # noqa: F81
     assert seg.attributes["rpc.service"] == "matmap.v1.Segmentation" and seg.attributes["rpc.method"] == "Segment"
     assert seg.attributes["rpc.grpc.status_code"] == grpc.StatusCode.OK.value[0]
     query = spans["/matmap.v1.Mapping/QueryRegion"]
+    # service.errors ends calls with abort_with_status (rich details), which the instrumentation
+    # does not record by itself: service/tracing.py's status interceptor does
     assert query.attributes["rpc.grpc.status_code"] == grpc.StatusCode.NOT_FOUND.value[0]
+    assert query.status.status_code.name == "ERROR" and "NOT_FOUND" in query.status.description
 
 
 def _exported_names(port: int) -> set[str]:
