@@ -9,10 +9,11 @@ import os
 
 import numba
 
-from matmap.mapper import kernel_cache
+from matmap.mapper import cache_seed
 
 # libgomp's default wait policy spins, then sleeps in a way that cost a lot per parallel pass
-# on a shared machine (docs/mapper.md, "Measured"); PASSIVE threads sleep at once. Read when libgomp loads (numba's first parallel launch).
+# on a shared machine (docs/mapper.md, "Measured"); PASSIVE threads sleep at once. Read when
+# libgomp loads (numba's first parallel launch).
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 if "NUMBA_THREADING_LAYER" not in os.environ:
     # OpenMP first: Open3D ships an older TBB that numba refuses (with a warning) when it
@@ -26,4 +27,4 @@ if not numba.config.CACHE_DIR and not os.access(os.path.dirname(os.path.abspath(
     numba.config.CACHE_DIR = os.path.join(tempfile.gettempdir(), "matmap-numba-cache")
 
 # a new container: start from the kernel cache shipped in the image (mapper/kernel_cache.py)
-kernel_cache.seed(numba.config.CACHE_DIR)
+cache_seed.seed(numba.config.CACHE_DIR)
