@@ -61,7 +61,7 @@ $(STAMP_TOOLS): deploy/requirements-tools.txt
 	touch $@
 
 # Compile the mapper kernels once into numba's cache (~40 s), so no later command pays it silently;
-# the image does the same in its build (mapper/kernel_cache.py).
+# the image does the same in its build (mapper/build_kernel_cache.py).
 $(STAMP_KERNELS): mapper/kernels.py | $(BIN)/python
 	@echo "compiling the mapper kernels into numba's cache (once, ~40 s)"
 	$(BIN)/python -c "from matmap.mapper.voxel_map import warm_up_kernels; print(f'mapper kernels ready in {warm_up_kernels():.1f} s')"

@@ -32,7 +32,7 @@ RUN /opt/matmap/venv/bin/pip check
 # The mapper's numba kernels, compiled once here into the venv (mapper/kernel_cache.py): a new
 # container copies them into its empty /tmp at start and is SERVING in seconds instead of after a
 # 36-52 s compile. NUMBA_CPU_NAME=generic (here and at run time): valid on any x86-64 host.
-RUN NUMBA_CPU_NAME=generic /opt/matmap/venv/bin/python -m matmap.mapper.kernel_cache build /opt/matmap/venv/numba-cache
+RUN NUMBA_CPU_NAME=generic /opt/matmap/venv/bin/python -m matmap.mapper.build_kernel_cache /opt/matmap/venv/numba-cache
 
 # ---------------------------------------------------------------------------------------------
 # runtime: slim Python + the shared libraries the wheels load: open3d links libusb, libudev,

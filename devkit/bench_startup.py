@@ -3,7 +3,7 @@
 Each run is a fresh process with a fresh, empty NUMBA_CACHE_DIR (a container's /tmp):
 - cold: nothing shipped, the mapper kernels compile (what the image did before it shipped a cache);
 - shipped: MATMAP_NUMBA_CACHE_SEED points at a kernel cache built beforehand in this same run
-  (`python -m matmap.mapper.kernel_cache build DIR`, what the Dockerfile's build step does), so
+  (`python -m matmap.mapper.build_kernel_cache DIR`, what the Dockerfile's build step does), so
   the server copies it and only loads the compiled kernels.
 The server runs as in the runtime image (no devkit extra: IMAGE_LIKE_SERVE).
 Target: shipped <= 10 s on 2 cores. The JSON has every run, the medians and shipped/cold.
@@ -71,7 +71,7 @@ def time_to_serving(env: dict[str, str], model_dir: Path, work: Path, timeout_s:
 
 def build_seed(env: dict[str, str], seed: Path) -> float:
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "matmap.mapper.kernel_cache", "build", str(seed)], env=env, check=True,
+    subprocess.run([sys.executable, "-m", "matmap.mapper.build_kernel_cache", str(seed)], env=env, check=True,
                    stdout=subprocess.DEVNULL)
     return time.perf_counter() - t0
 

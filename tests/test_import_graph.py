@@ -230,8 +230,7 @@ def test_no_import_circle_among_project_modules(graph):
 
 def test_no_import_circle_in_the_mapper(graph):
     cycles = [_cycle_path(c, graph) for c in _cycles(graph) if all(_within(m, ("matmap.mapper",)) for m in c)]
-    if cycles:  # TODO(lead): drop this xfail once helper 14b's mapper-circle work (issue 14) has landed
-        pytest.xfail("the mapper circle is being opened by helper 14b (issue 14); still there: " + " | ".join(cycles))
+    assert not cycles, "import circle in the mapper: " + " | ".join(cycles)
 
 
 def test_runtime_imports_no_tool_no_export_no_torch(graph):

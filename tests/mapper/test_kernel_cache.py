@@ -54,7 +54,7 @@ def test_a_seeded_fresh_cache_dir_loads_every_kernel_without_compiling(tmp_path)
     """What the image does: build once, then each start copies the seed into an empty dir."""
     env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", kernel_cache.SEED_ENV)}
     seed = tmp_path / "seed"
-    subprocess.run([sys.executable, "-m", "matmap.mapper.kernel_cache", "build", str(seed)], env=env,
+    subprocess.run([sys.executable, "-m", "matmap.mapper.build_kernel_cache", str(seed)], env=env,
                    check=True, timeout=900, capture_output=True)
     built = _files(seed)
     assert len([f for f in built if f.endswith(".nbi")]) >= 8
