@@ -182,12 +182,27 @@ def bench_fleet(
 
 
 def view(
-    recording: Path = typer.Argument(..., help="a .rrd written by `matmap map --rerun FILE.rrd`"),
+    recording: Optional[Path] = typer.Argument(None, help="a .rrd written by `matmap map --rerun FILE.rrd`"),
     web: bool = typer.Option(False, "--web", help="open rerun's web viewer instead of the native one"),
+    server: Optional[str] = typer.Option(None, help="follow a session live on this server (host:port)"),
+    session: Optional[str] = typer.Option(None, help="the session id to follow (with --server)"),
+    token: Optional[str] = typer.Option(None, envvar="MATMAP_TOKEN", help="bearer token for --server"),
+    rerun: str = typer.Option("spawn", help="with --server: 'spawn', 'web' or FILE.rrd"),
+    every: float = typer.Option(2.0, help="with --server: seconds between map fetches"),
+    updates: int = typer.Option(0, help="with --server: stop after this many fetches (0 = until it closes)"),
+    rerun_color: str = typer.Option("material", help="colour the map by 'material' or 'confidence'"),
 ) -> None:
-    """Open a recorded mapping run (frames, labels, poses, voxel map, region boxes) in rerun."""
-    from matmap.devkit.live_view import open_recording
-    open_recording(recording, web=web)
+    """Open a recorded mapping run in rerun, or follow a live session's map on a server."""
+    from matmap.devkit import live_view
+    from matmap.service.cli_errors import USAGE, CliError
+    if server:
+        if not session:
+            raise CliError("--server needs --session ID (the session to follow)", USAGE)
+        live_view.follow(server, session, rerun, token=token, every_s=every, updates=updates, color_by=rerun_color)
+        return
+    if recording is None:
+        raise CliError("give a recording (.rrd) or --server ADDR --session ID", USAGE)
+    live_view.open_recording(recording, web=web)
 
 
 BENCHES = ("model", "map", "service", "startup", "fleet")

@@ -10,7 +10,8 @@ Entities (rerun's robotics conventions: right-handed, camera looks along +Z, RDF
   world/map                      Points3D voxel centres (class_ids, or colours from confidence)
   world/regions/<material>       Boxes3D the extent of each material's voxels, labelled
 Destinations: a .rrd file (open later with `matmap view FILE.rrd`), `spawn` (a native viewer),
-or `web` (rerun's web viewer served from this process).
+or `web` (rerun's web viewer served from this process). `matmap view --server ADDR --session ID`
+follows a session on a running server (its map and region boxes, refreshed every few seconds).
 """
 from __future__ import annotations
 
@@ -113,6 +114,43 @@ class MapView:
         self.rec.flush()
         if self.destination not in ("spawn", "web"):
             self.rec.disconnect()
+
+
+def follow(server: str, session_id: str, destination: str, *, token: Optional[str] = None, every_s: float = 2.0,
+           updates: int = 0, color_by: str = "material") -> int:
+    """`matmap view --server ADDR --session ID`: the live map of a session on a running server,
+    fetched every `every_s` (ExportMap voxels) and logged with its region boxes on an `update`
+    timeline, until the session closes (or after `updates` fetches). Returns the fetches made."""
+    import io
+    import time
+
+    from matmap.client import MatmapClient
+    from matmap.service.cli_errors import require_reachable
+
+    require_reachable(server)
+    with MatmapClient(server, token=token) as client:
+        info = client.model_info()
+        view = MapView(destination, classes=list(info.classes), palette=[(c.r, c.g, c.b) for c in info.palette],
+                       recording_name=f"matmap session {session_id}")
+        done = 0
+        try:
+            while not updates or done < updates:
+                try:
+                    voxels = np.load(io.BytesIO(client.export_map(session_id, "voxels_npz")))
+                except Exception as exc:  # noqa: BLE001 - a closed session ends the view
+                    if done and "NOT_FOUND" in str(getattr(exc, "code", lambda: exc)()):
+                        break
+                    raise
+                view.rec.set_time("update", sequence=done)
+                view.voxel_map(voxels["centers"], voxels["labels"], voxels["confidence"],
+                               float(voxels["voxel_size_m"]), color_by=color_by)
+                view.regions(voxels["centers"], voxels["labels"], float(voxels["voxel_size_m"]))
+                done += 1
+                if not updates or done < updates:
+                    time.sleep(every_s)
+        finally:
+            view.close()
+    return done
 
 
 def open_recording(path: Path, web: bool = False) -> None:

@@ -126,3 +126,37 @@ def test_matmap_map_records_a_run(tmp_path):
     (positions,) = cols["/world/map"]["Points3D:positions"]
     assert len(positions) == summary["voxels"]
     assert len(cols["/world/map"]["Points3D:colors"][0]) == summary["voxels"]
+
+
+def test_view_follows_a_live_session(tmp_path):
+    """`matmap view --server --session`: the session's map as the server holds it, with boxes."""
+    import sys
+    from pathlib import Path
+
+    from typer.testing import CliRunner
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "service"))
+    from svc_helpers import INTRINSICS, make_settings, start_server, translation, wall_frame
+    from svc_tiny_model import build_model_dir
+
+    from matmap.client import MatmapClient
+    from matmap.service.cli import app
+
+    server, port = start_server(make_settings(build_model_dir(tmp_path / "model"), tmp_path / "snap"))
+    try:
+        assert server.wait_ready(60), server.state.load_error
+        with MatmapClient(f"127.0.0.1:{port}") as client:
+            sid = client.create_session(INTRINSICS)
+            rgb, depth = wall_frame(0)
+            client.integrate_frame(sid, rgb, depth, camera_to_world=translation())
+            rrd = tmp_path / "live.rrd"
+            result = CliRunner().invoke(app, ["view", "--server", f"127.0.0.1:{port}", "--session", sid,
+                                              "--rerun", str(rrd), "--updates", "2", "--every", "0.1"])
+            assert result.exit_code == 0, result.output
+            everything = client.query_box(sid, [-1e4] * 3, [1e4] * 3)
+    finally:
+        server.stop()
+    cols = _columns(rrd)
+    points = cols["/world/map"]["Points3D:positions"]
+    assert len(points) == 2 and len(points[-1]) == everything.voxel_count > 0
+    assert any(k.startswith("/world/regions/") for k in cols)
