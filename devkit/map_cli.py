@@ -107,6 +107,13 @@ def run(folder: Path, *, server: Optional[str], token: Optional[str], out: Path,
     count = len(sequence) if not max_frames else min(max_frames, len(sequence))
     if count == 0:
         raise CliError(f"no frames in {folder}", INPUT)
+    try:  # a first frame that does not fit the camera: say so now, not as a broken stream
+        height, width = sequence[0].rgb.shape[:2]
+    except ValueError as exc:
+        raise CliError(f"{exc} ({inputs['intrinsics_source']}): pass --intrinsics", INPUT) from None
+    if (width, height) != (k.width, k.height):  # the server would refuse every frame
+        raise CliError(f"the images are {width}x{height} but the intrinsics are {k.width}x{k.height} "
+                       f"({inputs['intrinsics_source']}): pass --intrinsics", INPUT)
     use_odometry = odometry or not sequence.has_poses
     if inputs["depth_scale"] is not None:
         console.print(sentence(inputs["depth_scale"], inputs["depth_scale_source"]) +
