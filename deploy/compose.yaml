@@ -53,6 +53,7 @@ services:
       - "127.0.0.1:9090:9090"
     volumes:
       - ./prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - ./monitoring/alerts.yaml:/etc/prometheus/monitoring/alerts.yaml:ro
       - prometheus-data:/prometheus
     read_only: true
     cap_drop: [ALL]

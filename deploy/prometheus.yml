@@ -5,6 +5,10 @@ global:
   scrape_interval: 15s
   evaluation_interval: 15s
 
+# matmap's alert rules (deploy/monitoring; relative to this file, mounted beside it in compose)
+rule_files:
+  - monitoring/alerts.yaml
+
 scrape_configs:
   - job_name: matmap
     metrics_path: /metrics

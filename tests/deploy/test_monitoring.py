@@ -120,3 +120,12 @@ def test_promtool_parses_every_dashboard_query(tmp_path):
     path.write_text(yaml.safe_dump(recording))
     result = subprocess.run([_promtool(), "check", "rules", str(path)], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0 and f"SUCCESS: {len(exprs)} rules found" in result.stdout, result.stdout + result.stderr
+
+
+def test_compose_prometheus_loads_the_rules():
+    config = MONITORING.parent / "prometheus.yml"
+    assert yaml.safe_load(config.read_text())["rule_files"] == ["monitoring/alerts.yaml"]
+    compose = yaml.safe_load((MONITORING.parent / "compose.yaml").read_text())
+    assert "./monitoring/alerts.yaml:/etc/prometheus/monitoring/alerts.yaml:ro" in compose["services"]["prometheus"]["volumes"]
+    result = subprocess.run([_promtool(), "check", "config", str(config)], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0 and f"SUCCESS: {len(rules())} rules found" in result.stdout, result.stdout + result.stderr
