@@ -36,7 +36,7 @@ from matmap.service.errors import (AlreadyExists, FailedPrecondition, InvalidArg
                                    Unavailable)
 from matmap.service.idempotency import FrameLedger
 from matmap.service.snapshots import SnapshotLimits
-from matmap.service.validation import SESSION_ID_RE
+from matmap.service.validation import SESSION_ID_RE, frame_config, map_config
 
 log = logging.getLogger(__name__)
 
@@ -49,22 +49,6 @@ def new_id() -> str:
 
 def _now_ns() -> int:
     return time.time_ns()
-
-
-def map_config(config: mapping_pb2.SessionConfig):
-    """mapper.config.MapConfig of a validated SessionConfig (the proto's zero = the default)."""
-    from matmap.mapper.config import MapConfig
-    return MapConfig(voxel_size_m=config.voxel_size_m, probability_floor=config.probability_floor,
-                     measurement_confidence=config.measurement_confidence, max_voxels=int(config.max_voxels) or None,
-                     clearing_radius_m=config.clearing_radius_m or None)
-
-
-def frame_config(config: mapping_pb2.SessionConfig, max_tsdf_blocks: int | None = None):
-    """mapper.config.FrameConfig of a validated SessionConfig."""
-    from matmap.mapper.config import FrameConfig
-    return FrameConfig(min_depth_m=config.min_depth_m, max_depth_m=config.max_depth_m,
-                       pixel_stride=int(config.pixel_stride or 1), keyframes_only=bool(config.keyframes_only),
-                       max_tsdf_blocks=max_tsdf_blocks)
 
 
 @dataclass

@@ -22,6 +22,7 @@ younger one may be another replica's save in progress).
 """
 from __future__ import annotations
 
+import dataclasses
 import errno
 import hashlib
 import json
@@ -40,6 +41,7 @@ from matmap.mapper.io import fsync_dir as _fsync_dir  # noqa: F401 (service.leas
 from matmap.mapper.io import read_bounded, write_file_synced
 from matmap.mapper.io import write_atomic as _write_atomic
 from matmap.v1 import mapping_pb2
+from matmap.service import validation
 from matmap.service.errors import FailedPrecondition, MatmapError, NotFound, Unavailable
 
 log = logging.getLogger(__name__)
@@ -231,12 +233,10 @@ def check_map_matches(voxel_map: Any, config: mapping_pb2.SessionConfig, snapsho
                       class_names: list[str]) -> None:
     """The map's own header must agree with the saved config and this server's classes."""
     what = f"snapshot_id {snapshot_id}"
-    checks = (("class_names", list(voxel_map.class_names), list(class_names)),
-              ("voxel_size_m", voxel_map.voxel_size_m, config.voxel_size_m),
-              ("max_voxels", voxel_map.max_voxels, int(config.max_voxels) or None),
-              ("probability_floor", voxel_map.probability_floor, config.probability_floor),
-              ("measurement_confidence", voxel_map.measurement_confidence, config.measurement_confidence),
-              ("clearing_radius_m", voxel_map.clearing_radius_m, config.clearing_radius_m or None))
+    # every MapConfig setting (the map's own header) against the one its metadata implies
+    have, want = voxel_map.config, validation.map_config(config)
+    checks = [("class_names", list(voxel_map.class_names), list(class_names))]
+    checks += [(f.name, getattr(have, f.name), getattr(want, f.name)) for f in dataclasses.fields(want)]
     for name, have, want in checks:
         if have != want:
             raise FailedPrecondition(f"{what}: the map's header says {name} = {str(have)[:80]}, its metadata "

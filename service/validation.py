@@ -14,7 +14,7 @@ import numpy as np
 from matmap.client._common import pose as client_pose
 from matmap.mapper import geometry
 from matmap.mapper.geometry import ROTATION_TOLERANCE  # noqa: F401 (the one tolerance, shared with the mapper)
-from matmap.mapper.config import FRAME_DEFAULTS, MAP_DEFAULTS
+from matmap.mapper.config import FRAME_DEFAULTS, MAP_DEFAULTS, FrameConfig, MapConfig
 from matmap.mapper.queries import check_filters
 from matmap.mapper.regions import Box, OrientedBox, Point, Region, Sphere
 from matmap.mapper.keys import EXTENT_VOXELS
@@ -119,6 +119,20 @@ def session_config(config: mapping_pb2.SessionConfig, *, max_pixels: int, max_vo
     if len(config.name) > 256:
         raise InvalidArgument("config.name", f"at most 256 characters, got {len(config.name)}")
     return out
+
+
+def map_config(config: mapping_pb2.SessionConfig) -> MapConfig:
+    """mapper.config.MapConfig of a validated SessionConfig (the proto's zero = the default)."""
+    return MapConfig(voxel_size_m=config.voxel_size_m, probability_floor=config.probability_floor,
+                     measurement_confidence=config.measurement_confidence, max_voxels=int(config.max_voxels) or None,
+                     clearing_radius_m=config.clearing_radius_m or None)
+
+
+def frame_config(config: mapping_pb2.SessionConfig, max_tsdf_blocks: int | None = None) -> FrameConfig:
+    """mapper.config.FrameConfig of a validated SessionConfig."""
+    return FrameConfig(min_depth_m=config.min_depth_m, max_depth_m=config.max_depth_m,
+                       pixel_stride=int(config.pixel_stride or 1), keyframes_only=bool(config.keyframes_only),
+                       max_tsdf_blocks=max_tsdf_blocks)
 
 
 def _check_reach_fits(k: types_pb2.CameraIntrinsics, voxel_size_m: float, max_depth_m: float) -> None:
