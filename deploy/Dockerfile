@@ -14,8 +14,10 @@ ENV PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONDONTWRITEBYTECODE=1
 WORKDIR /src
 COPY deploy/requirements-runtime.txt deploy/requirements-runtime.txt
+COPY deploy/pip_check.py deploy/pip_check.py
 RUN python -m venv /opt/matmap/venv
-# --no-deps: the lock is the whole closure (pip check below proves it); wheels only, no builds.
+# --no-deps: the lock is the whole closure (deploy/pip_check.py below proves it: pip check, with
+# open3d's unused viewer packages left out on purpose); wheels only, no builds.
 RUN --mount=type=cache,target=/root/.cache/pip \
     /opt/matmap/venv/bin/pip install --no-deps --only-binary=:all: -r deploy/requirements-runtime.txt
 COPY pyproject.toml README.md ./
@@ -28,7 +30,7 @@ COPY devkit devkit
 # matmap-client (client/: matmap, matmap.v1, matmap.client) first: the server depends on it.
 RUN /opt/matmap/venv/bin/pip install --no-deps --no-build-isolation ./client
 RUN /opt/matmap/venv/bin/pip install --no-deps --no-build-isolation .
-RUN /opt/matmap/venv/bin/pip check
+RUN /opt/matmap/venv/bin/python deploy/pip_check.py
 # The mapper's numba kernels, compiled once here into the venv (mapper/kernel_cache.py): a new
 # container copies them into its empty /tmp at start and is SERVING in seconds instead of after a
 # 36-52 s compile. NUMBA_CPU_NAME=generic (here and at run time): valid on any x86-64 host.

@@ -29,12 +29,20 @@ FORBIDDEN = {"torch", "torchvision", "onnx", "onnxscript"}  # build time only
 # Distributions built from this repository (installed from their folder, before the server):
 # never pinned (no index has them), but their own requirements are locked.
 LOCAL = {"matmap-client": "client"}
+# open3d's wheel requires its web/plotly/Jupyter viewers' packages; matmap never uses those
+# viewers and imports open3d through mapper/open3d_runtime.py, which works without them. These
+# edges are not followed, so the image leaves dash, plotly, flask, ... out; deploy/pip_check.py
+# (run in the image build) accepts exactly these missing requirements.
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from pip_check import ALLOWED_MISSING as SKIPPED_EDGES  # noqa: E402
 
 
 def runtime_requirements(pyproject: Path = REPO_ROOT / "pyproject.toml") -> list[Requirement]:
-    """The runtime requirements as declared in pyproject (no extras)."""
+    """The runtime requirements as declared in pyproject (no extras), plus its build-system
+    requirements: the image builds matmap with --no-build-isolation from the locked set."""
     data = tomllib.loads(pyproject.read_text())
-    return [Requirement(line) for line in data["project"]["dependencies"]]
+    lines = data["project"]["dependencies"] + data["build-system"]["requires"]
+    return [Requirement(line) for line in lines]
 
 
 def _marker_ok(req: Requirement, extras: frozenset[str]) -> bool:
@@ -73,6 +81,8 @@ def closure(roots: list[Requirement]) -> dict[str, tuple[str, str, set[str]]]:
         seen_extras[key] = extras
         for line in dist.requires or []:
             child = Requirement(line)
+            if canonicalize_name(child.name) in SKIPPED_EDGES.get(key, ()):
+                continue
             if _marker_ok(child, extras):
                 queue.append((child, dist.metadata["Name"]))
     return found

@@ -122,7 +122,8 @@ class Intrinsics:
 
     def to_open3d(self):
         """An `o3d.camera.PinholeCameraIntrinsic` (Open3D has no skew: refuses a skewed camera)."""
-        import open3d as o3d
+        from matmap.mapper.open3d_runtime import load as load_open3d
+        o3d = load_open3d()
         if self.skew != 0.0:
             raise ValueError("Open3D intrinsics have no skew term; intrinsics.skew must be 0 here")
         return o3d.camera.PinholeCameraIntrinsic(self.width, self.height, self.fx, self.fy, self.cx, self.cy)

@@ -40,7 +40,8 @@ class OdometryTracker:
                  min_depth: float = _F.min_depth_m, max_depth: float = _F.max_depth_m, max_depth_diff_m: float = 0.07,
                  iterations=(50, 30, 15), max_jump_m: float = 0.5, max_jump_deg: float = 30.0,
                  min_valid_fraction: float = 0.05, min_fitness: float = 0.3) -> None:
-        import open3d as o3d
+        from matmap.mapper.open3d_runtime import load as load_open3d
+        o3d = load_open3d()
         import open3d.core as o3c
         if intrinsics.skew != 0.0:
             raise ValueError("OdometryTracker: Open3D odometry has no skew term (intrinsics.skew must be 0)")

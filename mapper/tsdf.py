@@ -50,7 +50,8 @@ class DenseGeometry:
 
     def __init__(self, voxel_size_m: float = 0.01, *, block_resolution: int = 16, initial_blocks: int = 4000,
                  max_depth: float = 4.0, trunc_voxel_multiplier: float = 8.0) -> None:
-        import open3d as o3d
+        from matmap.mapper.open3d_runtime import load as load_open3d
+        o3d = load_open3d()
         import open3d.core as o3c
         if not voxel_size_m > 0:
             raise ValueError(f"voxel_size_m must be > 0, got {voxel_size_m!r}")

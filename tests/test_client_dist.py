@@ -33,7 +33,7 @@ def test_one_version_and_the_server_pins_its_client():
 
 def test_client_depends_on_grpc_protobuf_numpy_only():
     deps = {Requirement(r).name for r in _pyproject(CLIENT / "pyproject.toml")["project"]["dependencies"]}
-    assert deps == {"numpy", "grpcio", "grpcio-health-checking", "protobuf"}
+    assert deps == {"numpy", "grpcio", "grpcio-health-checking", "protobuf", "googleapis-common-protos"}
 
 
 def _du_mb(path: Path) -> float:

@@ -15,6 +15,8 @@ from packaging.utils import canonicalize_name
 REPO_ROOT = Path(__file__).resolve().parents[2]
 LOCK = REPO_ROOT / "deploy" / "requirements-runtime.txt"
 LOCAL = {"matmap-client"}  # deploy/lock_runtime.py LOCAL: installed from ./client, never pinned
+sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "deploy"))
+from pip_check import ALLOWED_MISSING as SKIPPED_EDGES  # noqa: E402  (open3d's viewer packages)
 PIN = re.compile(r"^([A-Za-z0-9_.\-]+)==([^\s;#]+)$")
 
 
@@ -68,8 +70,8 @@ def test_lock_is_closed_under_the_pinned_packages_requirements():
             if req.marker is not None and not req.marker.evaluate({"extra": ""}):
                 continue
             child = canonicalize_name(req.name)
-            if child in LOCAL:
-                continue
+            if child in LOCAL or child in SKIPPED_EDGES.get(canonicalize_name(name), ()):
+                continue  # built from this repo / open3d's viewer packages, left out on purpose
             assert child in pins, f"{name} needs {req}, which the lock lacks"
             assert req.specifier.contains(pins[child], prereleases=True), f"{name} needs {req}, lock has {pins[child]}"
 
@@ -78,3 +80,22 @@ def test_lock_is_up_to_date_with_the_generator():
     result = subprocess.run([sys.executable, str(REPO_ROOT / "deploy" / "lock_runtime.py"), "--check"],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
+
+
+def test_runtime_lock_has_no_plotting_or_viewer_packages():
+    """The runtime image holds the runtime: no plotting (devkit) and no open3d viewer stack."""
+    pins = _pins()
+    for name in ("matplotlib", "scikit-image", "plotly", "dash", "flask", "ipywidgets", "torch"):
+        assert canonicalize_name(name) not in pins, f"{name} is in the runtime lock"
+
+
+def test_image_pip_check_accepts_only_the_open3d_viewer_packages():
+    from pip_check import unexpected
+    report = ("open3d 0.20.0 requires dash, which is not installed.\n"
+              "open3d 0.20.0 requires ipywidgets, which is not installed.\n")
+    assert unexpected(report) == []
+    assert unexpected("No broken requirements found.\n") == []
+    other = "onnxruntime 1.32.0 requires flatbuffers, which is not installed."
+    assert unexpected(report + other + "\n") == [other]
+    clash = "open3d 0.20.0 has requirement numpy>=1.18.0, but you have numpy 1.0."
+    assert unexpected(clash) == [clash]

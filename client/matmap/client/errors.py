@@ -38,8 +38,7 @@ class MatmapError(grpc.RpcError):
 
     def status_details(self) -> dict:
         """The google.rpc.Status details the server sent (issue 15): {"reason": ErrorInfo reason,
-        "field_violations": [(field, description)], "retry_after_s": float | None}. Needs
-        googleapis-common-protos (not a dependency of this client): {} without it or without details."""
+        "field_violations": [(field, description)], "retry_after_s": float | None}; {} when the server sent none."""
         try:
             from google.rpc import error_details_pb2, status_pb2
         except ImportError:
