@@ -57,6 +57,7 @@ def places(tmp_path_factory, tiny_model_dir):  # noqa: F811
     for i in range(2):
         cv2.imwrite(str(seq / "color" / f"{i:06d}.png"), np.full((48, 64, 3), 120, np.uint8))
         cv2.imwrite(str(seq / "depth" / f"{i:06d}.png"), np.full((48, 64), 1500, np.uint16))
+    (seq / "camera.json").write_text('{"width": 64, "height": 48, "intrinsic_matrix": [60, 0, 0, 0, 60, 0, 31.5, 23.5, 1]}')
     (root / "notes.png").write_text("not an image\n")
     cv2.imwrite(str(root / "image.png"), np.full((48, 64, 3), 90, np.uint8))
     busy = socket.socket()
