@@ -22,6 +22,8 @@ from pathlib import Path
 import grpc
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
+from matmap.service.launch import stop_process
+
 TARGET_S = 10.0
 # `matmap serve` as the runtime image has it: without the devkit extra (matplotlib), whose
 # guarded import in service/cli.py costs a dev checkout ~1.2 s that the image never pays.
@@ -61,11 +63,7 @@ def time_to_serving(env: dict[str, str], model_dir: Path, work: Path, timeout_s:
             time.sleep(0.05)
         raise TimeoutError(f"not SERVING after {timeout_s} s")
     finally:
-        proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc)
         log.close()
 
 

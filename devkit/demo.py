@@ -12,10 +12,9 @@ Exits 0 only if every step worked; accuracy is reported, not asserted (it is a d
 """
 from __future__ import annotations
 
+import contextlib
 import io
 import json
-import socket
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -32,6 +31,7 @@ from matmap.mapper.geometry import Intrinsics, metres_to_depth_units
 from matmap.client import MatmapClient
 from matmap.service.frames import decode_labels
 from matmap.devkit.overlay import blend, colorize, save_panels
+from matmap.service.launch import serve_subprocess
 
 @dataclass
 class DemoResult:
@@ -48,40 +48,6 @@ class DemoResult:
     @property
     def pixel_accuracy(self) -> float:
         return float(np.mean(self.pixel_accuracy_per_frame)) if self.pixel_accuracy_per_frame else float("nan")
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def start_server(model_dir: Path | None, snapshot_dir: Path, log_path: Path) -> tuple[subprocess.Popen, str]:
-    """Start `matmap serve` on a free loopback port; returns (process, address)."""
-    port = _free_port()
-    cmd = [sys.executable, "-m", "matmap.service.cli", "serve", "--host", "127.0.0.1", "--port", str(port),
-           "--metrics-port", "0", "--snapshot-dir", str(snapshot_dir)]
-    if model_dir is not None:
-        cmd += ["--model-dir", str(model_dir)]
-    log_path.parent.mkdir(parents=True, exist_ok=True)
-    log = open(log_path, "wb")
-    process = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
-    return process, f"127.0.0.1:{port}"
-
-
-def wait_until_serving(client: MatmapClient, process: subprocess.Popen | None, timeout_s: float) -> None:
-    """Wait for grpc.health.v1 SERVING (the server warms the model first); fail fast if the
-    server process dies meanwhile."""
-    deadline = time.monotonic() + timeout_s
-    while True:
-        if process is not None and process.poll() is not None:
-            raise RuntimeError(f"server exited with code {process.returncode} before serving")
-        try:
-            client.wait_ready(timeout_s=1.0)
-            return
-        except TimeoutError:
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"server not SERVING after {timeout_s:.0f} s") from None
 
 
 def _depth_mm(depth_m: np.ndarray) -> np.ndarray:
@@ -117,18 +83,15 @@ def run_demo(out_dir: Path, *, frames: int = 24, width: int = 640, height: int =
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
     result = DemoResult()
-    process = None
-    if server is None:
-        console.print("[bold]matmap demo[/]: starting the server with the embedded default model ...")
-        process, server = start_server(model_dir, out_dir / "snapshots", out_dir / "server.log")
-    try:
+    with contextlib.ExitStack() as stack:
+        if server is None:
+            console.print("[bold]matmap demo[/]: starting the server with the embedded default model ...")
+            server, _pid = stack.enter_context(serve_subprocess(
+                model_dir, out_dir / "snapshots", keep_matmap_env=True, log_path=out_dir / "server.log"))
         with MatmapClient(server, timeout_s=120) as client:
-            wait_until_serving(client, process, timeout_s=180)
+            client.wait_ready(timeout_s=180)
             _map_scene(client, server, out_dir, result, console, frames=frames, width=width, height=height,
                        voxel_size_m=voxel_size_m, seed=seed)
-    finally:
-        if process is not None:
-            _stop(process)
     result.seconds = time.monotonic() - started
     _print_report(console, result)
     (out_dir / "summary.json").write_text(json.dumps(
@@ -204,17 +167,6 @@ def _map_scene(client: MatmapClient, server: str, out_dir: Path, result: DemoRes
                              palette=palette, voxel_size_m=voxel_size_m, title="matmap semantic voxel map")
     result.files["map_view_png"] = str(out_dir / "map_view.png")
     client.close_session(session_id)
-
-
-def _stop(process: subprocess.Popen) -> None:
-    """SIGTERM (graceful drain), then kill if it does not exit in time."""
-    if process.poll() is None:
-        process.terminate()
-        try:
-            process.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
 
 
 def _print_report(console: Console, result: DemoResult) -> None:

@@ -51,14 +51,18 @@ def local_server(settings, *, ready_timeout_s: Optional[float] = 180.0, grace_s:
 
 
 @contextmanager
-def serve_subprocess(model_dir: Path, snapshot_dir: Optional[Path] = None, *, ready_timeout_s: float = 180.0,
-                     keep_matmap_env: bool = False, **flags) -> Iterator[tuple[str, int]]:
+def serve_subprocess(model_dir: Optional[Path], snapshot_dir: Optional[Path] = None, *, ready_timeout_s: float = 180.0,
+                     keep_matmap_env: bool = False, log_path: Optional[Path] = None,
+                     **flags) -> Iterator[tuple[str, int]]:
     """`matmap serve` on 127.0.0.1:<free port> as a subprocess (JSON logs on stderr, read for the
-    port and for "model ready"); yields ("127.0.0.1:port", pid). flags become --flag-name value.
+    port and for "model ready"); yields ("127.0.0.1:port", pid). flags become --flag-name value;
+    model_dir None: the server's own default. Every log line also goes to log_path when given.
     MATMAP_* variables of this process are not passed on unless keep_matmap_env."""
     snapshot_dir = Path(snapshot_dir or tempfile.mkdtemp(prefix="matmap-serve-"))
     cmd = [sys.executable, "-m", "matmap.service.cli", "serve", "--host", "127.0.0.1", "--port", "0",
-           "--metrics-port", "0", "--model-dir", str(model_dir), "--snapshot-dir", str(snapshot_dir), "--log-json"]
+           "--metrics-port", "0", "--snapshot-dir", str(snapshot_dir), "--log-json"]
+    if model_dir is not None:
+        cmd += ["--model-dir", str(model_dir)]
     for key, value in flags.items():
         cmd += [f"--{key.replace('_', '-')}", str(value)]
     env = dict(os.environ) if keep_matmap_env else {k: v for k, v in os.environ.items() if not k.startswith("MATMAP_")}
@@ -67,8 +71,16 @@ def serve_subprocess(model_dir: Path, snapshot_dir: Optional[Path] = None, *, re
     ready = threading.Event()
     tail: list[str] = []
 
+    log = None
+    if log_path is not None:
+        Path(log_path).parent.mkdir(parents=True, exist_ok=True)
+        log = open(log_path, "w")
+
     def read() -> None:
         for line in proc.stderr:
+            if log is not None:
+                log.write(line)
+                log.flush()
             tail.append(line)
             del tail[:-20]
             try:
@@ -79,7 +91,8 @@ def serve_subprocess(model_dir: Path, snapshot_dir: Optional[Path] = None, *, re
                 port.append(int(entry["port"]))
             elif entry.get("msg") == "model ready":
                 ready.set()
-    threading.Thread(target=read, daemon=True).start()
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
     try:
         deadline = time.monotonic() + ready_timeout_s
         while not ready.wait(0.2):
@@ -87,9 +100,18 @@ def serve_subprocess(model_dir: Path, snapshot_dir: Optional[Path] = None, *, re
                 raise RuntimeError("matmap serve did not start:\n" + "".join(tail))
         yield f"127.0.0.1:{port[0]}", proc.pid
     finally:
+        stop_process(proc)
+        if log is not None:
+            reader.join(5)
+            log.close()
+
+
+def stop_process(proc: subprocess.Popen, grace_s: float = 30.0) -> None:
+    """SIGTERM (the server drains and snapshots), then SIGKILL if it is still there after grace_s."""
+    if proc.poll() is None:
         proc.terminate()
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(10)
+    try:
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(10)

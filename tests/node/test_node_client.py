@@ -19,7 +19,7 @@ from svc_tiny_model import build_model_dir  # noqa: E402
 
 from matmap.mapper.classes import MINC_CLASSES  # noqa: E402
 from matmap.service.config import Settings  # noqa: E402
-from matmap.service.server import create_server  # noqa: E402
+from matmap.service.launch import local_server  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -38,16 +38,11 @@ def test_node_client(node_modules, tmp_path):
     model_dir = build_model_dir(tmp_path / "model")
     settings = Settings(host="127.0.0.1", port=0, metrics_port=0, model_dir=model_dir, snapshot_dir=tmp_path / "s",
                         working_width=64, working_height=48, intra_op_threads=1)
-    server, port = create_server(settings)
-    server.start()
-    try:
-        assert server.wait_ready(30)
-        done = subprocess.run(["node", str(HERE / "client.js"), f"127.0.0.1:{port}", str(REPO / "protos")],
+    with local_server(settings, ready_timeout_s=60) as (_server, address):
+        done = subprocess.run(["node", str(HERE / "client.js"), address, str(REPO / "protos")],
                               cwd=HERE, capture_output=True, text=True, timeout=60)
         assert done.returncode == 0, done.stderr
         seen = json.loads(done.stdout)
-    finally:
-        server.stop()
     assert seen["classes"] == list(MINC_CLASSES) and seen["crf_iterations"] == 5
     assert seen["segment"] == {"width": 80, "height": 60, "encoding": "ENCODING_LABELS_8UC1", "labels": [0], "sequence": 5}
     assert seen["created"] and seen["integrated"] and seen["points"] == 80 * 60
