@@ -32,6 +32,7 @@ import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from matmap.client import message_size_options
 from matmap.mapper.voxel_map import warm_up_kernels as warm_mapper_kernels
 from matmap.v1 import mapping_pb2, mapping_pb2_grpc, segmentation_pb2, segmentation_pb2_grpc
 from matmap.service import admission, budgets, heap, logs, readiness
@@ -63,17 +64,11 @@ def default_engine_factory(settings: Settings) -> SegmenterEngine:
                            spinning=settings.intra_op_spinning, stream_threads=settings.stream_inference_threads())
 
 
-def channel_options(max_message_bytes: int) -> list[tuple[str, int]]:
-    """gRPC options shared by server and client (the 4 MiB default is too small for RGB-D)."""
-    return [("grpc.max_receive_message_length", max_message_bytes),
-            ("grpc.max_send_message_length", max_message_bytes)]
-
-
 def server_options(settings: Settings) -> list[tuple[str, int]]:
     """Connection limits (grpc core channel arguments): pings find dead peers, idle
     connections are closed, old ones are asked to reconnect (GOAWAY) and cut after a grace."""
     ms = lambda seconds: int(seconds * 1000)  # noqa: E731
-    options = channel_options(settings.max_message_bytes) + [
+    options = message_size_options(settings.max_message_bytes) + [
         ("grpc.so_reuseport", 0),
         ("grpc.keepalive_time_ms", ms(settings.keepalive_time_s)),
         ("grpc.keepalive_timeout_ms", ms(settings.keepalive_timeout_s)),

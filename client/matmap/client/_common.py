@@ -65,10 +65,16 @@ class Segmentation:
     response: segmentation_pb2.SegmentResponse
 
 
+def message_size_options(max_message_bytes: int) -> list[tuple[str, Any]]:
+    """Both directions' message cap, for channels and the server (gRPC's 4 MiB default is too
+    small for RGB-D frames)."""
+    return [("grpc.max_receive_message_length", max_message_bytes),
+            ("grpc.max_send_message_length", max_message_bytes)]
+
+
 def channel_options(max_message_bytes: int, retry: Optional[RetryPolicy],
                     tls: Optional[TlsConfig]) -> list[tuple[str, Any]]:
-    options: list[tuple[str, Any]] = [("grpc.max_receive_message_length", max_message_bytes),
-                                      ("grpc.max_send_message_length", max_message_bytes)]
+    options = message_size_options(max_message_bytes)
     if retry is not None and retry.max_attempts > 1:
         options += [("grpc.enable_retries", 1), ("grpc.service_config", retry.service_config())]
     else:
