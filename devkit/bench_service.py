@@ -82,9 +82,9 @@ def phase_rtt(client, engine, reps: int) -> dict:
     from matmap.service import frames
     from matmap.v1 import types_pb2
     image = test_image()
-    jpeg = frames.color_image(image, types_pb2.JPEG)       # encoded once: the client's cost is not the server's
+    jpeg = frames.color_image(image, types_pb2.ENCODING_JPEG)       # encoded once: the client's cost is not the server's
     decoded = frames.decode_color(jpeg, "image", 1 << 30)  # what the server segments (JPEG-lossy)
-    rgb8 = frames.color_image(image, types_pb2.RGB8)
+    rgb8 = frames.color_image(image, types_pb2.ENCODING_RGB8)
     out = {}
     for name, message, pixels in (("jpeg", jpeg, decoded), ("rgb8", rgb8, image)):
         engine.run_working(pixels, probs=False)

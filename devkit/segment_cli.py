@@ -39,7 +39,7 @@ def run(image: Path, *, depth: Optional[Path], depth_scale: Optional[float], ser
         require_reachable(server)
         from matmap.v1 import types_pb2
         from matmap.client import MatmapClient
-        encoding = types_pb2.JPEG if image.suffix.lower() in (".jpg", ".jpeg") else types_pb2.PNG
+        encoding = types_pb2.ENCODING_JPEG if image.suffix.lower() in (".jpg", ".jpeg") else types_pb2.ENCODING_PNG
         with MatmapClient(server, token=token) as client:
             info = client.model_info()
             result = client.segment(rgb, encoding=encoding, with_crf=with_crf)

@@ -84,7 +84,7 @@ def image_pixels(image: types_pb2.Image, max_pixels: int) -> int:
     0 when unknown or over max_pixels: the decoder then refuses the image itself, with
     INVALID_ARGUMENT naming the field (a malformed image is not a budget question)."""
     from matmap.service import frames
-    if image.encoding in (types_pb2.PNG, types_pb2.JPEG):
+    if image.encoding in (types_pb2.ENCODING_PNG, types_pb2.ENCODING_JPEG):
         try:
             width, height = frames.compressed_size(bytes(image.data[:65536]), image.encoding, "image")
         except InvalidArgument:
@@ -147,10 +147,10 @@ def query_bytes(candidates: int, *, voxels_returned: int = 0) -> int:
 def export_bytes(fmt: int, voxels: int, num_classes: int, tsdf_blocks: int = 0) -> tuple[int, int]:
     """(estimated file size, estimated peak memory) of an ExportMap."""
     from matmap.v1 import mapping_pb2
-    if fmt == mapping_pb2.MESH_PLY:
+    if fmt == mapping_pb2.EXPORT_FORMAT_MESH_PLY:
         file = MESH_BYTES_PER_BLOCK * tsdf_blocks // 4
         return file, MESH_BYTES_PER_BLOCK * tsdf_blocks + EXPORT_BYTES_PER_VOXEL * voxels + file
-    if fmt == mapping_pb2.VOXELS_NPZ:
+    if fmt == mapping_pb2.EXPORT_FORMAT_VOXELS_NPZ:
         file = voxels * (36 + NPZ_BYTES_PER_VOXEL_PER_CLASS * num_classes)
     else:
         file = voxels * PLY_BYTES_PER_VOXEL

@@ -18,13 +18,13 @@ from matmap.v1 import mapping_pb2
 
 def export_bytes(session: Any, fmt: int, palette) -> bytes:
     """The whole file of one export format. Takes the session lock only to copy the map."""
-    if fmt == mapping_pb2.MESH_PLY:
+    if fmt == mapping_pb2.EXPORT_FORMAT_MESH_PLY:
         if session.tsdf is None:
             raise FailedPrecondition("format MESH_PLY: this session has no TSDF (create it with config.enable_tsdf)")
         with session.lock:  # TSDF mesh, vertices coloured by the material map
             return material_mesh_ply(session.tsdf, session.voxel_map, palette)
     with session.lock:
         voxel_map = session.voxel_map.copy()
-    if fmt == mapping_pb2.VOXELS_NPZ:
+    if fmt == mapping_pb2.EXPORT_FORMAT_VOXELS_NPZ:
         return voxels_npz(voxel_map)
     return points_ply(voxel_map, palette=palette)

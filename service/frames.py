@@ -19,14 +19,14 @@ from matmap.service.errors import InvalidArgument
 from matmap.v1 import types_pb2
 
 E = types_pb2.Encoding
-_RAW_COLOR_CHANNELS = {E.RGB8: 3, E.BGR8: 3, E.MONO8: 1}
+_RAW_COLOR_CHANNELS = {E.ENCODING_RGB8: 3, E.ENCODING_BGR8: 3, E.ENCODING_MONO8: 1}
 _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
 def compressed_size(data: bytes, encoding: int, field: str) -> tuple[int, int]:
     """(width, height) from a PNG IHDR or JPEG SOF header, without decoding pixels."""
-    if encoding == E.PNG:
+    if encoding == E.ENCODING_PNG:
         if len(data) < 24 or not data.startswith(_PNG_MAGIC) or data[12:16] != b"IHDR":
             raise InvalidArgument(f"{field}.data", "not a PNG file (bad signature or IHDR)")
         width, height = struct.unpack(">II", data[16:24])
@@ -100,14 +100,14 @@ def decode_color(image: types_pb2.Image, field: str, max_pixels: int) -> np.ndar
     enc = image.encoding
     if enc in _RAW_COLOR_CHANNELS:
         array = _raw_view(image, field, max_pixels, np.uint8, _RAW_COLOR_CHANNELS[enc])
-        if enc == E.RGB8:
+        if enc == E.ENCODING_RGB8:
             return array
-        if enc == E.BGR8:
+        if enc == E.ENCODING_BGR8:
             return np.ascontiguousarray(array[:, :, ::-1])
         return np.repeat(array[:, :, None], 3, axis=2)
-    if enc == E.JPEG:  # 8-bit grey or colour: decoded straight to RGB (no BGR copy to convert)
+    if enc == E.ENCODING_JPEG:  # 8-bit grey or colour: decoded straight to RGB (no BGR copy to convert)
         return _decode_file(image, field, max_pixels, cv2.IMREAD_COLOR_RGB | cv2.IMREAD_IGNORE_ORIENTATION)
-    if enc == E.PNG:
+    if enc == E.ENCODING_PNG:
         array = _decode_file(image, field, max_pixels, cv2.IMREAD_UNCHANGED)
         if array.dtype == np.uint16:
             array = (array >> 8).astype(np.uint8)
@@ -140,15 +140,15 @@ def decode_depth(image: types_pb2.Image, field: str, max_pixels: int) -> np.ndar
     if not image.data:
         raise InvalidArgument(f"{field}.data", "empty")
     enc = image.encoding
-    if enc == E.DEPTH_16UC1:
+    if enc == E.ENCODING_DEPTH_16UC1:
         scale = _depth_scale(image, field)
         raw = _raw_view(image, field, max_pixels, np.uint16, 1)
         return raw.astype(np.float32) / np.float32(scale)
-    if enc == E.DEPTH_32FC1:
+    if enc == E.ENCODING_DEPTH_32FC1:
         metres = _raw_view(image, field, max_pixels, np.float32, 1).astype(np.float32)
         metres[~np.isfinite(metres) | (metres < 0)] = 0.0
         return metres
-    if enc == E.PNG:
+    if enc == E.ENCODING_PNG:
         scale = _depth_scale(image, field)
         raw = _decode_file(image, field, max_pixels, cv2.IMREAD_UNCHANGED)
         if raw.dtype != np.uint16 or raw.ndim != 2:
@@ -159,22 +159,22 @@ def decode_depth(image: types_pb2.Image, field: str, max_pixels: int) -> np.ndar
 
 
 # ----------------------------------------------------------------------------- encoding out
-def encode_labels(labels: np.ndarray, encoding: int = E.LABELS_8UC1) -> types_pb2.Image:
+def encode_labels(labels: np.ndarray, encoding: int = E.ENCODING_LABELS_8UC1) -> types_pb2.Image:
     """A label map (uint8 [H, W]) as LABELS_8UC1 raw bytes or a PNG file."""
     height, width = labels.shape
-    if encoding in (E.ENCODING_UNSPECIFIED, E.LABELS_8UC1):
-        return types_pb2.Image(width=width, height=height, encoding=E.LABELS_8UC1,
+    if encoding in (E.ENCODING_UNSPECIFIED, E.ENCODING_LABELS_8UC1):
+        return types_pb2.Image(width=width, height=height, encoding=E.ENCODING_LABELS_8UC1,
                                data=np.ascontiguousarray(labels, np.uint8).tobytes())
-    if encoding == E.PNG:
+    if encoding == E.ENCODING_PNG:
         ok, buf = cv2.imencode(".png", np.ascontiguousarray(labels, np.uint8))
         if not ok:  # pragma: no cover - cv2 does not fail on uint8 grey
             raise RuntimeError("PNG encoding failed")
-        return types_pb2.Image(width=width, height=height, encoding=E.PNG, data=buf.tobytes())
+        return types_pb2.Image(width=width, height=height, encoding=E.ENCODING_PNG, data=buf.tobytes())
     raise InvalidArgument("options.label_encoding",
                           f"{encoding_name(encoding)} is not a label encoding (use LABELS_8UC1 or PNG)")
 
 
 def encode_mono8(values: np.ndarray) -> types_pb2.Image:
     height, width = values.shape
-    return types_pb2.Image(width=width, height=height, encoding=E.MONO8,
+    return types_pb2.Image(width=width, height=height, encoding=E.ENCODING_MONO8,
                            data=np.ascontiguousarray(values, np.uint8).tobytes())

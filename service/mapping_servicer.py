@@ -95,7 +95,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         if request.segment_options.disable_crf and not self.state.engine.has_fcn:
             raise FailedPrecondition(f"{prefix}segment_options.disable_crf: this model has no fcn.onnx")
         camera_to_world = None
-        if session.config.pose_source == mapping_pb2.CLIENT:
+        if session.config.pose_source == mapping_pb2.POSE_SOURCE_CLIENT:
             if not request.HasField("camera_to_world"):
                 raise InvalidArgument(f"{prefix}camera_to_world", "required: this session's pose_source is CLIENT")
             camera_to_world = validation.pose(request.camera_to_world, f"{prefix}camera_to_world")
@@ -327,7 +327,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         chunk = request.chunk_bytes or (1 << 20)
         if not MIN_CHUNK_BYTES <= chunk <= limit:
             raise InvalidArgument("chunk_bytes", f"must be 0 (1 MiB) or {MIN_CHUNK_BYTES}..{limit}, got {chunk}")
-        fmt = request.format or mapping_pb2.POINTS_PLY
+        fmt = request.format or mapping_pb2.EXPORT_FORMAT_POINTS_PLY
         if fmt not in mapping_pb2.ExportFormat.values():
             raise InvalidArgument("format", f"unknown value {request.format}")
         s, name = self.state.settings, mapping_pb2.ExportFormat.Name(fmt)
@@ -398,13 +398,13 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         return mapping_pb2.ListSessionsResponse(sessions=[s.info() for s in sessions.list(self._owner(context))])
 
 
-_TRACKING = {Tracking.CLIENT_POSE: mapping_pb2.TRACKING_CLIENT_POSE, Tracking.OK: mapping_pb2.TRACKING_OK,
-             Tracking.LOST: mapping_pb2.TRACKING_LOST}
+_TRACKING = {Tracking.CLIENT_POSE: mapping_pb2.TRACKING_STATE_CLIENT_POSE, Tracking.OK: mapping_pb2.TRACKING_STATE_OK,
+             Tracking.LOST: mapping_pb2.TRACKING_STATE_LOST}
 
 
 def _frame_response(frame: FrameResult, response: mapping_pb2.IntegrateFrameResponse) -> None:
     """mapper FrameResult -> the IntegrateFrameResponse fields it answers."""
-    response.tracking = _TRACKING.get(frame.tracking, mapping_pb2.TRACKING_UNSPECIFIED)
+    response.tracking = _TRACKING.get(frame.tracking, mapping_pb2.TRACKING_STATE_UNSPECIFIED)
     if frame.camera_to_world is not None:
         response.camera_to_world.CopyFrom(validation.pose_message(frame.camera_to_world))
     response.integrated = frame.integrated

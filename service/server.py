@@ -276,7 +276,7 @@ class MatmapServer:
         return budgets.session_bytes(int(config.max_voxels),
                                      tsdf_blocks=self.settings.max_tsdf_blocks if config.enable_tsdf else 0,
                                      depth_pixels=k.width * k.height,
-                                     odometry=config.pose_source == mapping_pb2.ODOMETRY)
+                                     odometry=config.pose_source == mapping_pb2.POSE_SOURCE_ODOMETRY)
 
     def wait_ready(self, timeout_s: float | None = None) -> bool:
         return self.state.ready.wait(timeout_s)

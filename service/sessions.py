@@ -155,7 +155,7 @@ class SessionManager:
         k = config.intrinsics
         return FramePipeline.from_map_config(
             self.class_names, Intrinsics(k.width, k.height, k.fx, k.fy, k.cx, k.cy, k.skew), map_config(config),
-            frame_config(config, self.max_tsdf_blocks), odometry=config.pose_source == mapping_pb2.ODOMETRY,
+            frame_config(config, self.max_tsdf_blocks), odometry=config.pose_source == mapping_pb2.POSE_SOURCE_ODOMETRY,
             tsdf=bool(config.enable_tsdf), voxel_map=voxel_map,
             initial_pose=counters.get("last_keyframe_pose"), **counters)
 

@@ -95,10 +95,10 @@ def session_config(config: mapping_pb2.SessionConfig, *, max_pixels: int, max_vo
     if config.pose_source not in mapping_pb2.PoseSource.values():
         raise InvalidArgument("config.pose_source", f"unknown value {config.pose_source}")
     if config.pose_source == mapping_pb2.POSE_SOURCE_UNSPECIFIED:
-        out.pose_source = mapping_pb2.CLIENT
+        out.pose_source = mapping_pb2.POSE_SOURCE_CLIENT
     if config.enable_tsdf and config.intrinsics.skew != 0:
         raise InvalidArgument("config.intrinsics.skew", "must be 0 with enable_tsdf (Open3D's TSDF has no skew)")
-    if config.pose_source == mapping_pb2.ODOMETRY and config.intrinsics.skew != 0:
+    if config.pose_source == mapping_pb2.POSE_SOURCE_ODOMETRY and config.intrinsics.skew != 0:
         raise InvalidArgument("config.intrinsics.skew", "must be 0 with pose_source ODOMETRY (Open3D odometry has no skew)")
     if config.max_voxels > max_voxels_cap:
         raise InvalidArgument("config.max_voxels", f"{config.max_voxels} exceeds this server's cap {max_voxels_cap}")
@@ -188,7 +188,7 @@ def _xyz(msg: types_pb2.Vector3) -> list[float]:
 
 
 def segment_options(options: segmentation_pb2.SegmentOptions, field: str = "options") -> None:
-    if options.label_encoding not in (types_pb2.ENCODING_UNSPECIFIED, types_pb2.LABELS_8UC1, types_pb2.PNG):
+    if options.label_encoding not in (types_pb2.ENCODING_UNSPECIFIED, types_pb2.ENCODING_LABELS_8UC1, types_pb2.ENCODING_PNG):
         raise InvalidArgument(f"{field}.label_encoding", "must be LABELS_8UC1 or PNG")
     for name in ("working_width", "working_height"):
         value = getattr(options, name)

@@ -24,7 +24,7 @@ def test_async_segmentation_stream_and_errors(address, rgb):
                     yield rgb
             results = [r async for r in client.stream_segment(images())]
             assert [r.response.sequence for r in results] == [0, 1, 2]
-            bad = types_pb2.Image(width=WIDTH, height=HEIGHT, encoding=types_pb2.RGB8, data=b"\0")
+            bad = types_pb2.Image(width=WIDTH, height=HEIGHT, encoding=types_pb2.ENCODING_RGB8, data=b"\0")
             with pytest.raises(MatmapError) as err:
                 await client.segment(bad)
             assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "image.data" in err.value.details()

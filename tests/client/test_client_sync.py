@@ -31,7 +31,7 @@ def test_stream_segment_answers_in_order(client, rgb):
 
 
 def test_bad_request_is_a_matmap_error_with_code_and_details(client):
-    bad = types_pb2.Image(width=WIDTH, height=HEIGHT, encoding=types_pb2.RGB8, data=b"\0" * 10)
+    bad = types_pb2.Image(width=WIDTH, height=HEIGHT, encoding=types_pb2.ENCODING_RGB8, data=b"\0" * 10)
     with pytest.raises(MatmapError) as err:
         client.segment(bad)
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
@@ -42,7 +42,7 @@ def test_bad_request_is_a_matmap_error_with_code_and_details(client):
 
 def test_undecodable_file_bytes_are_refused_not_crashed(client):
     with pytest.raises(MatmapError) as err:
-        client.segment(image_file(b"\xff\xd8 not really a jpeg", types_pb2.JPEG))
+        client.segment(image_file(b"\xff\xd8 not really a jpeg", types_pb2.ENCODING_JPEG))
     assert err.value.code() == grpc.StatusCode.INVALID_ARGUMENT
 
 

@@ -199,7 +199,7 @@ def test_server_from_fresh_venv_serves_health_and_segment(image, tmp_path):
         height, width = 72, 96
         rgb = np.random.default_rng(0).integers(0, 256, (height, width, 3), dtype=np.uint8)
         request = segmentation_pb2.SegmentRequest(
-            image=types_pb2.Image(width=width, height=height, encoding=types_pb2.RGB8, data=rgb.tobytes()),
+            image=types_pb2.Image(width=width, height=height, encoding=types_pb2.ENCODING_RGB8, data=rgb.tobytes()),
             options=segmentation_pb2.SegmentOptions(working_width=128, working_height=128),
             sequence=7)
         reply = segmentation_pb2_grpc.SegmentationStub(channel).Segment(request, timeout=120)

@@ -177,10 +177,10 @@ IMAGE_KINDS = ["raw"] * 6 + ["png", "jpeg", "png16", "png_bomb", "png_truncated"
 def _image_parts(default_size: tuple[int, int], depth: bool) -> dict[str, st.SearchStrategy]:
     """The sub-strategies of an image recipe, built once (building strategies per draw is slow)."""
     if depth:
-        encoding = st.one_of(st.sampled_from([E.DEPTH_16UC1] * 4 + [E.DEPTH_32FC1] * 3 + [E.PNG]), enum(ENCODINGS))
+        encoding = st.one_of(st.sampled_from([E.ENCODING_DEPTH_16UC1] * 4 + [E.ENCODING_DEPTH_32FC1] * 3 + [E.ENCODING_PNG]), enum(ENCODINGS))
         scale = weighted((st.just(1000.0), 2), (st.just(5000.0), 1), (hostile_floats(-5000, 5000), 1))
     else:
-        encoding = st.one_of(st.sampled_from([E.RGB8] * 4 + [E.BGR8, E.MONO8, E.PNG, E.JPEG]), enum(ENCODINGS))
+        encoding = st.one_of(st.sampled_from([E.ENCODING_RGB8] * 4 + [E.ENCODING_BGR8, E.ENCODING_MONO8, E.ENCODING_PNG, E.ENCODING_JPEG]), enum(ENCODINGS))
         scale = st.one_of(st.just(0.0), hostile_floats())
     return {
         "size": weighted((st.just(default_size), 2), (st.tuples(st.integers(1, 120), st.integers(1, 120)), 1),
@@ -201,7 +201,7 @@ def image_recipe(draw, default_size: tuple[int, int] = (80, 60), depth: bool = F
     width, height = draw(parts["size"])
     encoding, scale, kind = draw(parts["encoding"]), draw(parts["scale"]), draw(parts["kind"])
     if kind in ("png", "jpeg", "png_truncated", "jpeg_garbage", "png16") and draw(parts["honest"]):
-        encoding = E.JPEG if "jpeg" in kind else E.PNG  # a file's encoding field mostly says what it is
+        encoding = E.ENCODING_JPEG if "jpeg" in kind else E.ENCODING_PNG  # a file's encoding field mostly says what it is
     if kind in ("png", "jpeg", "png16", "png_truncated", "jpeg_garbage"):
         width, height = min(width, 160), min(height, 120)  # encoding big files is slow; bombs cover size
     return ImageRecipe(kind, encoding, width, height, draw(parts["declared"]), draw(parts["fill"]), draw(parts["seed"]),
@@ -213,11 +213,11 @@ def valid_image_recipe(default_size: tuple[int, int] = (80, 60), depth: bool = F
     """A well-formed image of `default_size` (a colour or a depth encoding that says what the
     bytes are), random content: what a correct client sends."""
     if depth:
-        kinds = st.sampled_from([("raw", E.DEPTH_16UC1)] * 3 + [("raw", E.DEPTH_32FC1)] * 2 + [("png16", E.PNG)])
+        kinds = st.sampled_from([("raw", E.ENCODING_DEPTH_16UC1)] * 3 + [("raw", E.ENCODING_DEPTH_32FC1)] * 2 + [("png16", E.ENCODING_PNG)])
         scale = st.sampled_from([1000.0, 1000.0, 5000.0, 1.0, 1e4])
     else:
-        kinds = st.sampled_from([("raw", E.RGB8)] * 3 + [("raw", E.BGR8), ("raw", E.MONO8), ("png", E.PNG),
-                                                          ("jpeg", E.JPEG)])
+        kinds = st.sampled_from([("raw", E.ENCODING_RGB8)] * 3 + [("raw", E.ENCODING_BGR8), ("raw", E.ENCODING_MONO8), ("png", E.ENCODING_PNG),
+                                                          ("jpeg", E.ENCODING_JPEG)])
         scale = st.just(0.0)
     sizes = weighted((st.just(default_size), 3), (st.tuples(st.integers(8, 160), st.integers(8, 120)), 1))
     return st.builds(lambda kind, size, fill, seed, scale: ImageRecipe(kind[0], kind[1], size[0], size[1], None, fill,
@@ -261,8 +261,8 @@ def build_image(recipe: ImageRecipe, depth: bool = False) -> types_pb2.Image:
     rng = np.random.default_rng(recipe.seed)
     msg = types_pb2.Image(encoding=recipe.encoding, depth_scale=recipe.depth_scale)
     if kind == "raw":
-        channels, dtype = {E.RGB8: (3, np.uint8), E.BGR8: (3, np.uint8), E.MONO8: (1, np.uint8),
-                           E.DEPTH_16UC1: (1, "<u2"), E.DEPTH_32FC1: (1, "<f4")}.get(
+        channels, dtype = {E.ENCODING_RGB8: (3, np.uint8), E.ENCODING_BGR8: (3, np.uint8), E.ENCODING_MONO8: (1, np.uint8),
+                           E.ENCODING_DEPTH_16UC1: (1, "<u2"), E.ENCODING_DEPTH_32FC1: (1, "<f4")}.get(
             recipe.encoding, (3, np.uint8) if not depth else (1, "<u2"))
         msg.data = np.ascontiguousarray(_pixels(recipe, channels, dtype)).tobytes()
         msg.width, msg.height = w, h
@@ -310,7 +310,7 @@ def segment_options() -> st.SearchStrategy[segmentation_pb2.SegmentOptions]:
 def valid_segment_options() -> st.SearchStrategy[segmentation_pb2.SegmentOptions]:
     working = weighted((st.just(0), 2), (st.integers(16, 128), 1))
     return st.builds(segmentation_pb2.SegmentOptions,
-                     label_encoding=st.sampled_from([E.ENCODING_UNSPECIFIED, E.LABELS_8UC1, E.PNG]),
+                     label_encoding=st.sampled_from([E.ENCODING_UNSPECIFIED, E.ENCODING_LABELS_8UC1, E.ENCODING_PNG]),
                      return_probabilities=st.booleans(), return_confidence=st.booleans(),
                      working_width=working, working_height=working, disable_crf=st.booleans())
 

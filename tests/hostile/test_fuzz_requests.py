@@ -156,7 +156,7 @@ class Harness:
         """A fresh pool session (not counted as a fuzz request), with one frame fused."""
         sid = hashlib.md5(f"pool-{tenant}-{kind}-{self._fresh}".encode()).hexdigest()
         self._fresh += 1
-        source = mapping_pb2.ODOMETRY if kind == "odometry" else mapping_pb2.CLIENT
+        source = mapping_pb2.POSE_SOURCE_ODOMETRY if kind == "odometry" else mapping_pb2.POSE_SOURCE_CLIENT
         config = mapping_pb2.SessionConfig(intrinsics=intrinsics_message(INTRINSICS), voxel_size_m=0.05,
                                            max_voxels=20_000, enable_tsdf=kind.startswith("tsdf"),
                                            keyframes_only=kind == "tsdf", pose_source=source)

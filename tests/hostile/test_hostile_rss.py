@@ -129,7 +129,7 @@ def test_queries_stay_within_their_estimate(server, client, mapped):
 @pytest.mark.parametrize("fmt", ["voxels_npz", "points_ply"])
 def test_exports_stay_within_their_estimate(server, client, mapped, fmt):
     voxels = client.list_sessions()[0].stats.voxels
-    code_fmt = {"voxels_npz": mapping_pb2.VOXELS_NPZ, "points_ply": mapping_pb2.POINTS_PLY}[fmt]
+    code_fmt = {"voxels_npz": mapping_pb2.EXPORT_FORMAT_VOXELS_NPZ, "points_ply": mapping_pb2.EXPORT_FORMAT_POINTS_PLY}[fmt]
     _, estimate = budgets.export_bytes(code_fmt, voxels, CLASSES)
     peak, (code, _) = server.peak_increase(lambda: client.export_map(mapped, fmt))
     _report(f"ExportMap {fmt}, {voxels} voxels", peak, estimate)

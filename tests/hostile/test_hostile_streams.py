@@ -159,4 +159,4 @@ def test_cancelled_and_expired_streams_are_logged_as_such_not_ok_or_internal(ser
 
 def client_export_request(sid: str):
     from matmap.v1 import mapping_pb2
-    return mapping_pb2.ExportMapRequest(session_id=sid, format=mapping_pb2.POINTS_PLY, chunk_bytes=1024)
+    return mapping_pb2.ExportMapRequest(session_id=sid, format=mapping_pb2.EXPORT_FORMAT_POINTS_PLY, chunk_bytes=1024)

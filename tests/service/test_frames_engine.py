@@ -20,7 +20,7 @@ RNG = np.random.default_rng(0)
 RGB = RNG.integers(0, 256, (37, 53, 3), dtype=np.uint8)
 
 
-@pytest.mark.parametrize("encoding", [E.RGB8, E.BGR8, E.PNG])
+@pytest.mark.parametrize("encoding", [E.ENCODING_RGB8, E.ENCODING_BGR8, E.ENCODING_PNG])
 def test_colour_round_trip_is_exact(encoding):
     msg = frames.color_image(RGB, encoding)
     np.testing.assert_array_equal(frames.decode_color(msg, "image", 10**7), RGB)
@@ -28,14 +28,14 @@ def test_colour_round_trip_is_exact(encoding):
 
 def test_jpeg_and_mono8():
     smooth = cv2.GaussianBlur(RGB, (9, 9), 3)
-    decoded = frames.decode_color(frames.color_image(smooth, E.JPEG, jpeg_quality=95), "image", 10**7)
+    decoded = frames.decode_color(frames.color_image(smooth, E.ENCODING_JPEG, jpeg_quality=95), "image", 10**7)
     assert decoded.shape == smooth.shape and np.abs(decoded.astype(int) - smooth).mean() < 4
     grey = RGB[:, :, 0].copy()
-    mono = frames.decode_color(types_pb2.Image(width=53, height=37, encoding=E.MONO8, data=grey.tobytes()), "i", 10**7)
+    mono = frames.decode_color(types_pb2.Image(width=53, height=37, encoding=E.ENCODING_MONO8, data=grey.tobytes()), "i", 10**7)
     assert mono.shape == (37, 53, 3) and np.array_equal(mono[:, :, 2], grey)
 
 
-@pytest.mark.parametrize("ext,encoding", [(".png", E.PNG), (".jpg", E.JPEG)])
+@pytest.mark.parametrize("ext,encoding", [(".png", E.ENCODING_PNG), (".jpg", E.ENCODING_JPEG)])
 def test_header_sizes(ext, encoding):
     data = cv2.imencode(ext, RGB)[1].tobytes()
     assert frames.compressed_size(data, encoding, "image") == (53, 37)
@@ -43,22 +43,22 @@ def test_header_sizes(ext, encoding):
 
 def test_depth_round_trips():
     depth_mm = RNG.integers(0, 5000, (20, 30)).astype(np.uint16)
-    for encoding in (E.DEPTH_16UC1, E.PNG):
+    for encoding in (E.ENCODING_DEPTH_16UC1, E.ENCODING_PNG):
         msg = frames.depth_image(depth_mm, encoding, 1000.0)
         np.testing.assert_allclose(frames.decode_depth(msg, "depth", 10**7), depth_mm / 1000.0, rtol=1e-6)
     metres = depth_mm / 1000.0
     metres = metres.astype(np.float32)
     metres[0, 0], metres[0, 1], metres[0, 2] = np.nan, -1.0, np.inf
-    decoded = frames.decode_depth(frames.depth_image(metres, E.DEPTH_32FC1), "depth", 10**7)
+    decoded = frames.decode_depth(frames.depth_image(metres, E.ENCODING_DEPTH_32FC1), "depth", 10**7)
     assert decoded[0, 0] == decoded[0, 1] == decoded[0, 2] == 0.0
     np.testing.assert_array_equal(decoded[1:], metres[1:])
-    tum = frames.depth_image(np.full((4, 4), 5000, np.uint16), E.DEPTH_16UC1, 5000.0)
+    tum = frames.depth_image(np.full((4, 4), 5000, np.uint16), E.ENCODING_DEPTH_16UC1, 5000.0)
     np.testing.assert_allclose(frames.decode_depth(tum, "depth", 100), 1.0)
 
 
 def test_label_encodings_round_trip():
     labels = RNG.integers(0, 23, (17, 29), dtype=np.uint8)
-    for encoding in (E.LABELS_8UC1, E.PNG):
+    for encoding in (E.ENCODING_LABELS_8UC1, E.ENCODING_PNG):
         np.testing.assert_array_equal(frames.decode_labels(frames.encode_labels(labels, encoding)), labels)
 
 

@@ -31,7 +31,7 @@ def test_model_info(client):
     assert len(info.model_sha256) == 64 and info.onnxruntime_version and info.max_pixels > 0
 
 
-@pytest.mark.parametrize("encoding", [types_pb2.RGB8, types_pb2.BGR8, types_pb2.PNG])
+@pytest.mark.parametrize("encoding", [types_pb2.ENCODING_RGB8, types_pb2.ENCODING_BGR8, types_pb2.ENCODING_PNG])
 def test_segment_labels_at_input_size(client, encoding):
     image = two_material_image()
     result = client.segment(image, encoding=encoding)
@@ -45,9 +45,9 @@ def test_segment_labels_at_input_size(client, encoding):
 
 def test_segment_jpeg_probabilities_confidence_png_labels(client):
     image = two_material_image()
-    result = client.segment(image, encoding=types_pb2.JPEG, return_probabilities=True, return_confidence=True,
-                            label_encoding=types_pb2.PNG)
-    assert result.response.labels.encoding == types_pb2.PNG
+    result = client.segment(image, encoding=types_pb2.ENCODING_JPEG, return_probabilities=True, return_confidence=True,
+                            label_encoding=types_pb2.ENCODING_PNG)
+    assert result.response.labels.encoding == types_pb2.ENCODING_PNG
     assert np.all(result.labels[:, :50] == BRICK)
     probs = result.probabilities
     assert probs.shape == (23, 48, 64)  # working size
@@ -87,7 +87,7 @@ def test_mapping_session_end_to_end(client, tmp_path):
     rgb, depth = wall_frame(BRICK, depth_m=1.0)
     first = client.integrate_frame(sid, rgb, depth, camera_to_world=translation(), return_labels=True,
                                    sequence=3, timestamp_ns=42)
-    assert first.integrated and first.tracking == mapping_pb2.TRACKING_CLIENT_POSE
+    assert first.integrated and first.tracking == mapping_pb2.TRACKING_STATE_CLIENT_POSE
     assert first.points_integrated == WIDTH * HEIGHT and first.voxels_updated > 0
     assert first.sequence == 3 and first.timestamp_ns == 42
     assert np.all(frames.decode_labels(first.labels) == BRICK)
@@ -174,10 +174,10 @@ def test_depth_encodings_agree(client):
     """16UC1 mm, 32FC1 m and 16-bit PNG of the same depth give the same map."""
     rgb, depth_mm = wall_frame(WOOD, depth_m=1.2)
     answers = []
-    for encoding, depth in ((types_pb2.DEPTH_16UC1, depth_mm), (types_pb2.DEPTH_32FC1, depth_mm / 1000.0),
-                            (types_pb2.PNG, depth_mm)):
+    for encoding, depth in ((types_pb2.ENCODING_DEPTH_16UC1, depth_mm), (types_pb2.ENCODING_DEPTH_32FC1, depth_mm / 1000.0),
+                            (types_pb2.ENCODING_PNG, depth_mm)):
         sid = client.create_session(INTRINSICS, voxel_size_m=0.05)
-        depth_msg = frames.depth_image(np.asarray(depth, np.float32 if encoding == types_pb2.DEPTH_32FC1 else np.uint16),
+        depth_msg = frames.depth_image(np.asarray(depth, np.float32 if encoding == types_pb2.ENCODING_DEPTH_32FC1 else np.uint16),
                                        encoding, 1000.0)
         client.integrate_frame(sid, rgb, depth_msg, camera_to_world=translation())
         answer = client.query_box(sid, [-2, -2, 1.0], [2, 2, 1.4])
@@ -205,7 +205,7 @@ def test_requested_session_id_collision(client):
 
 def test_stream_segment_reports_bad_message_index(client):
     good = client.segment_request(palette_image(BRICK, 20, 20))
-    bad = segmentation_pb2.SegmentRequest(image=types_pb2.Image(width=20, height=20, encoding=types_pb2.RGB8,
+    bad = segmentation_pb2.SegmentRequest(image=types_pb2.Image(width=20, height=20, encoding=types_pb2.ENCODING_RGB8,
                                                                 data=b"\0" * 10))
     with pytest.raises(grpc.RpcError) as err:
         list(client.segmentation.StreamSegment(iter([good, bad]), timeout=10))
@@ -227,7 +227,7 @@ def test_odometry_session_tracks_synthetic_frames(client):
         frame = scene.render(pose, intrinsics)
         depth_mm = np.clip(np.rint(frame.depth_m * 1000), 0, 65535).astype(np.uint16)
         responses.append(client.integrate_frame(sid, frame.rgb, depth_mm))
-    assert all(r.tracking == mapping_pb2.TRACKING_OK for r in responses)
+    assert all(r.tracking == mapping_pb2.TRACKING_STATE_OK for r in responses)
     assert all(r.integrated for r in responses[:1])
     first = np.asarray(responses[0].camera_to_world.matrix).reshape(4, 4)
     np.testing.assert_allclose(first, np.eye(4), atol=1e-9)  # odometry starts at the identity

@@ -37,7 +37,7 @@ def test_engine_labels_only_matches_the_full_call(tiny_model_dir):
 
 @pytest.mark.parametrize("options, needed", [
     (segmentation_pb2.SegmentOptions(), False),
-    (segmentation_pb2.SegmentOptions(label_encoding=types_pb2.PNG), False),
+    (segmentation_pb2.SegmentOptions(label_encoding=types_pb2.ENCODING_PNG), False),
     (segmentation_pb2.SegmentOptions(return_probabilities=True), True),
     (segmentation_pb2.SegmentOptions(return_confidence=True), True),
 ])
@@ -47,7 +47,7 @@ def test_which_requests_fetch_probabilities(options, needed):
 
 def test_labels_only_round_trip_equals_the_one_with_probabilities(client):
     image = two_materials()
-    message = frames.color_image(image, types_pb2.JPEG)
+    message = frames.color_image(image, types_pb2.ENCODING_JPEG)
     plain = client.segment(message)
     rich = client.segment(message, return_probabilities=True, return_confidence=True)
     np.testing.assert_array_equal(plain.labels, rich.labels)

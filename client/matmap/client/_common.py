@@ -17,9 +17,9 @@ from matmap.client import images
 from matmap.v1 import SESSION_HEADER, mapping_pb2, segmentation_pb2, types_pb2
 
 E = types_pb2.Encoding
-POSE_SOURCES = {"client": mapping_pb2.CLIENT, "odometry": mapping_pb2.ODOMETRY}
-EXPORT_FORMATS = {"points_ply": mapping_pb2.POINTS_PLY, "mesh_ply": mapping_pb2.MESH_PLY,
-                  "voxels_npz": mapping_pb2.VOXELS_NPZ}
+POSE_SOURCES = {"client": mapping_pb2.POSE_SOURCE_CLIENT, "odometry": mapping_pb2.POSE_SOURCE_ODOMETRY}
+EXPORT_FORMATS = {"points_ply": mapping_pb2.EXPORT_FORMAT_POINTS_PLY, "mesh_ply": mapping_pb2.EXPORT_FORMAT_MESH_PLY,
+                  "voxels_npz": mapping_pb2.EXPORT_FORMAT_VOXELS_NPZ}
 DEFAULT_TIMEOUT_S = 60.0
 DEFAULT_MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 
@@ -164,10 +164,10 @@ def intrinsics_message(intrinsics: Any) -> types_pb2.CameraIntrinsics:
                                       skew=float(get("skew", 0.0) or 0.0))
 
 
-def segment_request(image: np.ndarray | types_pb2.Image, *, encoding: "types_pb2.Encoding" = E.RGB8,
+def segment_request(image: np.ndarray | types_pb2.Image, *, encoding: "types_pb2.Encoding" = E.ENCODING_RGB8,
                     with_crf: bool = True, return_probabilities: bool = False, return_confidence: bool = False,
                     working_size: Optional[tuple[int, int]] = None,
-                    label_encoding: "types_pb2.Encoding" = E.LABELS_8UC1, sequence: int = 0,
+                    label_encoding: "types_pb2.Encoding" = E.ENCODING_LABELS_8UC1, sequence: int = 0,
                     timestamp_ns: int = 0) -> segmentation_pb2.SegmentRequest:
     msg = image if isinstance(image, types_pb2.Image) else images.color_image(image, encoding)
     options = segmentation_pb2.SegmentOptions(label_encoding=label_encoding, disable_crf=not with_crf,
@@ -203,7 +203,7 @@ def create_session_request(intrinsics: Any, *, session_id: str, voxel_size_m: fl
 
 def frame_request(session_id: str, rgb: np.ndarray | types_pb2.Image, depth: np.ndarray | types_pb2.Image, *,
                   camera_to_world: Any = None, depth_scale: float = 1000.0,
-                  color_encoding: "types_pb2.Encoding" = E.RGB8, depth_encoding: Optional["types_pb2.Encoding"] = None,
+                  color_encoding: "types_pb2.Encoding" = E.ENCODING_RGB8, depth_encoding: Optional["types_pb2.Encoding"] = None,
                   return_labels: bool = False, sequence: int = 0,
                   timestamp_ns: int = 0, segment_options: Optional[segmentation_pb2.SegmentOptions] = None,
                   frame_id: str = "", camera: str = "", world_frame_id: str = ""

@@ -35,24 +35,24 @@ def encoding_name(value: int) -> str:
 
 def image_file(data: bytes, encoding: "types_pb2.Encoding") -> types_pb2.Image:
     """An already encoded PNG or JPEG file as an Image (no decoding here)."""
-    if encoding not in (E.PNG, E.JPEG):
+    if encoding not in (E.ENCODING_PNG, E.ENCODING_JPEG):
         raise ValueError(f"image_file takes PNG or JPEG bytes, not {encoding_name(encoding)}")
     return types_pb2.Image(encoding=encoding, data=bytes(data))
 
 
-def color_image(rgb: np.ndarray, encoding: "types_pb2.Encoding" = E.RGB8, jpeg_quality: int = 90) -> types_pb2.Image:
+def color_image(rgb: np.ndarray, encoding: "types_pb2.Encoding" = E.ENCODING_RGB8, jpeg_quality: int = 90) -> types_pb2.Image:
     """An RGB uint8 [H, W, 3] array as RGB8, BGR8, PNG or JPEG."""
     rgb = np.ascontiguousarray(rgb, np.uint8)
     if rgb.ndim != 3 or rgb.shape[2] != 3:
         raise ValueError(f"colour must be uint8 [H, W, 3], got shape {rgb.shape}")
     height, width = rgb.shape[:2]
-    if encoding == E.RGB8:
+    if encoding == E.ENCODING_RGB8:
         data = rgb.tobytes()
-    elif encoding == E.BGR8:
+    elif encoding == E.ENCODING_BGR8:
         data = np.ascontiguousarray(rgb[:, :, ::-1]).tobytes()
-    elif encoding in (E.PNG, E.JPEG):
+    elif encoding in (E.ENCODING_PNG, E.ENCODING_JPEG):
         cv2 = _cv2()
-        ext, params = (".png", []) if encoding == E.PNG else (".jpg", [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+        ext, params = (".png", []) if encoding == E.ENCODING_PNG else (".jpg", [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
         ok, buf = cv2.imencode(ext, cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params)
         if not ok:
             raise ValueError("image encoding failed")
@@ -71,15 +71,15 @@ def depth_image(depth: np.ndarray, encoding: Optional["types_pb2.Encoding"] = No
     depth = np.asarray(depth)
     height, width = depth.shape
     if encoding is None:
-        encoding = E.DEPTH_16UC1 if depth.dtype == np.uint16 else E.DEPTH_32FC1
-    if encoding == E.DEPTH_32FC1:
+        encoding = E.ENCODING_DEPTH_16UC1 if depth.dtype == np.uint16 else E.ENCODING_DEPTH_32FC1
+    if encoding == E.ENCODING_DEPTH_32FC1:
         data = np.ascontiguousarray(depth, "<f4").tobytes()
         return types_pb2.Image(width=width, height=height, encoding=encoding, data=data)
     raw = depth if depth.dtype == np.uint16 else \
         np.clip(np.nan_to_num(depth) * depth_scale, 0, 65535).round().astype(np.uint16)
-    if encoding == E.DEPTH_16UC1:
+    if encoding == E.ENCODING_DEPTH_16UC1:
         data = np.ascontiguousarray(raw, "<u2").tobytes()
-    elif encoding == E.PNG:
+    elif encoding == E.ENCODING_PNG:
         ok, buf = _cv2().imencode(".png", raw)
         if not ok:
             raise ValueError("PNG encoding failed")
@@ -91,7 +91,7 @@ def depth_image(depth: np.ndarray, encoding: Optional["types_pb2.Encoding"] = No
 
 def decode_labels(image: types_pb2.Image) -> np.ndarray:
     """A label map from the server (LABELS_8UC1 or PNG) as uint8 [H, W]."""
-    if image.encoding == E.PNG:
+    if image.encoding == E.ENCODING_PNG:
         cv2 = _cv2()
         array = cv2.imdecode(np.frombuffer(image.data, np.uint8), cv2.IMREAD_UNCHANGED)
         if array is None:
