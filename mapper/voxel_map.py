@@ -455,6 +455,15 @@ class SemanticVoxelMap:
                     voxels_evicted=int(evicted), voxels_refused=refused)
 
     # ------------------------------------------------------------------ read access
+    def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Where the map is: (min corner, max corner) in metres, float64 [3] each, spanning the
+        outer faces of the extreme voxels (voxel (i, j, k) covers [i, i+1) * voxel_size_m per
+        axis), so every voxel centre lies inside; None for an empty map."""
+        if len(self.store) == 0:
+            return None
+        coords = np.asarray(self.store.coords(), np.int64)
+        return coords.min(axis=0) * self.voxel_size_m, (coords.max(axis=0) + 1) * self.voxel_size_m
+
     def voxel_centers(self, xyz: np.ndarray) -> np.ndarray:
         """Centres (float32 [K,3] m) of int32 voxel coordinates [K,3]."""
         return ((xyz.astype(np.float64) + 0.5) * self.voxel_size_m).astype(np.float32)
