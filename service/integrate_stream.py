@@ -53,7 +53,7 @@ def echo(request: mapping_pb2.IntegrateFrameRequest, response: mapping_pb2.Integ
 def check_frame_ids(request: mapping_pb2.IntegrateFrameRequest, config: mapping_pb2.SessionConfig,
                     prefix: str = "") -> None:
     """A pose in another frame than the session's world frame, or an unknown camera, is refused
-    (the servicer's _prepare runs it for every integrate RPC)."""
+    (the servicer's prepare_frame runs it for every integrate RPC)."""
     world = config.world_frame_id or DEFAULT_WORLD_FRAME
     if request.camera_to_world.frame_id and request.camera_to_world.frame_id.lstrip("/") != world.lstrip("/"):
         raise InvalidArgument(f"{prefix}camera_to_world.frame_id",
@@ -139,19 +139,19 @@ def run(servicer, request_iterator, context) -> Iterator[mapping_pb2.IntegrateSt
                 if frame.future is not None:
                     frame.future.cancel()
             reader.shutdown(wait=False, cancel_futures=True)
-    servicer._refresh_gauges()
+    servicer.refresh_gauges()
 
 
 def _admit(servicer, pool, index: int, request: mapping_pb2.IntegrateFrameRequest, context, stream: bool) -> _Frame:
     """Validate the frame (cheap) and start its segmentation; a refused frame keeps its error."""
     frame = _Frame(index, request)
     try:
-        frame.prepared = servicer._prepare(request, context, "")  # validation incl. check_frame_ids
+        frame.prepared = servicer.prepare_frame(request, context, "")  # validation incl. check_frame_ids
     except DOMAIN_ERRORS as exc:
         frame.error = exc
         return frame
     if frame.prepared.duplicate is None:
-        frame.future = pool.submit(servicer._segment_in_slot, frame.prepared, context, frame.timings, stream)
+        frame.future = pool.submit(servicer.segment_frame, frame.prepared, context, frame.timings, stream)
     return frame
 
 
@@ -167,7 +167,7 @@ def _answer(servicer, frame: _Frame, context, model) -> mapping_pb2.IntegrateStr
             response = mapping_pb2.IntegrateFrameResponse()
             response.CopyFrom(frame.prepared.duplicate)
         else:
-            response = servicer._fuse(frame.prepared, frame.future.result(), context, frame.timings, frame.t0)
+            response = servicer.fuse_frame(frame.prepared, frame.future.result(), context, frame.timings, frame.t0)
         echo(request, response)
         response.model.CopyFrom(model)
     except DOMAIN_ERRORS as exc:

@@ -37,7 +37,7 @@ MIN_CHUNK_BYTES = 1024
 
 
 @dataclass
-class _PreparedFrame:
+class PreparedFrame:
     """An IntegrateFrameRequest that passed validation (nothing has changed yet)."""
 
     session: Session
@@ -73,14 +73,14 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         call's memory estimate: queries, exports, snapshots, session create/load/close."""
         return self.state.map_limiter.slot(time_remaining(context), cost_bytes=cost, what=what)
 
-    def _refresh_gauges(self) -> None:
+    def refresh_gauges(self) -> None:
         sessions = self.state.sessions
         if sessions is not None:
             self.state.metrics.sessions.set(sessions.count())
             self.state.metrics.voxels.set(sessions.total_voxels())
 
     # --------------------------------------------------------------------------- frames
-    def _prepare(self, request: mapping_pb2.IntegrateFrameRequest, context, prefix: str) -> _PreparedFrame:
+    def prepare_frame(self, request: mapping_pb2.IntegrateFrameRequest, context, prefix: str) -> PreparedFrame:
         """The cheap checks (session, fields, pose), before admission."""
         session = self._session(request.session_id, context, f"{prefix}session_id")
         if not request.HasField("frame"):
@@ -102,9 +102,9 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             # bounded translation: everything the camera can see must fit the map (OUT_OF_RANGE)
             session.pipeline.check_camera(camera_to_world, f"{prefix}camera_to_world.matrix",
                                           camera_models.frame_intrinsics(session.config, request.frame.camera))
-        prepared = _PreparedFrame(session, camera_to_world, request, prefix)
+        prepared = PreparedFrame(session, camera_to_world, request, prefix)
         if request.frame.sequence:
-            # early answer for a retry of a processed frame (no slot, no inference); _fuse re-checks
+            # early answer for a retry of a processed frame (no slot, no inference); fuse_frame re-checks
             # under the session lock, which is what makes it exact
             prepared.fingerprint = idempotency.fingerprint(request)
             prepared.duplicate = session.ledger.lookup(request.frame.sequence, prepared.fingerprint,
@@ -127,7 +127,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         return budgets.check_request(f"{prefix or 'this '}frame", cost, s,
                                      "send smaller images, raise config.pixel_stride or ask for a smaller working size")
 
-    def _decode(self, prepared: _PreparedFrame, timings: dict[str, float]) -> None:
+    def _decode(self, prepared: PreparedFrame, timings: dict[str, float]) -> None:
         """Decode and check both images (inside the admission slot; still before any change)."""
         frame, prefix, max_pixels = prepared.request.frame, prepared.prefix, self.state.settings.max_pixels
         with self.state.metrics.time_stage("decode", timings):
@@ -140,7 +140,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             prepared.rgb = frames.decode_color(frame.color, f"{prefix}frame.color", max_pixels)
             prepared.rgb, prepared.depth_m = camera_models.rectify(prepared.rgb, prepared.depth_m, k)
 
-    def _segment_frame(self, prepared: _PreparedFrame, context, timings: dict[str, float], *, stream: bool = False
+    def _segment_frame(self, prepared: PreparedFrame, context, timings: dict[str, float], *, stream: bool = False
                        ) -> SegmentResult:
         """Decode + segment (caller holds an admission slot). stream: on the engine's stream
         sessions (one of several frames segmented at once)."""
@@ -151,8 +151,8 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             return self.state.engine.segment(prepared.rgb, working_size=self.segmentation.working_size(options),
                                              with_crf=not options.disable_crf, stream=stream)
 
-    def _fuse(self, prepared: _PreparedFrame, result: SegmentResult, context,
-              timings: dict[str, float], t0: float) -> mapping_pb2.IntegrateFrameResponse:
+    def fuse_frame(self, prepared: PreparedFrame, result: SegmentResult, context,
+                   timings: dict[str, float], t0: float) -> mapping_pb2.IntegrateFrameResponse:
         """Integrate one segmented frame under the session lock; the response."""
         request, session = prepared.request, prepared.session
         response = mapping_pb2.IntegrateFrameResponse(session_id=session.session_id,
@@ -185,7 +185,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         response.timings.CopyFrom(stage_timings(timings, t0))
         return response
 
-    def _segment_in_slot(self, prepared: _PreparedFrame, context, timings: dict[str, float], stream: bool):
+    def segment_frame(self, prepared: PreparedFrame, context, timings: dict[str, float], stream: bool):
         check_deadline(context, "decode")
         with self.state.limiter.slot(time_remaining(context), wait_beyond_queue=True, cost_bytes=prepared.cost,
                                      what=f"{prepared.prefix}frame"):
@@ -212,22 +212,22 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         with self._map_slot(context):
             session = sessions.create(config, self._owner(context), requested,
                                       quota_key=self.state.client_key(context))
-        self._refresh_gauges()
+        self.refresh_gauges()
         return session.info()
 
     @rpc("IntegrateFrame")
     def IntegrateFrame(self, request, context):
         t0 = time.perf_counter()
         timings: dict[str, float] = {}
-        prepared = self._prepare(request, context, "")
+        prepared = self.prepare_frame(request, context, "")
         if prepared.duplicate is not None:  # a retry of a processed frame: the first answer again
             return prepared.duplicate
         check_deadline(context, "decode")
         with self.state.limiter.slot(time_remaining(context), cost_bytes=prepared.cost,
                                      what="this frame"):  # one slot: decode, inference, fusion
             result = self._segment_frame(prepared, context, timings)
-            response = self._fuse(prepared, result, context, timings, t0)
-        self._refresh_gauges()
+            response = self.fuse_frame(prepared, result, context, timings, t0)
+        self.refresh_gauges()
         return response
 
     @rpc("IntegrateFrames")
@@ -244,10 +244,10 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         def finish(item) -> None:
             (index, request, prepared, timings, t0), future = item
             try:
-                if future is None:  # a retry of a processed frame (found by _prepare)
+                if future is None:  # a retry of a processed frame (found by prepare_frame)
                     response = prepared.duplicate
                 else:
-                    response = self._fuse(prepared, future.result(), context, timings, t0)
+                    response = self.fuse_frame(prepared, future.result(), context, timings, t0)
             except DOMAIN_ERRORS as exc:
                 raise self._stream_error(exc, index, request, summary) from None
             summary.frames_received += 1
@@ -269,7 +269,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                     t0 = time.perf_counter()
                     timings: dict[str, float] = {}
                     try:
-                        prepared = self._prepare(request, context, f"requests[{index}].")
+                        prepared = self.prepare_frame(request, context, f"requests[{index}].")
                     except DOMAIN_ERRORS as exc:
                         for item in pending.drain():  # the frames before a refused one still count
                             finish(item)
@@ -278,7 +278,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                     if prepared.duplicate is not None:  # a retry of a processed frame: nothing to run
                         pending.submit(tag)
                     else:
-                        pending.submit(tag, self._segment_in_slot, prepared, context, timings, window > 1)
+                        pending.submit(tag, self.segment_frame, prepared, context, timings, window > 1)
                     if pending.full():
                         finish(pending.pop())
             except streams.StreamIdle as exc:  # the frames received before it went quiet still count
@@ -288,7 +288,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
                 raise
             for item in pending.drain():
                 finish(item)
-        self._refresh_gauges()
+        self.refresh_gauges()
         return summary
 
     @staticmethod
@@ -367,7 +367,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         with self._map_slot(context):  # the session's own reservation is taken in sessions.load
             session = sessions.load(request.snapshot_id, self._owner(context), requested,
                                     quota_key=self.state.client_key(context))
-        self._refresh_gauges()
+        self.refresh_gauges()
         return session.info()
 
     @rpc("CloseSession")
@@ -376,7 +376,7 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         cost = 2 * int(session.voxel_map.stats().bytes) if request.save else 0
         with self._map_slot(context, cost, "this snapshot"):  # waits for the session's in-flight frame
             snapshot = self.state.sessions.close(session.session_id, session.owner, save=request.save)
-        self._refresh_gauges()
+        self.refresh_gauges()
         return mapping_pb2.CloseSessionResponse(snapshot_id=snapshot)
 
     @rpc("GetSession")
