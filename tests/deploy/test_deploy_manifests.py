@@ -250,6 +250,16 @@ def test_mapping_snapshots_on_shared_rwx_volume():
     assert _get("PersistentVolumeClaim", claim)["spec"]["accessModes"] == ["ReadWriteMany"]
 
 
+def test_cluster_mapping_pool_runs_in_fleet_mode_and_the_edge_pod_does_not():
+    """Several mapping replicas take sessions over from the shared volume (docs/fleet.md); the
+    single edge pod has nobody to hand over to."""
+    def env(overlay: str) -> dict[str, str]:
+        spec = _get("Deployment", "matmap-mapping", overlay)["spec"]["template"]["spec"]
+        return {e["name"]: e.get("value") for e in spec["containers"][0].get("env", [])}
+    assert env("cluster").get("MATMAP_FLEET") == "true"
+    assert "MATMAP_FLEET" not in env("edge")
+
+
 def test_gateway_routes_sessions_by_consistent_hash_on_the_client_header():
     from matmap.service.auth import SESSION_HEADER  # the header the client library sends
 

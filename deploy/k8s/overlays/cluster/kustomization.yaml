@@ -22,6 +22,14 @@ images:
   - name: envoyproxy/envoy
     newTag: distroless-v1.37.2
 patches:
+  # Fleet mode (docs/fleet.md): the replica a session's requests reach takes it over from the
+  # shared volume (lease with a fencing epoch, write-behind), so scale-out, pod loss and rollouts
+  # never show a robot NOT_FOUND. Needs the ReadWriteMany volume below.
+  - target: {kind: Deployment, name: matmap-mapping}
+    patch: |-
+      - op: add
+        path: /spec/template/spec/containers/0/env/-
+        value: {name: MATMAP_FLEET, value: "true"}
   # The replica a session moves to (scale-out, pod loss, rollout) must read what the old one saved.
   - target: {kind: PersistentVolumeClaim, name: matmap-snapshots}
     patch: |-
