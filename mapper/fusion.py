@@ -138,11 +138,11 @@ class LogCodec:
         np.subtract(rel.max(axis=0), rel, out=rel)   # >= 0: max - l is exact for l <= max
         rel *= np.float32(1.0 / self.log_range)
         np.minimum(rel, _row(1.0, rel.shape[1]), out=rel)  # = clip(rel, 0, 1) for rel >= 0, one pass
-        # cube root via sqrt + table (np.cbrt is ~50x slower than np.sqrt here)
+        # cube root via sqrt + table: np.cbrt is far slower (docs/mapper.md, "uint8 codec")
         np.sqrt(rel, out=rel)
         rel *= np.float32(_ENC_STEPS)
         rel += np.float32(0.5)
-        # np.take: ~7x faster than fancy indexing a table here; int32 indices halve the traffic
+        # np.take beats fancy indexing a table (docs/mapper.md, "uint8 codec"); int32 indices halve the traffic
         return np.take(_ENC_LUT, rel.astype(np.int32))
 
     def decode_cm(self, stored: np.ndarray) -> np.ndarray:
