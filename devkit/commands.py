@@ -34,12 +34,15 @@ def demo(
     seed: int = typer.Option(0, help="Scene seed."),
     server: str = typer.Option(None, help="Use a running server (host:port) instead of starting one."),
     model_dir: str = typer.Option(None, help="Model folder (default: the embedded deploy/models/default)."),
+    rerun: Optional[str] = typer.Option(None, help="live view in rerun (view extra): FILE.rrd to record, "
+                                        "'spawn' (native viewer) or 'web'"),
+    rerun_color: str = typer.Option("material", help="colour the map by 'material' or 'confidence'"),
 ) -> None:
     """The main job end to end: server, synthetic RGB-D sequence, mapping, region answers."""
     from matmap.devkit.demo import run_demo
 
     run_demo(Path(out), frames=frames, width=width, height=height, voxel_size_m=voxel_size, seed=seed,
-             server=server, model_dir=Path(model_dir) if model_dir else None)
+             server=server, model_dir=Path(model_dir) if model_dir else None, rerun=rerun, rerun_color=rerun_color)
 
 
 def segment(

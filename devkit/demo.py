@@ -77,7 +77,8 @@ def _voxel_accuracy(voxels, scene) -> tuple[float, int]:
 
 def run_demo(out_dir: Path, *, frames: int = 24, width: int = 640, height: int = 480,
              voxel_size_m: float = 0.02, seed: int = 0, server: str | None = None,
-             model_dir: Path | None = None, console: Console | None = None) -> DemoResult:
+             model_dir: Path | None = None, console: Console | None = None, rerun: str | None = None,
+             rerun_color: str = "material") -> DemoResult:
     """Run the demo; raises on any failure (the CLI turns that into a non-zero exit)."""
     console = console or Console(width=None if sys.stdout.isatty() else 110)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -91,7 +92,7 @@ def run_demo(out_dir: Path, *, frames: int = 24, width: int = 640, height: int =
         with MatmapClient(server, timeout_s=120) as client:
             client.wait_ready(timeout_s=180)
             _map_scene(client, server, out_dir, result, console, frames=frames, width=width, height=height,
-                       voxel_size_m=voxel_size_m, seed=seed)
+                       voxel_size_m=voxel_size_m, seed=seed, rerun=rerun, rerun_color=rerun_color)
     result.seconds = time.monotonic() - started
     _print_report(console, result)
     (out_dir / "summary.json").write_text(json.dumps(
@@ -100,8 +101,10 @@ def run_demo(out_dir: Path, *, frames: int = 24, width: int = 640, height: int =
 
 
 def _map_scene(client: MatmapClient, server: str, out_dir: Path, result: DemoResult, console: Console, *,
-               frames: int, width: int, height: int, voxel_size_m: float, seed: int) -> None:
-    """Steps 2-6 of the module docstring, through the typed client."""
+               frames: int, width: int, height: int, voxel_size_m: float, seed: int,
+               rerun: str | None = None, rerun_color: str = "material") -> None:
+    """Steps 2-6 of the module docstring, through the typed client; with `rerun` every frame
+    (image, pose, labels), then the map and its region boxes go to a live view (devkit/live_view.py)."""
     info = client.model_info()
     classes = list(info.classes)
     palette = [(c.r, c.g, c.b) for c in info.palette]
@@ -122,6 +125,11 @@ def _map_scene(client: MatmapClient, server: str, out_dir: Path, result: DemoRes
     poses = synthetic.orbit_poses(frames, scene=scene)
     session_id = client.create_session(intrinsics, voxel_size_m=voxel_size_m, min_depth_m=0.1, max_depth_m=8.0,
                                        pose_source="client", name="matmap demo")
+    view = None
+    if rerun:
+        from matmap.devkit.live_view import MapView
+        view = MapView(rerun, classes=classes, palette=palette, recording_name="matmap demo")
+        result.files["rerun"] = rerun
     shown = None
     with Progress(console=console, transient=False) as progress:
         task = progress.add_task("integrating frames", total=len(poses))
@@ -131,6 +139,8 @@ def _map_scene(client: MatmapClient, server: str, out_dir: Path, result: DemoRes
                                            depth_scale=1000.0, return_labels=True, sequence=index,
                                            timestamp_ns=time.time_ns())
             predicted = decode_labels(reply.labels)
+            if view is not None:
+                view.frame(index, frame.rgb, pose, intrinsics, labels=predicted)
             known = frame.labels != IGNORE_INDEX
             result.pixel_accuracy_per_frame.append(float(np.mean(predicted[known] == frame.labels[known])))
             if index == len(poses) // 2:
@@ -152,6 +162,10 @@ def _map_scene(client: MatmapClient, server: str, out_dir: Path, result: DemoRes
 
     voxels = np.load(io.BytesIO(client.export_map(session_id, "voxels_npz")))
     result.voxel_accuracy, result.voxels_compared = _voxel_accuracy(voxels, scene)
+    if view is not None:
+        view.voxel_map(voxels["centers"], voxels["labels"], voxels["confidence"], voxel_size_m, color_by=rerun_color)
+        view.regions(voxels["centers"], voxels["labels"], voxel_size_m)
+        view.close()
     client.export_map(session_id, "points_ply", path=out_dir / "map.ply")
     result.files["map_ply"] = str(out_dir / "map.ply")
 

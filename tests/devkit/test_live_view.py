@@ -160,3 +160,40 @@ def test_view_follows_a_live_session(tmp_path):
     points = cols["/world/map"]["Points3D:positions"]
     assert len(points) == 2 and len(points[-1]) == everything.voxel_count > 0
     assert any(k.startswith("/world/regions/") for k in cols)
+
+
+def test_demo_map_in_the_live_view(tmp_path):
+    """`matmap demo --rerun FILE.rrd` (tiny model, small scene): every demo frame with its pose
+    and labels, the demo's semantic voxel map with class ids, and a region box per material,
+    as many map points as the demo's own voxel export."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "service"))
+    from svc_helpers import make_settings, start_server
+    from svc_tiny_model import build_model_dir
+
+    from matmap.client import MatmapClient
+    from matmap.devkit.demo import run_demo
+
+    server, port = start_server(make_settings(build_model_dir(tmp_path / "model"), tmp_path / "snap"))
+    rrd = tmp_path / "demo.rrd"
+    try:
+        assert server.wait_ready(60), server.state.load_error
+        result = run_demo(tmp_path / "demo", frames=3, width=160, height=120, voxel_size_m=0.05,
+                          server=f"127.0.0.1:{port}", rerun=str(rrd))
+        with MatmapClient(f"127.0.0.1:{port}") as client:
+            classes = list(client.model_info().classes)
+    finally:
+        server.stop()
+    assert result.files["rerun"] == str(rrd)
+    cols = _columns(rrd)
+    assert len(cols["/world/camera"]["Transform3D:translation"]) == 3
+    buffers = cols["/world/camera/image/labels"]["SegmentationImage:buffer"]
+    assert len(buffers) == 3 and len(buffers[0][0]) == 160 * 120
+    (positions,) = cols["/world/map"]["Points3D:positions"]
+    (class_ids,) = cols["/world/map"]["Points3D:class_ids"]
+    assert len(positions) == len(class_ids) > 100
+    regions = {e.split("/")[-1] for e in cols if e.startswith("/world/regions/")}
+    counts = np.bincount(class_ids, minlength=len(classes))
+    assert regions == {classes[c] for c in np.flatnonzero(counts >= 20)}
