@@ -50,6 +50,8 @@ def serve(
     log_json: Optional[bool] = typer.Option(None, "--log-json/--log-text", help="[MATMAP_LOG_JSON; json]"),
     drain_grace_s: Optional[float] = typer.Option(None, help="SIGTERM grace for in-flight calls [MATMAP_DRAIN_GRACE_S; 20]"),
     drain_notice_s: Optional[float] = typer.Option(None, help="SIGTERM: NOT_SERVING but serving this long first [MATMAP_DRAIN_NOTICE_S; 1]"),
+    live_view: Optional[str] = typer.Option(None, help="push every session's frames and map to rerun (view extra): "
+                                            "rerun+http://HOST:9876/proxy or a folder of SESSION.rrd [MATMAP_LIVE_VIEW; off]"),
 ) -> None:
     """Run the gRPC server (flags > MATMAP_* environment > defaults)."""
     from pydantic import ValidationError
@@ -70,7 +72,8 @@ def serve(
             allow_insecure_remote=allow_insecure_remote, max_working_pixels=max_working_pixels,
             max_request_bytes=max_request_bytes, memory_budget_bytes=memory_budget_bytes,
             max_open_streams=max_open_streams, stream_read_timeout_s=stream_read_timeout_s, log_level=log_level,
-            log_json=log_json, drain_grace_s=drain_grace_s, drain_notice_s=drain_notice_s)
+            log_json=log_json, drain_grace_s=drain_grace_s, drain_notice_s=drain_notice_s,
+            live_view=live_view)
     except ValidationError as exc:  # one line: each field and what is wrong with it
         wrong = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']} (got {e.get('input')!r})"
                           for e in exc.errors())

@@ -137,6 +137,12 @@ class Settings(BaseSettings):
     write_behind_s: float = Field(2.0, gt=0, description="... or when its oldest unsaved frame is this old")
     readiness_port: int = Field(0, ge=0, le=65535, description="HTTP GET /readyz on metrics_host: 200 when "
                                 "serving, 503 while loading or draining (balancer health checks); 0 = off")
+    # Live view (service.live_view; needs the `view` extra, rerun-sdk)
+    live_view: Optional[str] = Field(None, description="push every session's frames and map to rerun: a viewer's "
+                                     "gRPC address (rerun+http://HOST:9876/proxy; run `rerun` there) or a folder "
+                                     "for one SESSION.rrd per session; unset = off")
+    live_view_map_every_s: float = Field(2.0, gt=0, description="how often a session's voxel map is sent to the "
+                                         "live view (each send copies the map's arrays)")
     # Operations
     log_level: str = "INFO"
     log_json: bool = True

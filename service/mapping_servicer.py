@@ -180,6 +180,15 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             integrate_stream.echo(request, response)  # frame_id, camera, skip_reason
             response.stats.CopyFrom(session.stats())
             session.ledger.record(sequence, prepared.fingerprint, response)
+            view = self.state.live_view
+            if view is not None:  # Settings.live_view: only enqueued here (service.live_view)
+                k = camera_models.frame_intrinsics(session.config, request.frame.camera) or session.intrinsics
+                view.frame(session.session_id, frame.frames_received, prepared.rgb, frame.camera_to_world, k,
+                           result.labels)
+                if frame.integrated and view.map_due(session.session_id):
+                    voxels = session.voxel_map.voxel_arrays()  # a copy, taken under the session lock
+                    view.voxel_map(session.session_id, voxels.centers, voxels.labels, voxels.confidence,
+                                   session.voxel_map.voxel_size_m)
         if request.return_labels:
             response.labels.CopyFrom(frames.encode_labels(result.labels, request.segment_options.label_encoding))
         response.timings.CopyFrom(stage_timings(timings, t0))
@@ -375,7 +384,15 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
         session = self._session(request.session_id, context)
         cost = 2 * int(session.voxel_map.stats().bytes) if request.save else 0
         with self._map_slot(context, cost, "this snapshot"):  # waits for the session's in-flight frame
+            view = self.state.live_view
+            if view is not None:  # the final map, then the session's recording ends
+                with session.lock:
+                    voxels = session.voxel_map.voxel_arrays()
+                view.voxel_map(session.session_id, voxels.centers, voxels.labels, voxels.confidence,
+                               session.voxel_map.voxel_size_m)
             snapshot = self.state.sessions.close(session.session_id, session.owner, save=request.save)
+            if view is not None:
+                view.close_session(session.session_id)
         self.refresh_gauges()
         return mapping_pb2.CloseSessionResponse(snapshot_id=snapshot)
 

@@ -15,7 +15,7 @@ import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import grpc
 
@@ -48,6 +48,7 @@ class ServiceState:
     map_limiter: Optional[Limiter] = None           # map calls: query, export, save, load, create, close
     quotas: Optional[admission.Quotas] = None       # per-client calls and streams, open streams
     memory: Optional[budgets.MemoryLedger] = None   # set once the model is loaded (capacity after it)
+    live_view: Optional[Any] = None                 # service.live_view.LiveViewPublisher (Settings.live_view)
 
     def client_key(self, context) -> str:
         return admission.client_key(context, self.settings.tokens)

@@ -133,6 +133,9 @@ class MatmapServer:
         self.state = ServiceState(settings=settings, metrics=self.metrics, limiter=self.limiter,
                                   map_limiter=self.map_limiter, quotas=admission.Quotas(settings, self.metrics),
                                   memory=self.memory)
+        if settings.live_view:  # refuse at start, not at the first frame, when rerun-sdk is missing
+            from matmap.service.live_view import _rerun
+            _rerun()
         self._engine_factory = engine_factory or default_engine_factory
         self.health = health.HealthServicer(experimental_non_blocking=True,
                                             experimental_thread_pool=futures.ThreadPoolExecutor(max_workers=2))
@@ -232,6 +235,10 @@ class MatmapServer:
                                            max_voxels=self.settings.default_max_voxels,
                                            max_pixels=self.settings.max_pixels),
             max_tsdf_blocks=self.settings.max_tsdf_blocks, fleet=FleetSettings.from_settings(self.settings))
+        if self.settings.live_view:
+            from matmap.service.live_view import LiveViewPublisher
+            self.state.live_view = LiveViewPublisher(self.settings.live_view, engine.classes, engine.palette,
+                                                     map_every_s=self.settings.live_view_map_every_s)
         self.state.engine = engine
         self.state.ready.set()
         self.metrics.model_ready.set(1)
@@ -319,6 +326,7 @@ class MatmapServer:
                     self.metrics.stop_http()
                 except Exception:  # noqa: BLE001
                     log.exception("metrics server did not stop")
+                self._close_live_view()
                 self.stopped.set()
             log.log(logging.INFO if self.exit_code == 0 else logging.ERROR, "stopped",
                     extra={"fields": {"snapshots": len(self.snapshots), "exit_code": self.exit_code}})
@@ -359,7 +367,15 @@ class MatmapServer:
         if self.state.sessions is not None:
             self.state.sessions.stop()  # fleet agent (its leases expire)
         readiness.stop(getattr(self, "readiness", None))
+        self._close_live_view()
         self.stopped.set()
+
+    def _close_live_view(self) -> None:
+        if self.state.live_view is not None:
+            try:
+                self.state.live_view.close()
+            except Exception:  # noqa: BLE001 - a viewer problem never blocks a shutdown
+                log.exception("live view did not close")
 
 
 def create_server(settings: Settings, *, engine_factory: Optional[EngineFactory] = None) -> tuple[MatmapServer, int]:
