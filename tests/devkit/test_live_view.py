@@ -6,24 +6,17 @@ import numpy as np
 import pytest
 
 rr = pytest.importorskip("rerun", reason="rerun-sdk not installed (pip install '.[view]')")
-from rerun.chunk import RrdReader  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "service"))
+from rrd_read import columns as _columns  # noqa: E402
 
 from matmap.devkit.live_view import MapView, confidence_colors  # noqa: E402
 from matmap.mapper.geometry import Intrinsics  # noqa: E402
 
 CLASSES = ["brick", "wood", "glass"]
 PALETTE = [(200, 40, 40), (150, 100, 50), (40, 160, 220)]
-
-
-def _columns(path) -> dict[str, dict[str, list]]:
-    """entity path -> component column -> values, over every chunk of the recording."""
-    out: dict[str, dict[str, list]] = {}
-    for chunk in RrdReader(path).stream():
-        batch = chunk.to_record_batch()
-        for name in batch.schema.names:
-            if ":" in name and name != "log_time":
-                out.setdefault(chunk.entity_path, {}).setdefault(name, []).extend(batch.column(name).to_pylist())
-    return out
 
 
 def _record(tmp_path, color_by="material"):

@@ -7,22 +7,12 @@ import numpy as np
 import pytest
 
 pytest.importorskip("rerun", reason="rerun-sdk not installed (pip install '.[view]')")
-from rerun.chunk import RrdReader  # noqa: E402
 
+from rrd_read import columns as _columns  # noqa: E402
 from svc_helpers import INTRINSICS, make_settings, start_server, translation, wall_frame  # noqa: E402
 from svc_tiny_model import build_model_dir  # noqa: E402
 
 from matmap.client import MatmapClient  # noqa: E402
-
-
-def _columns(path) -> dict[str, dict[str, list]]:
-    out: dict[str, dict[str, list]] = {}
-    for chunk in RrdReader(path).stream():
-        batch = chunk.to_record_batch()
-        for name in batch.schema.names:
-            if ":" in name and name != "log_time":
-                out.setdefault(chunk.entity_path, {}).setdefault(name, []).extend(batch.column(name).to_pylist())
-    return out
 
 
 def test_every_session_is_pushed_to_its_own_recording(tmp_path):
