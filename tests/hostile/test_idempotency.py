@@ -113,7 +113,7 @@ class _HoldBeforeFusion:
 
     def __init__(self, monkeypatch) -> None:
         self.entered, self.done, self.outcome = threading.Event(), threading.Event(), []
-        segment, fuse = MappingServicer._segment_frame, MappingServicer._fuse
+        segment, fuse = MappingServicer._segment_frame, MappingServicer.fuse_frame
 
         def held_segment(servicer, prepared, context, timings, *, stream=False):
             result = segment(servicer, prepared, context, timings, stream=stream)
@@ -136,7 +136,7 @@ class _HoldBeforeFusion:
                 self.done.set()
 
         monkeypatch.setattr(MappingServicer, "_segment_frame", held_segment)
-        monkeypatch.setattr(MappingServicer, "_fuse", recorded_fuse)
+        monkeypatch.setattr(MappingServicer, "fuse_frame", recorded_fuse)
 
 
 def test_a_cancelled_call_is_not_fused_and_its_retry_is(server, client, monkeypatch):
