@@ -163,8 +163,8 @@ def _map_scene(client: MatmapClient, server: str, out_dir: Path, result: DemoRes
     voxels = np.load(io.BytesIO(client.export_map(session_id, "voxels_npz")))
     result.voxel_accuracy, result.voxels_compared = _voxel_accuracy(voxels, scene)
     if view is not None:
-        view.voxel_map(voxels["centers"], voxels["labels"], voxels["confidence"], voxel_size_m, color_by=rerun_color)
-        view.regions(voxels["centers"], voxels["labels"], voxel_size_m)
+        view.semantic_map(voxels["centers"], voxels["labels"], voxels["confidence"], voxel_size_m,
+                          color_by=rerun_color)
         view.close()
     client.export_map(session_id, "points_ply", path=out_dir / "map.ply")
     result.files["map_ply"] = str(out_dir / "map.ply")

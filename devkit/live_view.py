@@ -40,9 +40,8 @@ def follow(server: str, session_id: str, destination: str, *, token: Optional[st
                         break
                     raise
                 view.rec.set_time("update", sequence=done)
-                view.voxel_map(voxels["centers"], voxels["labels"], voxels["confidence"],
-                               float(voxels["voxel_size_m"]), color_by=color_by)
-                view.regions(voxels["centers"], voxels["labels"], float(voxels["voxel_size_m"]))
+                view.semantic_map(voxels["centers"], voxels["labels"], voxels["confidence"],
+                                  float(voxels["voxel_size_m"]), color_by=color_by)
                 done += 1
                 if not updates or done < updates:
                     time.sleep(every_s)

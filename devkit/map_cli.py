@@ -165,8 +165,8 @@ def _map(console: Console, address: str, token: Optional[str], sequence, count: 
         everything = client.query_box(sid, [-1e4] * 3, [1e4] * 3)
         client.close_session(sid)
     if view is not None:
-        view.voxel_map(voxels["centers"], voxels["labels"], voxels["confidence"], voxel_size_m, color_by=rerun_color)
-        view.regions(voxels["centers"], voxels["labels"], voxel_size_m)
+        view.semantic_map(voxels["centers"], voxels["labels"], voxels["confidence"], voxel_size_m,
+                          color_by=rerun_color)
         view.close()
 
     palette = [(c.r, c.g, c.b) for c in info.palette]

@@ -101,6 +101,13 @@ class MapView:
             raise ValueError(f"color_by must be 'material' or 'confidence', got {color_by!r}")
         self.rec.log("world/map", points)
 
+    def semantic_map(self, centers: np.ndarray, labels: np.ndarray, confidence: np.ndarray, voxel_size_m: float,
+                     *, color_by: str = "material") -> list[str]:
+        """The voxel map and its region boxes (what every view logs at a map update); returns the
+        materials that got a box."""
+        self.voxel_map(centers, labels, confidence, voxel_size_m, color_by=color_by)
+        return self.regions(centers, labels, voxel_size_m)
+
     def regions(self, centers: np.ndarray, labels: np.ndarray, voxel_size_m: float, min_voxels: int = 20) -> list[str]:
         """A box around each material's voxels (those with at least `min_voxels`); returns their names."""
         rr = self.rr
@@ -205,8 +212,6 @@ class LiveViewPublisher:
                     self._view(session_id).frame(index, rgb, pose, intrinsics, labels=labels)
                 elif kind == "map":
                     centers, labels, confidence, voxel_size_m = payload
-                    view = self._view(session_id)
-                    view.voxel_map(centers, labels, confidence, voxel_size_m)
-                    view.regions(centers, labels, voxel_size_m)
+                    self._view(session_id).semantic_map(centers, labels, confidence, voxel_size_m)
             except Exception:  # noqa: BLE001 - a viewer problem never reaches a robot's call
                 log.exception("live view: could not send %s of session %s", kind, session_id)

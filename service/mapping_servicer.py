@@ -165,13 +165,13 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             if duplicate is not None:
                 return duplicate
             _check_active(context)  # a call that is gone is not fused (its retry will be)
+            camera = camera_models.frame_intrinsics(session.config, request.frame.camera)  # None: the default
             with self.state.metrics.time_stage("integration", timings):
                 try:  # the session's mapper.frame_pipeline.FramePipeline: track, keyframe, fuse, TSDF
                     frame = session.pipeline.process(prepared.rgb, prepared.depth_m, result.probs,
                                                      prepared.camera_to_world,
                                                      before_change=lambda: check_deadline(context, "integration"),
-                                                     intrinsics=camera_models.frame_intrinsics(session.config,
-                                                                                               request.frame.camera))
+                                                     intrinsics=camera)
                 except OverBudgetError as exc:
                     raise ResourceExhausted(f"{prepared.prefix}{exc}") from None
             if frame.integrated:
@@ -182,9 +182,8 @@ class MappingServicer(mapping_pb2_grpc.MappingServicer):
             session.ledger.record(sequence, prepared.fingerprint, response)
             view = self.state.live_view
             if view is not None:  # Settings.live_view: only enqueued here (service.live_view)
-                k = camera_models.frame_intrinsics(session.config, request.frame.camera) or session.intrinsics
-                view.frame(session.session_id, frame.frames_received, prepared.rgb, frame.camera_to_world, k,
-                           result.labels)
+                view.frame(session.session_id, frame.frames_received, prepared.rgb, frame.camera_to_world,
+                           camera or session.intrinsics, result.labels)
                 if frame.integrated and view.map_due(session.session_id):
                     voxels = session.voxel_map.voxel_arrays()  # a copy, taken under the session lock
                     view.voxel_map(session.session_id, voxels.centers, voxels.labels, voxels.confidence,
