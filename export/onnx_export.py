@@ -179,13 +179,18 @@ def export_classifier(model: nn.Module, path: str | Path, *, metadata: dict[str,
 
 
 def calibration_metadata(calibration) -> dict[str, str]:
-    """metadata_props of an OutputCalibration: `temperature` and `known_classes` (JSON names;
-    every class when the calibration names none)."""
+    """metadata_props of an OutputCalibration: `temperature`, `known_classes` (JSON names;
+    every class when the calibration names none) and, when it has them, `class_temperatures`
+    (JSON {name: temperature} of the known classes: the divisor of a position predicting it)."""
     from matmap.mapper.classes import MINC_CLASSES
 
     known = calibration.known_classes
     names = list(MINC_CLASSES) if known is None else [MINC_CLASSES[i] for i in known]
-    return {"temperature": f"{calibration.temperature:.6g}", "known_classes": json.dumps(names)}
+    meta = {"temperature": f"{calibration.temperature:.6g}", "known_classes": json.dumps(names)}
+    if calibration.class_temperatures is not None:
+        meta["class_temperatures"] = json.dumps(
+            {n: round(calibration.class_temperatures[MINC_CLASSES.index(n)], 6) for n in names})
+    return meta
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:

@@ -6,6 +6,9 @@
 - `class_validation`: JSON {class: {"accuracy": a, "samples": n, "data": "..."}}: each known
   class's accuracy on the validation splits (absent for classes without validation data).
 - `temperature`: the calibration temperature baked into the graph (1 = uncalibrated).
+- `class_temperatures`: JSON {class: temperature}, optional: a position predicting that class
+  is divided by its own temperature instead (export.models.segmenter.OutputCalibration);
+  `temperature` is then the single temperature fitted before them.
 - `measurement_confidence`: the mapping sessions' default measurement confidence c in
   (0, 1], fitted with the model (export/train/calibrate.py); absent: 1.0.
 
@@ -25,6 +28,7 @@ class ClassKnowledge:
     validation_accuracy: float | None = None   # None: no validation data for this class
     validation_samples: int = 0
     validation_data: str = ""
+    temperature: float | None = None   # this class's own calibration temperature; None: the model's
 
 
 @dataclass(frozen=True)
@@ -71,6 +75,14 @@ def read_knowledge(metadata: dict[str, str], classes: list[str]) -> ModelKnowled
         if unknown:
             raise ValueError(f"model metadata 'known_classes' names classes the model lacks: {unknown}")
     known_set = set(classes if known is None else known)
+    temps = _json(metadata, "class_temperatures", {})
+    if not isinstance(temps, dict) or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0
+            for v in temps.values()):
+        raise ValueError("model metadata 'class_temperatures' must be a JSON object {class: temperature > 0}")
+    if set(temps) - known_set:
+        raise ValueError(f"model metadata 'class_temperatures' names classes the model was not trained on: "
+                         f"{sorted(set(temps) - known_set)}")
     per_class = _json(metadata, "class_validation", {})
     if not isinstance(per_class, dict):
         raise ValueError("model metadata 'class_validation' must be a JSON object")
@@ -78,8 +90,10 @@ def read_knowledge(metadata: dict[str, str], classes: list[str]) -> ModelKnowled
     for name in classes:
         v = per_class.get(name) or {}
         acc = v.get("accuracy")
+        t = temps.get(name)
         rows.append(ClassKnowledge(name, name in known_set, None if acc is None else float(acc),
-                                   int(v.get("samples", 0)), str(v.get("data", ""))))
+                                   int(v.get("samples", 0)), str(v.get("data", "")),
+                                   None if t is None else float(t)))
     return ModelKnowledge(tuple(rows), _unit_float(metadata, "temperature", 1.0),
                           _unit_float(metadata, "measurement_confidence", 1.0, upper_inclusive=1.0),
                           _json(metadata, "validation", {}))

@@ -117,7 +117,8 @@ class SegmentationServicer(segmentation_pb2_grpc.SegmentationServicer):
             execution_providers=engine.providers, class_info=[
                 segmentation_pb2.ClassInfo(name=c.name, trained=c.trained, has_validation=c.validation_accuracy is not None,
                                            validation_accuracy=c.validation_accuracy or 0.0,
-                                           validation_samples=c.validation_samples, validation_data=c.validation_data)
+                                           validation_samples=c.validation_samples, validation_data=c.validation_data,
+                                           temperature=c.temperature or 0.0)
                 for c in engine.knowledge.classes],
             temperature=engine.knowledge.temperature,
             default_measurement_confidence=engine.knowledge.measurement_confidence,

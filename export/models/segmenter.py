@@ -57,6 +57,12 @@ class OutputCalibration(nn.Module):
     `probs` are calibrated and a class the model never saw gets probability 0 (never a
     confident answer). Identity (temperature 1, every class known) until `set` is called.
     Works on [N,C] and [N,C,h,w] logits.
+
+    `class_temperatures` (one per class, optional): each position's logits are divided by the
+    temperature of the class it predicts (its argmax among the known classes) instead of the one
+    scalar: how far to trust an answer depends on which answer it is (class-based temperature
+    scaling, Frenkel & Goldberger 2021). One divisor per position keeps every argmax, so labels
+    and accuracy do not change.
     """
 
     def __init__(self, num_classes: int):
@@ -64,9 +70,11 @@ class OutputCalibration(nn.Module):
         self.num_classes = num_classes
         self.temperature = 1.0
         self.known_classes: tuple[int, ...] | None = None   # None: all
+        self.class_temperatures: tuple[float, ...] | None = None   # None: the scalar for every class
         self.register_buffer("bias", torch.zeros(num_classes), persistent=False)
+        self.register_buffer("inverse_temperatures", torch.ones(num_classes), persistent=False)
 
-    def set(self, temperature: float = 1.0, known_classes=None) -> None:
+    def set(self, temperature: float = 1.0, known_classes=None, class_temperatures=None) -> None:
         if not temperature > 0:
             raise ValueError(f"temperature must be > 0, got {temperature}")
         bias = torch.zeros(self.num_classes)
@@ -79,22 +87,40 @@ class OutputCalibration(nn.Module):
             self.known_classes = tuple(known)
         else:
             self.known_classes = None
+        if class_temperatures is not None:
+            temps = [float(t) for t in class_temperatures]
+            if len(temps) != self.num_classes or not all(t > 0 and math.isfinite(t) for t in temps):
+                raise ValueError(f"class_temperatures must be {self.num_classes} finite values > 0, "
+                                 f"got {class_temperatures}")
+            self.class_temperatures = tuple(temps)
+            self.inverse_temperatures.copy_(1.0 / torch.tensor(temps))
+        else:
+            self.class_temperatures = None
+            self.inverse_temperatures.fill_(1.0)
         self.temperature = float(temperature)
         self.bias.copy_(bias)
 
     @property
     def active(self) -> bool:
-        return self.temperature != 1.0 or self.known_classes is not None
+        return self.temperature != 1.0 or self.known_classes is not None or self.class_temperatures is not None
 
     def config(self) -> dict:
-        return {"temperature": self.temperature,
-                "known_classes": None if self.known_classes is None else list(self.known_classes)}
+        config = {"temperature": self.temperature,
+                  "known_classes": None if self.known_classes is None else list(self.known_classes)}
+        if self.class_temperatures is not None:
+            config["class_temperatures"] = list(self.class_temperatures)
+        return config
 
     def forward(self, logits: torch.Tensor) -> torch.Tensor:
         if not self.active:
             return logits
         shape = (1, -1) + (1,) * (logits.dim() - 2)
-        return logits * (1.0 / self.temperature) + self.bias.view(shape)
+        bias = self.bias.view(shape)
+        if self.class_temperatures is None:
+            return logits * (1.0 / self.temperature) + bias
+        predicted = torch.argmax(logits + bias, dim=1, keepdim=True)        # [N,1,...]
+        inverse = self.inverse_temperatures[predicted]                      # [N,1,...]
+        return logits * inverse + bias
 
 
 def parse_arch(arch: str, backbones: tuple[str, ...] = BACKBONES) -> tuple[str, int]:

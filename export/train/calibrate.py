@@ -11,6 +11,13 @@ scale 5; export/data/image_folders.py), never on the val splits that are reporte
   segmenter, the linear layer for the classifier), chosen on a log grid to minimise the
   negative log-likelihood (Guo et al. 2017) of the segmenter's central-third mean probability
   / the classifier's probability, the two sources weighted equally.
+- The segmenter then gets a temperature per predicted class (OutputCalibration
+  class_temperatures), fitted by coordinate descent on the same NLL from the scalar T. Why:
+  one T could not serve both sources (MINC-2500 wanted T ~0.66, KTH-TIPS ~1.07), and answers of
+  classes that real photos never showed true (stone, foliage: lab classes) are mostly wrong on
+  them. The segmenter's calib set holds each image at SCALE_VIEWS (0.71x, 1x, 1.41x): a robot
+  sees a surface from many distances, and KTH-TIPS's calib scale is its easiest; the one
+  scale alone left the model over-confident on the other scales.
 - Measurement confidence c of the voxel map (mapper/fusion.py: p' = c p + (1 - c) / C,
   floored): each calib image is seen as `views` augmented views (rescale, shift, flip: the
   correlated looks a robot gets of one surface in consecutive frames); their calibrated
@@ -31,8 +38,11 @@ import torch
 from matmap.export.data.image_folders import KthTips, Minc2500Patches
 from matmap.export.data.labels import to_minc_index
 from matmap.export.metrics import expected_calibration_error
+from matmap.mapper.classes import MINC_CLASSES as MINC_NAMES
 
 TEMPERATURES = tuple(float(t) for t in np.geomspace(0.5, 6.0, 37))
+SCALE_VIEWS = (2 ** -0.5, 1.0, 2 ** 0.5)   # the segmenter's calib views of each image (resize factors)
+CLASS_SWEEPS = 2                           # coordinate-descent passes over the classes
 CONFIDENCES = tuple(float(c) for c in np.round(np.linspace(0.05, 1.0, 20), 3))
 FUSION_FLOOR = 1e-3   # the map's default probability floor (mapper.voxel_map.SemanticVoxelMap)
 
@@ -87,34 +97,65 @@ class CalibrationReport:
     fcn_temperature: float          # the same FCN without its CRF (fcn.onnx)
     classifier_temperature: float
     measurement_confidence: float
+    segmenter_class_temperatures: dict = field(default_factory=dict)   # {class name: T} of the known classes
     details: dict = field(default_factory=dict)
 
     def to_json(self) -> str:
         return json.dumps(self.__dict__, indent=1)
 
 
+def _rescaled(rgb: np.ndarray, factor: float) -> np.ndarray:
+    if factor == 1.0:
+        return rgb
+    h, w = rgb.shape[:2]
+    size = (max(8, int(round(w * factor))), max(8, int(round(h * factor))))
+    return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR)
+
+
+def _centre_weights(grid_hw: tuple[int, int], size: tuple[int, int], stride: int) -> np.ndarray:
+    """[h,w] float32 weights with centre_mean(upsample(P)) == sum(weights * P) for any grid P:
+    the bilinear upsampling (upsample_probs) and the central-third mean are both linear, so the
+    weights are the gradient of that mean."""
+    grid = torch.zeros(1, 1, *grid_hw, requires_grad=True)
+    with torch.enable_grad():
+        up = torch.nn.functional.interpolate(grid, scale_factor=float(stride), mode="bilinear",
+                                             align_corners=False)[..., :size[0], :size[1]]
+        _centre_mean(up).sum().backward()
+    return grid.grad[0, 0].numpy().astype(np.float32)
+
+
 class _GridCache:
-    """The segmenter's final grid logits of each image, computed once (T and mask applied later)."""
+    """The segmenter's final grid logits of each image, computed once (T and mask applied later).
+
+    Keeps only the cells that reach the central third ([K,C] logits, [K] weights), so a
+    temperature costs one softmax over them: the class-wise fit evaluates hundreds."""
 
     def __init__(self, segmenter, images: list[np.ndarray]):
         from matmap.export.models.segmenter import pad_input
 
-        self.segmenter = segmenter
         self.items = []
+        stride = segmenter.score_stride()
         with torch.no_grad():
             for rgb in images:
                 x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float()
-                grid = segmenter.grid_scores(pad_input(x, segmenter.pad_multiple))[1]
-                self.items.append((grid, rgb.shape[:2]))
+                grid = segmenter.grid_scores(pad_input(x, segmenter.pad_multiple))[1][0].numpy()
+                weights = _centre_weights(grid.shape[-2:], rgb.shape[:2], stride)
+                keep = weights > 0
+                self.items.append((grid[:, keep].T.astype(np.float32), weights[keep] / weights[keep].sum()))
 
-    def centre_probs(self, temperature: float, bias: torch.Tensor) -> np.ndarray:
-        from matmap.export.models.crf_rnn import upsample_probs
-
-        stride = self.segmenter.score_stride()
-        with torch.no_grad():
-            rows = [_centre_mean(upsample_probs(g / temperature + bias.view(1, -1, 1, 1), size, stride=stride))[0]
-                    for g, size in self.items]
-        return torch.stack(rows).numpy()
+    def centre_probs(self, temperature, bias: torch.Tensor) -> np.ndarray:
+        """[N,C] central-third mean probabilities; temperature: a scalar or [C] per predicted class."""
+        b = bias.numpy().astype(np.float32)
+        temps = np.broadcast_to(np.asarray(temperature, dtype=np.float32), b.shape)
+        rows = []
+        for logits, weights in self.items:
+            # as OutputCalibration: each cell divided by the temperature of the class it predicts
+            z = logits / temps[np.argmax(logits + b, axis=1)][:, None] + b
+            z -= z.max(axis=1, keepdims=True)
+            p = np.exp(z)
+            p /= p.sum(axis=1, keepdims=True)
+            rows.append(weights @ p)
+        return np.stack(rows)
 
 
 def _fit_temperature(prob_fn, labels_by_source: dict[str, np.ndarray]) -> tuple[float, dict]:
@@ -125,6 +166,31 @@ def _fit_temperature(prob_fn, labels_by_source: dict[str, np.ndarray]) -> tuple[
         table[t] = {s: _nll(probs[s], y) for s, y in labels_by_source.items()}
     best = min(table, key=lambda t: np.mean(list(table[t].values())))
     return best, {f"{t:.3f}": v for t, v in table.items()}
+
+
+def _fit_class_temperatures(prob_fn, labels_by_source: dict[str, np.ndarray], start: float,
+                            classes: list[int], num_classes: int) -> tuple[np.ndarray, list[float]]:
+    """Per-predicted-class temperatures [num_classes] by coordinate descent from `start` (each
+    class in turn takes the grid value that lowers the mean-over-sources NLL most, CLASS_SWEEPS
+    passes); returns them and the objective after each pass."""
+    def objective(temps):
+        probs = prob_fn(temps)
+        return float(np.mean([_nll(probs[s], y) for s, y in labels_by_source.items()]))
+
+    temps = np.full(num_classes, float(start))
+    trace = [objective(temps)]
+    for _ in range(CLASS_SWEEPS):
+        for c in classes:
+            best_value, best_t = objective(temps), temps[c]
+            for t in TEMPERATURES:
+                trial = temps.copy()
+                trial[c] = t
+                value = objective(trial)
+                if value < best_value - 1e-6:
+                    best_value, best_t = value, t
+            temps[c] = best_t
+        trace.append(objective(temps))
+    return temps, trace
 
 
 def _augmented_view(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -166,18 +232,28 @@ def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: 
     classifier.eval()
     segmenter.calibration.set(1.0, None)
     classifier.calibration.set(1.0, None)
-    # segmenter
-    caches = {s: _GridCache(segmenter, [rgb for rgb, _ in rows]) for s, rows in data.items()}
-    t_seg, seg_table = _fit_temperature(lambda t: {s: c.centre_probs(t, bias) for s, c in caches.items()}, labels)
-    details = {"calib_images": {s: len(v) for s, v in data.items()}, "segmenter_nll_by_T": seg_table}
+    # segmenter: every calib image at SCALE_VIEWS, a source's views pooled
+    caches = {s: _GridCache(segmenter, [_rescaled(rgb, f) for rgb, _ in rows for f in SCALE_VIEWS])
+              for s, rows in data.items()}
+    view_labels = {s: np.repeat(y, len(SCALE_VIEWS)) for s, y in labels.items()}
+    original = {s: np.arange(len(y)) * len(SCALE_VIEWS) + SCALE_VIEWS.index(1.0) for s, y in labels.items()}
+    t_seg, seg_table = _fit_temperature(lambda t: {s: c.centre_probs(t, bias) for s, c in caches.items()},
+                                        view_labels)
+    class_t, trace = _fit_class_temperatures(lambda t: {s: c.centre_probs(t, bias) for s, c in caches.items()},
+                                             view_labels, t_seg, known, segmenter.num_classes)
+    details = {"calib_images": {s: len(v) for s, v in data.items()}, "segmenter_scale_views": list(SCALE_VIEWS),
+               "segmenter_nll_by_T": seg_table, "segmenter_class_fit_nll": trace,
+               "segmenter_class_temperatures": {MINC_NAMES[c]: float(class_t[c]) for c in known}}
     for s, c in caches.items():
-        for name, t in (("before", 1.0), ("after", t_seg)):
-            p = c.centre_probs(t, bias if name == "after" else torch.zeros_like(bias))
-            details.setdefault("segmenter_calib", {}).setdefault(s, {})[name] = {
-                "nll": _nll(p, labels[s]),
-                "ece": expected_calibration_error(p.max(1), p.argmax(1) == labels[s]),
-                "accuracy": float((p.argmax(1) == labels[s]).mean())}
-    log(f"calibration: segmenter T={t_seg:.3f}; calib {details['segmenter_calib']}")
+        for name, t, b in (("before", 1.0, torch.zeros_like(bias)), ("scalar", t_seg, bias), ("after", class_t, bias)):
+            p_all = c.centre_probs(t, b)
+            for subset, idx in (("views", slice(None)), ("original", original[s])):
+                p, y = p_all[idx], view_labels[s][idx]
+                details.setdefault("segmenter_calib", {}).setdefault(s, {}).setdefault(subset, {})[name] = {
+                    "nll": _nll(p, y), "ece": expected_calibration_error(p.max(1), p.argmax(1) == y),
+                    "accuracy": float((p.argmax(1) == y).mean()), "mean_confidence": float(p.max(1).mean())}
+    log(f"calibration: segmenter T={t_seg:.3f}, per class {details['segmenter_class_temperatures']}; "
+        f"calib {details['segmenter_calib']}")
     crf_t = segmenter.crf_iterations
     segmenter.set_crf_iterations(0)
     try:
@@ -200,7 +276,7 @@ def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: 
     details["classifier_nll_by_T"] = cls_table
     log(f"calibration: classifier T={t_cls:.3f}")
     # measurement confidence from fused augmented views
-    segmenter.calibration.set(t_seg, known)
+    segmenter.calibration.set(t_seg, known, class_temperatures=class_t.tolist())
     rng = np.random.default_rng(seed)
     view_probs, view_labels = [], []
     with torch.no_grad():
@@ -222,4 +298,5 @@ def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: 
     log(f"calibration: measurement confidence {c_best:.3f} (fused {views} views: {conf_table[c_best]}; "
         f"c=1: {conf_table[1.0]})")
     classifier.calibration.set(t_cls, known)
-    return CalibrationReport(known, t_seg, t_fcn, t_cls, c_best, details)
+    return CalibrationReport(known, t_seg, t_fcn, t_cls, c_best, details=details,
+                             segmenter_class_temperatures=details["segmenter_class_temperatures"])

@@ -38,6 +38,89 @@ def test_output_calibration_scales_and_masks():
         cal.set(1.0, known_classes=[9])
 
 
+def test_class_temperatures_divide_by_the_predicted_class_and_keep_every_argmax():
+    from matmap.export.models.segmenter import OutputCalibration
+
+    cal = OutputCalibration(4)
+    cal.set(1.0, known_classes=[0, 1, 2], class_temperatures=[0.5, 4.0, 1.0, 1.0])
+    logits = torch.tensor([[2.0, 1.0, 0.0, 9.0],     # predicts class 0 (3 is unknown): divided by 0.5
+                           [1.0, 2.0, 0.0, 0.0]])    # predicts class 1: divided by 4
+    probs = torch.softmax(cal(logits), dim=1)
+    assert torch.allclose(probs[0, :3], torch.softmax(torch.tensor([4.0, 2.0, 0.0]), dim=0))
+    assert torch.allclose(probs[1, :3], torch.softmax(torch.tensor([0.25, 0.5, 0.0]), dim=0))
+    assert probs[:, 3].max() == 0.0
+    grid = torch.randn(2, 4, 5, 6)
+    assert torch.equal(cal(grid)[:, :3].argmax(1), grid[:, :3].argmax(1))
+    assert cal.config()["class_temperatures"] == [0.5, 4.0, 1.0, 1.0]
+    for bad in ([1.0, 1.0], [1.0, 0.0, 1.0, 1.0], [1.0, float("nan"), 1.0, 1.0]):
+        with pytest.raises(ValueError, match="class_temperatures"):
+            cal.set(1.0, class_temperatures=bad)
+    cal.set(2.0)
+    assert cal.class_temperatures is None and "class_temperatures" not in cal.config()
+
+
+def test_class_temperatures_survive_checkpoint_and_onnx_export(tmp_path):
+    import onnxruntime as ort
+
+    from matmap.export.models import build_classifier, build_segmenter, load_checkpoint, save_checkpoint
+    from matmap.export.onnx_export import export_all, read_metadata
+    from matmap.mapper.classes import MINC_CLASSES
+    from matmap.service.model_knowledge import read_knowledge
+
+    torch.manual_seed(2)
+    seg = build_segmenter(crf_iterations=1, backbone_weights=None, grid_stride=4, window=3)
+    for layer in (seg.head.score16, seg.head.score8):
+        torch.nn.init.normal_(layer.weight, std=0.5)
+    known = [0, 1, 2, 9, 22]
+    temps = [0.6 + 0.1 * i for i in range(23)]
+    seg.calibration.set(0.9, known, class_temperatures=temps)
+    seg.eval()
+    ckpt = save_checkpoint(tmp_path / "c.ckpt", segmenter=seg, classifier=build_classifier(pretrained=False),
+                           training="test")
+    back = load_checkpoint(ckpt).segmenter
+    assert back.calibration.class_temperatures == pytest.approx(temps)
+    export_all(tmp_path / "out", checkpoint=ckpt)
+    meta = read_metadata(tmp_path / "out" / "segmenter.onnx")
+    assert json.loads(meta["class_temperatures"]) == pytest.approx({MINC_CLASSES[i]: temps[i] for i in known})
+    image = np.random.default_rng(4).integers(0, 256, (1, 48, 40, 3), np.uint8)
+    session = ort.InferenceSession(str(tmp_path / "out" / "segmenter.onnx"), providers=["CPUExecutionProvider"])
+    labels, probs = session.run(["labels", "probs"], {"image": image})
+    with torch.no_grad():
+        mine = seg.forward_probs(torch.from_numpy(image).permute(0, 3, 1, 2).float()).numpy()
+    assert np.allclose(probs, mine, atol=1e-4)
+    knowledge = read_knowledge(meta, list(MINC_CLASSES))
+    assert knowledge.classes[MINC_CLASSES.index("wood")].temperature == pytest.approx(temps[22])
+    assert knowledge.classes[MINC_CLASSES.index("sky")].temperature is None
+
+
+def test_model_knowledge_refuses_malformed_class_temperatures():
+    from matmap.mapper.classes import MINC_CLASSES
+    from matmap.service.model_knowledge import read_knowledge
+
+    base = {"known_classes": json.dumps(["brick", "wood"])}
+    for bad in ('{"brick": 0}', '{"brick": "hot"}', '["brick"]', '{"sky": 1.0}', 'nope'):
+        with pytest.raises(ValueError, match="class_temperatures"):
+            read_knowledge({**base, "class_temperatures": bad}, list(MINC_CLASSES))
+
+
+def test_class_temperature_fit_softens_the_class_whose_answers_are_wrong():
+    from matmap.export.train.calibrate import _fit_class_temperatures
+
+    # one source, 3 classes: class-0 answers are right and under-confident, class-1 answers wrong
+    logits = {"a": np.array([[1.0, 0.0, 0.0]] * 40 + [[0.0, 3.0, 0.0]] * 20)}
+    labels = {"a": np.array([0] * 40 + [2] * 10 + [1] * 10)}
+
+    def probs(temps):
+        t = np.asarray(temps)[logits["a"].argmax(1)][:, None]
+        z = logits["a"] / t
+        e = np.exp(z - z.max(1, keepdims=True))
+        return {"a": e / e.sum(1, keepdims=True)}
+
+    temps, trace = _fit_class_temperatures(probs, labels, 1.0, [0, 1, 2], 3)
+    assert temps[0] < 1.0 < temps[1]
+    assert trace[-1] < trace[0]
+
+
 def _randomise_batchnorm(model, seed=0):
     g = torch.Generator().manual_seed(seed)
     for m in model.modules():

@@ -17,7 +17,8 @@ KNOWN = ["brick", "carpet", "metal", "wood"]
 META = {"known_classes": json.dumps(KNOWN), "temperature": "1.75", "measurement_confidence": "0.35",
         "class_validation": json.dumps({"brick": {"accuracy": 0.91, "samples": 125, "data": "minc2500 val"},
                                         "metal": {"accuracy": 0.8, "samples": 18, "data": "kth-tips val"}}),
-        "validation": json.dumps({"minc2500_val": {"accuracy": 0.9, "ece": 0.04}})}
+        "validation": json.dumps({"minc2500_val": {"accuracy": 0.9, "ece": 0.04}}),
+        "class_temperatures": json.dumps({"brick": 0.7, "metal": 2.5})}
 
 
 def test_read_knowledge_defaults_and_values():
@@ -66,6 +67,8 @@ def test_model_info_lists_trained_classes_and_their_validation(knowing_server):
     assert rows["wood"].trained and not rows["wood"].has_validation
     assert not rows["sky"].trained
     assert info.temperature == pytest.approx(1.75)
+    assert rows["brick"].temperature == pytest.approx(0.7) and rows["metal"].temperature == pytest.approx(2.5)
+    assert rows["carpet"].temperature == 0.0   # 0: the model's one temperature applies
     assert info.default_measurement_confidence == pytest.approx(0.35)
     assert json.loads(info.validation_json)["minc2500_val"]["ece"] == 0.04
 

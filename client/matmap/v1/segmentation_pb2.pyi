@@ -126,17 +126,19 @@ class ModelInfo(_message.Message):
     def __init__(self, classes: _Optional[_Iterable[str]] = ..., palette: _Optional[_Iterable[_Union[Color, _Mapping]]] = ..., arch: _Optional[str] = ..., crf_iterations: _Optional[int] = ..., working_width: _Optional[int] = ..., working_height: _Optional[int] = ..., max_pixels: _Optional[int] = ..., training: _Optional[str] = ..., server_version: _Optional[str] = ..., onnxruntime_version: _Optional[str] = ..., model_sha256: _Optional[str] = ..., execution_providers: _Optional[_Iterable[str]] = ..., class_info: _Optional[_Iterable[_Union[ClassInfo, _Mapping]]] = ..., temperature: _Optional[float] = ..., default_measurement_confidence: _Optional[float] = ..., validation_json: _Optional[str] = ..., model: _Optional[_Union[_types_pb2.ModelRef, _Mapping]] = ...) -> None: ...
 
 class ClassInfo(_message.Message):
-    __slots__ = ("name", "trained", "has_validation", "validation_accuracy", "validation_samples", "validation_data")
+    __slots__ = ("name", "trained", "has_validation", "validation_accuracy", "validation_samples", "validation_data", "temperature")
     NAME_FIELD_NUMBER: _ClassVar[int]
     TRAINED_FIELD_NUMBER: _ClassVar[int]
     HAS_VALIDATION_FIELD_NUMBER: _ClassVar[int]
     VALIDATION_ACCURACY_FIELD_NUMBER: _ClassVar[int]
     VALIDATION_SAMPLES_FIELD_NUMBER: _ClassVar[int]
     VALIDATION_DATA_FIELD_NUMBER: _ClassVar[int]
+    TEMPERATURE_FIELD_NUMBER: _ClassVar[int]
     name: str
     trained: bool
     has_validation: bool
     validation_accuracy: float
     validation_samples: int
     validation_data: str
-    def __init__(self, name: _Optional[str] = ..., trained: _Optional[bool] = ..., has_validation: _Optional[bool] = ..., validation_accuracy: _Optional[float] = ..., validation_samples: _Optional[int] = ..., validation_data: _Optional[str] = ...) -> None: ...
+    temperature: float
+    def __init__(self, name: _Optional[str] = ..., trained: _Optional[bool] = ..., has_validation: _Optional[bool] = ..., validation_accuracy: _Optional[float] = ..., validation_samples: _Optional[int] = ..., validation_data: _Optional[str] = ..., temperature: _Optional[float] = ...) -> None: ...
