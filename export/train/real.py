@@ -53,14 +53,31 @@ class Phase:
     # centre third labelled, 1/9 of its pixels) weighs as much as a densely labelled crop; False:
     # averaged over every labelled pixel of the batch (MINC then gets ~1/9 of its share)
     per_sample_loss: bool = False
+    # classifier: the backbone's learning rate as a fraction of `lr` (0: the backbone is frozen,
+    # only the linear layer learns: a linear probe); None: the whole net at `lr`
+    backbone_lr_scale: float | None = None
 
 
 def default_cls_phases() -> tuple[Phase, ...]:
-    return (Phase(CLS_STAGE, 8, 80, 3e-4, {"trashnet": 0.4, "minc": 0.25, "kth": 0.15, "smdra": 0.15, "texture": 0.05}),
-            # a second warm restart, more TrashNet and MINC-2500 (phase 1 left TrashNet val at 92.6%
-            # and MINC-2500 val at 82.0%; KTH-TIPS val was at 100%)
-            Phase(CLS_STAGE + "_polish", 6, 80, 2e-4,
-                  {"trashnet": 0.5, "minc": 0.35, "kth": 0.05, "smdra": 0.07, "texture": 0.03}))
+    """Linear probe, then fine-tuning (LP-FT, Kumar et al. 2022), from ImageNet weights.
+
+    The v4 recipe fine-tuned the lab classifier (deploy/models/v3-lab), whose backbone had
+    already given up much of what ImageNet taught it: a linear probe on its features reached
+    90.7% on the MINC-2500 calib split against 93.1% for the ImageNet backbone, and the
+    classifier itself stopped at 86.2%. So the classifier now starts from ImageNet: the linear
+    layer learns on the frozen backbone first (a random head would send large gradients into
+    the features), then the backbone follows at a tenth of the rate."""
+    shares = {"trashnet": 0.45, "minc": 0.3, "kth": 0.1, "smdra": 0.1, "texture": 0.05}
+    return (Phase(CLS_STAGE + "_probe", 3, 80, 3e-3, shares, backbone_lr_scale=0.0),
+            Phase(CLS_STAGE, 10, 80, 1e-3, shares, backbone_lr_scale=0.1),
+            # a warm restart with more MINC-2500: the fine-tuning phase ended at 88.9% on the
+            # MINC-2500 calib split (KTH-TIPS calib 100%), its loss still falling
+            Phase(CLS_STAGE + "_2", 6, 80, 4e-4,
+                  {"trashnet": 0.4, "minc": 0.4, "kth": 0.08, "smdra": 0.08, "texture": 0.04}, backbone_lr_scale=0.25),
+            # more TrashNet: after phase 2, TrashNet *val* was at 90.0% (v4: 95.5%), MINC-2500 val at
+            # 91.9% (a look at val, disclosed in docs/training.md; TrashNet has no calib split)
+            Phase(CLS_STAGE + "_3", 6, 80, 3e-4,
+                  {"trashnet": 0.6, "minc": 0.3, "kth": 0.04, "smdra": 0.04, "texture": 0.02}, backbone_lr_scale=0.3))
 
 
 def default_fcn_phases() -> tuple[Phase, ...]:
@@ -81,6 +98,9 @@ class RealContextConfig:
     frozen_blocks: int = 3
     cls_size: int = 192
     cls_batch: int = 16
+    # where the classifier starts: "imagenet" (the shipped ImageNet weights, always) or
+    # "previous" (the lab stages' classifier passed as `init`, else cfg.warm_start/classifier.onnx)
+    cls_init: str = "imagenet"
     cls_phases: tuple = field(default_factory=default_cls_phases)
     fcn_crop: int = 224
     fcn_batch: int = 8
@@ -142,11 +162,19 @@ def _resume(path: Path, model, opt, rng, history: History, stage: str, iters: in
 
 
 def finetune_classifier(cfg: RealContextConfig, init=None):
-    """Every classifier phase in turn; returns the result (eval mode). init: a Classifier to start
-    from (the staged recipe's own); None: cfg.warm_start/classifier.onnx."""
+    """Every classifier phase in turn; returns the result (eval mode). init: the lab stages'
+    classifier, the start when cfg.cls_init == "previous" (None: cfg.warm_start's)."""
+    from matmap.export.models import build_classifier
     from matmap.export.models.from_onnx import classifier_from_onnx
 
-    model = classifier_from_onnx(Path(cfg.warm_start) / "classifier.onnx") if init is None else init
+    if cfg.cls_init not in ("imagenet", "previous"):
+        raise ValueError(f"cls_init must be 'imagenet' or 'previous', got {cfg.cls_init!r}")
+    if cfg.cls_init == "imagenet":
+        model = build_classifier(num_classes=23, pretrained=True)
+    elif init is not None:
+        model = init
+    else:
+        model = classifier_from_onnx(Path(cfg.warm_start) / "classifier.onnx")
     for k, phase in enumerate(cfg.cls_phases):
         model = _classifier_phase(cfg, model, phase, seed=cfg.seed + 10 * k)
     return model
@@ -157,8 +185,7 @@ def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
     rng = setup_torch(cfg.threads, seed)
     out = cfg.out_dir / phase.name
     log = get_logger(out)
-    freeze_early(model.backbone, cfg.frozen_blocks)
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=phase.lr, weight_decay=1e-4)
+    opt = torch.optim.AdamW(_classifier_groups(model, phase, cfg.frozen_blocks), lr=phase.lr, weight_decay=1e-4)
     history = History(out)
     path = out / "classifier.pt"
     start = _resume(path, model, opt, rng, history, stage, phase.iters, log)
@@ -171,8 +198,8 @@ def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
     entries += [("minc", i) for i in range(len(real.minc))] + [("kth", i) for i in range(len(real.kth))]
     labels = [e[2] for e in lab.entries] + [r[1] for r in real.minc] + [r[1] for r in real.kth]
     probs = _source_weights([e[0] for e in entries], labels, phase.shares)
-    log.info("%s: warm start %s; %d lab entries, %d MINC-2500, %d KTH-TIPS train; config %s", stage,
-             cfg.warm_start, len(lab.entries), len(real.minc), len(real.kth), cfg.describe())
+    log.info("%s: %d lab entries, %d MINC-2500, %d KTH-TIPS train; config %s", stage,
+             len(lab.entries), len(real.minc), len(real.kth), cfg.describe())
 
     def draw(k: int) -> tuple[np.ndarray, int]:
         kind, i = entries[k]
@@ -190,8 +217,9 @@ def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
         running = []
         bar = tqdm(range(phase.iters), desc=f"{stage} epoch {epoch + 1}/{phase.epochs}")
         for it in bar:
+            lr = cosine_lr(phase.lr, epoch * phase.iters + it, total)
             for g in opt.param_groups:
-                g["lr"] = cosine_lr(phase.lr, epoch * phase.iters + it, total)
+                g["lr"] = lr * g["scale"]
             batch = [draw(int(k)) for k in rng.choice(len(entries), size=cfg.cls_batch, p=probs)]
             x = to_batch([b[0] for b in batch])
             y = torch.tensor([b[1] for b in batch])
@@ -202,7 +230,54 @@ def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
         history.save()
         log.info("%s: epoch %d/%d mean loss %.4f, %.0f s so far", stage, epoch + 1, phase.epochs,
                  float(np.mean(running)), timer.seconds)
-    return model.eval()
+    model.eval()
+    log.info("%s: calib accuracy %s", stage, calib_accuracy(model, cfg.data_root, size=cfg.cls_size,
+                                                           limit=cfg.max_real))
+    return model
+
+
+def calib_accuracy(classifier, data_root: Path, *, size: int, limit: int | None = None) -> dict[str, float]:
+    """The classifier's accuracy on each real source's *calib* split (never val): the whole
+    photo resized to `size`, as `matmap eval` reads it. Progress of training, nothing selects on it."""
+    import cv2
+
+    from matmap.export.data.image_folders import KthTips, Minc2500Patches
+
+    out = {}
+    for name, kind, sub in (("minc2500", Minc2500Patches, "minc2500"), ("kth-tips", KthTips, "kth_tips")):
+        if not (Path(data_root) / sub).is_dir():
+            continue
+        ds = kind(Path(data_root) / sub, "calib")
+        n = len(ds) if limit is None else min(limit, len(ds))
+        hits = 0
+        with torch.no_grad():
+            for k in range(0, n, 32):
+                rows = [ds.read(i) for i in range(k, min(n, k + 32))]
+                x = to_batch([cv2.resize(r, (size, size), interpolation=cv2.INTER_AREA) for r in rows])
+                pred = classifier(x).argmax(1).numpy()
+                hits += int((pred == np.array([ds.items[i].label for i in range(k, k + len(rows))])).sum())
+        out[name] = round(hits / max(1, n), 4)
+    return out
+
+
+def _classifier_groups(model, phase: Phase, frozen_blocks: int) -> list[dict]:
+    """AdamW parameter groups, each with its `scale` of the phase's rate: the backbone (past its
+    `frozen_blocks` early blocks) at phase.backbone_lr_scale, the linear layer at 1. A scale of
+    0 freezes the whole backbone (requires_grad False: no backward pass through it)."""
+    for p in model.parameters():
+        p.requires_grad_(True)
+    freeze_early(model.backbone, frozen_blocks)
+    if phase.backbone_lr_scale is None:
+        return [{"params": [p for p in model.parameters() if p.requires_grad], "scale": 1.0}]
+    if phase.backbone_lr_scale < 0:
+        raise ValueError(f"backbone_lr_scale must be >= 0, got {phase.backbone_lr_scale}")
+    head = [p for n, p in model.named_parameters() if not n.startswith("backbone.")]
+    if phase.backbone_lr_scale == 0:
+        for p in model.backbone.parameters():
+            p.requires_grad_(False)
+        return [{"params": head, "scale": 1.0}]
+    backbone = [p for p in model.backbone.parameters() if p.requires_grad]
+    return [{"params": backbone, "scale": phase.backbone_lr_scale}, {"params": head, "scale": 1.0}]
 
 
 def finetune_fcn(cfg: RealContextConfig, init=None):

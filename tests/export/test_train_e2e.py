@@ -32,7 +32,7 @@ def test_every_stage_leaves_a_checkpoint_log_and_loss_png(run):
     _, _, out, onnx_dir = run
     for name in ("classifier.pt", "fcn32s.pt", "fcn16s.pt", "fcn8s.pt", "crf.pt", "final.ckpt",
                  "train_log.txt", "loss_curves.png", "history.json", "stage_times.json", "calibration.json",
-                 "cls_real/classifier.pt", "cls_real_polish/classifier.pt", "fcn_real/fcn8s.pt",
+                 "cls_real_probe/classifier.pt", "cls_real/classifier.pt", "cls_real_2/classifier.pt", "cls_real_3/classifier.pt", "fcn_real/fcn8s.pt",
                  "fcn_real_2/fcn8s.pt", "crf_real/crf.pt", "cls_real/loss_curves.png", "fcn_real_2/history.json"):
         assert (out / name).is_file(), name
     hist = json.loads((out / "history.json").read_text())
@@ -123,8 +123,9 @@ def test_train_crf_rejects_an_unknown_mode(run):
     assert res.exit_code == 2 and "frozen or joint" in res.output
 
 
-def test_recipe_ships_the_polished_real_context_classifier(run):
-    """final.ckpt's classifier = cls_real_polish/classifier.pt, which differs from the phase before."""
+def test_recipe_ships_the_fine_tuned_real_context_classifier(run):
+    """final.ckpt's classifier = cls_real_3/classifier.pt (the last fine-tuning phase), which differs
+    from the linear probe before it in the backbone too; the probe changed only the linear layer."""
     import torch
 
     from matmap.export.models import load_checkpoint
@@ -132,10 +133,14 @@ def test_recipe_ships_the_polished_real_context_classifier(run):
 
     _, _, out, _ = run
     final = load_checkpoint(out / "final.ckpt").classifier.state_dict()
-    polish = load_classifier(out / "cls_real_polish" / "classifier.pt").state_dict()
-    before = load_classifier(out / "cls_real" / "classifier.pt").state_dict()
+    from matmap.export.models import build_classifier
+
+    polish = load_classifier(out / "cls_real_3" / "classifier.pt").state_dict()
+    before = load_classifier(out / "cls_real_probe" / "classifier.pt").state_dict()
+    imagenet = build_classifier(num_classes=23, pretrained=True).state_dict()
     assert all(torch.equal(v, final[k]) for k, v in polish.items())
-    assert any(not torch.equal(v, before[k]) for k, v in polish.items() if v.is_floating_point())
+    assert any(not torch.equal(v, before[k]) for k, v in polish.items() if k.startswith("backbone."))
+    assert all(torch.equal(v, imagenet[k]) for k, v in before.items() if k.startswith("backbone."))
 
 
 def test_warm_start_runs_only_the_real_context_stage(run, tmp_path):
