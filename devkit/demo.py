@@ -115,9 +115,11 @@ def _map_scene(client: MatmapClient, server: str, out_dir: Path, result: DemoRes
                     "default_measurement_confidence": info.default_measurement_confidence}
     console.print(f"server {server} is SERVING: {info.arch}, CRF-RNN T={info.crf_iterations}, "
                   f"{len(classes)} classes, working size {info.working_width}x{info.working_height}")
+    own = sorted(c.temperature for c in info.class_info if c.temperature > 0)
+    temperature = f"per class {own[0]:g}-{own[-1]:g}" if own else f"{info.temperature:g}"
     console.print(f"the model was trained on {len(trained)} of {len(classes)} classes; never trained (probability 0): "
                   f"{', '.join(c for c in classes if c not in trained) or 'none'}; calibration temperature "
-                  f"{info.temperature:g}, session measurement confidence {info.default_measurement_confidence:g}")
+                  f"{temperature}, session measurement confidence {info.default_measurement_confidence:g}")
 
     scene = synthetic.make_scene(seed=seed)
     intrinsics = Intrinsics(width=width, height=height, fx=525.0 * width / 640, fy=525.0 * height / 480,
