@@ -27,6 +27,7 @@ scale 5; export/data/image_folders.py), never on the val splits that are reporte
 """
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,7 +68,16 @@ def known_classes(data_root: Path) -> list[int]:
     return sorted(known)
 
 
-def _calib_images(data_root: Path, limit: int | None) -> dict[str, list[tuple[np.ndarray, int]]]:
+def classifier_logits(classifier, images: list[np.ndarray], size: int, batch: int = 32) -> torch.Tensor:
+    """Raw logits [N,C] of uint8 RGB photos, each resized to size x size (INTER_AREA, as
+    `matmap eval` reads them)."""
+    with torch.no_grad():
+        return torch.cat([classifier(torch.from_numpy(np.stack(
+            [cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA) for rgb in images[k:k + batch]]
+        )).permute(0, 3, 1, 2).float()) for k in range(0, len(images), batch)])
+
+
+def calib_images(data_root: Path, limit: int | None) -> dict[str, list[tuple[np.ndarray, int]]]:
     out = {}
     for name, kind, sub in (("minc2500", Minc2500Patches, "minc2500"), ("kth-tips", KthTips, "kth_tips")):
         if not (Path(data_root) / sub).is_dir():
@@ -112,10 +122,11 @@ def _rescaled(rgb: np.ndarray, factor: float) -> np.ndarray:
     return cv2.resize(rgb, size, interpolation=cv2.INTER_AREA if factor < 1 else cv2.INTER_LINEAR)
 
 
+@functools.lru_cache(maxsize=64)
 def _centre_weights(grid_hw: tuple[int, int], size: tuple[int, int], stride: int) -> np.ndarray:
     """[h,w] float32 weights with centre_mean(upsample(P)) == sum(weights * P) for any grid P:
     the bilinear upsampling (upsample_probs) and the central-third mean are both linear, so the
-    weights are the gradient of that mean."""
+    weights are the gradient of that mean. Cached: most calib images share a size (read only)."""
     grid = torch.zeros(1, 1, *grid_hw, requires_grad=True)
     with torch.enable_grad():
         up = torch.nn.functional.interpolate(grid, scale_factor=float(stride), mode="bilinear",
@@ -139,7 +150,7 @@ class _GridCache:
             for rgb in images:
                 x = torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None].float()
                 grid = segmenter.grid_scores(pad_input(x, segmenter.pad_multiple))[1][0].numpy()
-                weights = _centre_weights(grid.shape[-2:], rgb.shape[:2], stride)
+                weights = _centre_weights(tuple(grid.shape[-2:]), tuple(rgb.shape[:2]), stride)
                 keep = weights > 0
                 self.items.append((grid[:, keep].T.astype(np.float32), weights[keep] / weights[keep].sum()))
 
@@ -179,9 +190,10 @@ def _fit_class_temperatures(prob_fn, labels_by_source: dict[str, np.ndarray], st
 
     temps = np.full(num_classes, float(start))
     trace = [objective(temps)]
+    current = trace[0]
     for _ in range(CLASS_SWEEPS):
         for c in classes:
-            best_value, best_t = objective(temps), temps[c]
+            best_value, best_t = current, temps[c]
             for t in TEMPERATURES:
                 trial = temps.copy()
                 trial[c] = t
@@ -189,7 +201,8 @@ def _fit_class_temperatures(prob_fn, labels_by_source: dict[str, np.ndarray], st
                 if value < best_value - 1e-6:
                     best_value, best_t = value, t
             temps[c] = best_t
-        trace.append(objective(temps))
+            current = best_value
+        trace.append(current)
     return temps, trace
 
 
@@ -224,7 +237,7 @@ def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: 
               seed: int = 0, classifier_size: int = 192, log=print) -> CalibrationReport:
     """Fit and set (in place) both networks' OutputCalibration; returns what was fitted."""
     known = known_classes(data_root)
-    data = _calib_images(data_root, limit)
+    data = calib_images(data_root, limit)
     labels = {s: np.array([y for _, y in rows]) for s, rows in data.items()}
     bias = torch.full((segmenter.num_classes,), -1e4)
     bias[known] = 0.0
@@ -237,10 +250,9 @@ def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: 
               for s, rows in data.items()}
     view_labels = {s: np.repeat(y, len(SCALE_VIEWS)) for s, y in labels.items()}
     original = {s: np.arange(len(y)) * len(SCALE_VIEWS) + SCALE_VIEWS.index(1.0) for s, y in labels.items()}
-    t_seg, seg_table = _fit_temperature(lambda t: {s: c.centre_probs(t, bias) for s, c in caches.items()},
-                                        view_labels)
-    class_t, trace = _fit_class_temperatures(lambda t: {s: c.centre_probs(t, bias) for s, c in caches.items()},
-                                             view_labels, t_seg, known, segmenter.num_classes)
+    seg_probs = lambda t: {s: c.centre_probs(t, bias) for s, c in caches.items()}  # noqa: E731
+    t_seg, seg_table = _fit_temperature(seg_probs, view_labels)
+    class_t, trace = _fit_class_temperatures(seg_probs, view_labels, t_seg, known, segmenter.num_classes)
     details = {"calib_images": {s: len(v) for s, v in data.items()}, "segmenter_scale_views": list(SCALE_VIEWS),
                "segmenter_nll_by_T": seg_table, "segmenter_class_fit_nll": trace,
                "segmenter_class_temperatures": {MINC_NAMES[c]: float(class_t[c]) for c in known}}
@@ -266,11 +278,7 @@ def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: 
     details["fcn_nll_by_T"] = fcn_table
     log(f"calibration: FCN without CRF T={t_fcn:.3f}")
     # classifier
-    with torch.no_grad():
-        logits = {s: torch.cat([classifier(torch.from_numpy(np.stack(
-            [cv2.resize(rgb, (classifier_size, classifier_size), interpolation=cv2.INTER_AREA)
-             for rgb, _ in rows[k:k + 32]])).permute(0, 3, 1, 2).float()) for k in range(0, len(rows), 32)])
-            for s, rows in data.items()}
+    logits = {s: classifier_logits(classifier, [rgb for rgb, _ in rows], classifier_size) for s, rows in data.items()}
     t_cls, cls_table = _fit_temperature(
         lambda t: {s: torch.softmax(z / t + bias, dim=1).numpy() for s, z in logits.items()}, labels)
     details["classifier_nll_by_T"] = cls_table

@@ -239,24 +239,16 @@ def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
 def calib_accuracy(classifier, data_root: Path, *, size: int, limit: int | None = None) -> dict[str, float]:
     """The classifier's accuracy on each real source's *calib* split (never val): the whole
     photo resized to `size`, as `matmap eval` reads it. Progress of training, nothing selects on it."""
-    import cv2
+    from matmap.export.train.calibrate import calib_images, classifier_logits
 
-    from matmap.export.data.image_folders import KthTips, Minc2500Patches
-
+    try:
+        data = calib_images(Path(data_root), limit)
+    except FileNotFoundError:   # neither source present
+        return {}
     out = {}
-    for name, kind, sub in (("minc2500", Minc2500Patches, "minc2500"), ("kth-tips", KthTips, "kth_tips")):
-        if not (Path(data_root) / sub).is_dir():
-            continue
-        ds = kind(Path(data_root) / sub, "calib")
-        n = len(ds) if limit is None else min(limit, len(ds))
-        hits = 0
-        with torch.no_grad():
-            for k in range(0, n, 32):
-                rows = [ds.read(i) for i in range(k, min(n, k + 32))]
-                x = to_batch([cv2.resize(r, (size, size), interpolation=cv2.INTER_AREA) for r in rows])
-                pred = classifier(x).argmax(1).numpy()
-                hits += int((pred == np.array([ds.items[i].label for i in range(k, k + len(rows))])).sum())
-        out[name] = round(hits / max(1, n), 4)
+    for name, rows in data.items():
+        pred = classifier_logits(classifier, [rgb for rgb, _ in rows], size).argmax(1).numpy()
+        out[name] = round(float((pred == np.array([y for _, y in rows])).mean()), 4)
     return out
 
 
