@@ -8,6 +8,7 @@ resized to `size` x `size`, labels resized back (nearest).
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -90,7 +91,9 @@ def write_frame_panel(model_path: str | Path, rgbd_root: str | Path, out: str | 
     handles = [Patch(facecolor=np.asarray(palette[i]) / 255.0, edgecolor="black", label=model.classes[i])
                for i in sorted(present) if i < len(model.classes)]
     fig.legend(handles=handles, loc="lower center", ncol=min(8, max(1, len(handles))), fontsize=9, frameon=False)
-    fig.suptitle(f"{Path(model_path).name} (T={model.metadata.get('temperature', '1')}) on real RGB-D frames, "
+    own = sorted(json.loads(model.metadata.get("class_temperatures") or "{}").values())
+    temperature = f"T per class {own[0]:g}-{own[-1]:g}" if own else f"T={model.metadata.get('temperature', '1')}"
+    fig.suptitle(f"{Path(model_path).name} ({temperature}) on real RGB-D frames, "
                  f"{size}x{size} working size", fontsize=10)
     fig.tight_layout(rect=(0, 0.05, 1, 0.97))
     out = Path(out)
