@@ -161,19 +161,37 @@ class TrashnetItem:
     label: int  # MINC index
 
 
+# The calib split: inside train/, per class in natural name order, position k with
+# k % CALIB_EVERY == CALIB_OFFSET (the MINC-2500 rule, export/data/image_folders.py).
+CALIB_EVERY, CALIB_OFFSET = 7, 3
+SPLITS = ("train", "train-calib", "calib", "val")
+
+
+def trashnet_split_of(position: int) -> str:
+    """'calib' or 'train-calib' for the file at `position` (0-based, natural name order in its
+    class folder under train/)."""
+    return "calib" if position % CALIB_EVERY == CALIB_OFFSET else "train-calib"
+
+
 class TrashnetDataset:
-    """Image-level labels of one split ('train' or 'val'), MINC-indexed, in sorted order."""
+    """Image-level labels of one split, MINC-indexed, in class then natural name order.
+
+    Splits: 'val' (the source's val/ folder, the reported one); 'train' (the whole train/
+    folder: what the lab stages and the FCN's composite heaps learn from, none of which is
+    scored on TrashNet); 'calib' (every 7th photo of train/, for decisions about the patch
+    classifier) and 'train-calib' (train/ without calib: what the classifier learns from)."""
 
     def __init__(self, root: str | Path, split: str):
         self.root = Path(root)
-        if split not in ("train", "val"):
-            raise ValueError(f"split must be 'train' or 'val', got {split!r}")
-        folder = self.root / split
+        if split not in SPLITS:
+            raise ValueError(f"split must be one of {', '.join(SPLITS)}; got {split!r}")
+        folder = self.root / ("val" if split == "val" else "train")
         if not folder.is_dir():
-            raise FileNotFoundError(f"TrashNet root {self.root}: no {split}/ folder")
+            raise FileNotFoundError(f"TrashNet root {self.root}: no {folder.name}/ folder")
         self.items = [TrashnetItem(p, c, to_minc_index(c))
                       for c in TRASHNET_CLASSES if (folder / c).is_dir()
-                      for p in sorted((folder / c).glob("*.jpg"), key=_natural)]
+                      for k, p in enumerate(sorted((folder / c).glob("*.jpg"), key=_natural))
+                      if split in ("train", "val") or trashnet_split_of(k) == split]
         if not self.items:
             raise FileNotFoundError(f"TrashNet {folder}: no <class>/*.jpg images")
         self._boxes: dict[str, list[VocBox]] | None = None

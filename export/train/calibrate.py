@@ -234,8 +234,13 @@ def fused_posterior(view_probs: np.ndarray, confidence: float, floor: float = FU
 
 
 def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: int | None = None,
-              seed: int = 0, classifier_size: int = 192, log=print) -> CalibrationReport:
-    """Fit and set (in place) both networks' OutputCalibration; returns what was fitted."""
+              seed: int = 0, classifier_size: int = 192, log=print, cache: Path | None = None) -> CalibrationReport:
+    """Fit and set (in place) both networks' OutputCalibration; returns what was fitted.
+
+    cache: a JSON file holding the segmenter's fit (its temperatures and the measurement
+    confidence, most of the time spent here) under a key of the segmenter's weights, the calib
+    files, the options and this module's source; a matching key reuses the fit, so a run that
+    retrains only the classifier does not refit an unchanged segmenter."""
     known = known_classes(data_root)
     data = calib_images(data_root, limit)
     labels = {s: np.array([y for _, y in rows]) for s, rows in data.items()}
@@ -245,6 +250,62 @@ def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: 
     classifier.eval()
     segmenter.calibration.set(1.0, None)
     classifier.calibration.set(1.0, None)
+    key = _segmenter_fit_key(segmenter, data_root, known, limit, views, seed)
+    fit = _read_cached_fit(cache, key, log)
+    if fit is None:
+        fit = _fit_segmenter(segmenter, data, labels, known, bias, views=views, seed=seed, log=log)
+        if cache is not None:
+            Path(cache).write_text(json.dumps({"key": key, "fit": fit}, indent=1))
+    t_seg, class_t, t_fcn, c_best = fit["t_seg"], fit["class_t"], fit["t_fcn"], fit["c_best"]
+    segmenter.calibration.set(t_seg, known, class_temperatures=class_t)
+    segmenter.fcn_calibration = {"temperature": t_fcn, "known_classes": known}
+    details = dict(fit["details"])
+    # classifier
+    logits = {s: classifier_logits(classifier, [rgb for rgb, _ in rows], classifier_size) for s, rows in data.items()}
+    t_cls, cls_table = _fit_temperature(
+        lambda t: {s: torch.softmax(z / t + bias, dim=1).numpy() for s, z in logits.items()}, labels)
+    details["classifier_nll_by_T"] = cls_table
+    log(f"calibration: classifier T={t_cls:.3f}")
+    classifier.calibration.set(t_cls, known)
+    return CalibrationReport(known, t_seg, t_fcn, t_cls, c_best, details=details,
+                             segmenter_class_temperatures=details["segmenter_class_temperatures"])
+
+
+def _segmenter_fit_key(segmenter, data_root: Path, known: list[int], limit, views: int, seed: int) -> str:
+    """sha256 over what the segmenter's fit depends on (weights with calibration reset, CRF
+    iterations, calib file names, options, this module's source)."""
+    import hashlib
+    from matmap.export.data.image_folders import KthTips, Minc2500Patches
+
+    h = hashlib.sha256(Path(__file__).read_bytes())
+    for name, t in sorted(segmenter.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().numpy().tobytes())
+    h.update(json.dumps([segmenter.crf_iterations, known, limit, views, seed]).encode())
+    for kind, sub in ((Minc2500Patches, "minc2500"), (KthTips, "kth_tips")):
+        if (Path(data_root) / sub).is_dir():
+            h.update("\n".join(it.path.name for it in kind(Path(data_root) / sub, "calib").items).encode())
+    return h.hexdigest()
+
+
+def _read_cached_fit(cache: Path | None, key: str, log) -> dict | None:
+    if cache is None or not Path(cache).is_file():
+        return None
+    try:
+        stored = json.loads(Path(cache).read_text())
+    except (OSError, ValueError):
+        log(f"calibration: {cache} unreadable, refitting the segmenter")
+        return None
+    if not isinstance(stored, dict) or stored.get("key") != key or not isinstance(stored.get("fit"), dict):
+        log(f"calibration: {cache} is for another segmenter or calib set, refitting")
+        return None
+    log(f"calibration: segmenter fit reused from {cache} (same weights, calib files and code)")
+    return stored["fit"]
+
+
+def _fit_segmenter(segmenter, data, labels, known, bias, *, views: int, seed: int, log) -> dict:
+    """The segmenter's scalar and per-class temperatures, the FCN-alone temperature and the
+    measurement confidence; leaves the segmenter calibrated. JSON-ready dict."""
     # segmenter: every calib image at SCALE_VIEWS, a source's views pooled
     caches = {s: _GridCache(segmenter, [_rescaled(rgb, f) for rgb, _ in rows for f in SCALE_VIEWS])
               for s, rows in data.items()}
@@ -277,12 +338,6 @@ def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: 
     segmenter.fcn_calibration = {"temperature": t_fcn, "known_classes": known}
     details["fcn_nll_by_T"] = fcn_table
     log(f"calibration: FCN without CRF T={t_fcn:.3f}")
-    # classifier
-    logits = {s: classifier_logits(classifier, [rgb for rgb, _ in rows], classifier_size) for s, rows in data.items()}
-    t_cls, cls_table = _fit_temperature(
-        lambda t: {s: torch.softmax(z / t + bias, dim=1).numpy() for s, z in logits.items()}, labels)
-    details["classifier_nll_by_T"] = cls_table
-    log(f"calibration: classifier T={t_cls:.3f}")
     # measurement confidence from fused augmented views
     segmenter.calibration.set(t_seg, known, class_temperatures=class_t.tolist())
     rng = np.random.default_rng(seed)
@@ -305,6 +360,5 @@ def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: 
     details["fusion_by_confidence"] = {f"{c:.3f}": v for c, v in conf_table.items()}
     log(f"calibration: measurement confidence {c_best:.3f} (fused {views} views: {conf_table[c_best]}; "
         f"c=1: {conf_table[1.0]})")
-    classifier.calibration.set(t_cls, known)
-    return CalibrationReport(known, t_seg, t_fcn, t_cls, c_best, details=details,
-                             segmenter_class_temperatures=details["segmenter_class_temperatures"])
+    return {"t_seg": float(t_seg), "class_t": [float(t) for t in class_t], "t_fcn": float(t_fcn),
+            "c_best": float(c_best), "details": details}

@@ -142,7 +142,8 @@ def run_real(cfg: RecipeConfig, *, classifier_init=None, fcn_init=None, start: s
                            schedules=cfg.schedules, **seg_over)
     segmenter, _, _ = timed("crf_real", lambda: train_stage("crf", scfg, fcn))
     report = timed("calibrate", lambda: calibrate(segmenter, classifier, Path(cfg.data_root),
-                                                  limit=cfg.calibration_limit, seed=cfg.seed, log=log.info))
+                                                  limit=cfg.calibration_limit, seed=cfg.seed, log=log.info,
+                                                  cache=out / "calibration_segmenter.json"))
     (out / "calibration.json").write_text(report.to_json())
     final = out / "final.ckpt"
     start = start or f"the shipped model in {cfg.warm_start}"

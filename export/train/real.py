@@ -77,7 +77,12 @@ def default_cls_phases() -> tuple[Phase, ...]:
             # more TrashNet: after phase 2, TrashNet *val* was at 90.0% (v4: 95.5%), MINC-2500 val at
             # 91.9% (a look at val, disclosed in docs/training.md; TrashNet has no calib split)
             Phase(CLS_STAGE + "_3", 6, 80, 3e-4,
-                  {"trashnet": 0.6, "minc": 0.3, "kth": 0.04, "smdra": 0.04, "texture": 0.02}, backbone_lr_scale=0.3))
+                  {"trashnet": 0.6, "minc": 0.3, "kth": 0.04, "smdra": 0.04, "texture": 0.02}, backbone_lr_scale=0.3),
+            # v5 (phases above) ended at 92.6% on TrashNet val against v4's 95.5%, having seen each
+            # TrashNet photo ~8 times; v4's classifier had seen them through the lab stages too.
+            # More TrashNet epochs, judged on TrashNet's calib split (kept out of training since v6)
+            Phase(CLS_STAGE + "_4", 8, 80, 3e-4,
+                  {"trashnet": 0.65, "minc": 0.25, "kth": 0.04, "smdra": 0.04, "texture": 0.02}, backbone_lr_scale=0.3))
 
 
 def default_fcn_phases() -> tuple[Phase, ...]:
@@ -111,6 +116,9 @@ class RealContextConfig:
     max_smdra: int | None = None
     max_real: int | None = None
     trashnet_per_class: int = 80
+    # the classifier's TrashNet photos: "train-calib" keeps TrashNet's calib split (every 7th
+    # train/ photo) out of training, so decisions about the classifier can be made on it
+    cls_trashnet_split: str = "train-calib"
 
     def describe(self) -> dict:
         return {k: str(v) for k, v in asdict(self).items()}
@@ -192,7 +200,8 @@ def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
     if start >= phase.epochs:
         log.info("%s: already trained (%d epochs), skipping", stage, start)
         return model.eval()
-    lab = ClassifierSamples.build(cfg.data_root, rng, size=cfg.cls_size, max_trashnet=cfg.max_trashnet)
+    lab = ClassifierSamples.build(cfg.data_root, rng, size=cfg.cls_size, max_trashnet=cfg.max_trashnet,
+                                  trashnet_split=cfg.cls_trashnet_split)
     real = RealPhotos.load(cfg.data_root, max_per_source=cfg.max_real)
     entries = [(kind, i) for i, (kind, _, _) in enumerate(lab.entries)]
     entries += [("minc", i) for i in range(len(real.minc))] + [("kth", i) for i in range(len(real.kth))]
@@ -237,14 +246,23 @@ def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
 
 
 def calib_accuracy(classifier, data_root: Path, *, size: int, limit: int | None = None) -> dict[str, float]:
-    """The classifier's accuracy on each real source's *calib* split (never val): the whole
-    photo resized to `size`, as `matmap eval` reads it. Progress of training, nothing selects on it."""
+    """The classifier's accuracy on each source's *calib* split (MINC-2500, KTH-TIPS, TrashNet;
+    never val): the whole photo resized to `size`, as `matmap eval` reads it. Progress of training;
+    recipe decisions are made on these splits, never on val."""
+    from matmap.export.data.trashnet import TrashnetDataset
     from matmap.export.train.calibrate import calib_images, classifier_logits
 
     try:
         data = calib_images(Path(data_root), limit)
     except FileNotFoundError:   # neither source present
-        return {}
+        data = {}
+    try:
+        trash = TrashnetDataset(Path(data_root) / "trashnet", "calib")
+    except FileNotFoundError:   # no TrashNet, or too few photos for a calib split
+        trash = None
+    if trash is not None:
+        idx = range(len(trash)) if limit is None else range(min(limit, len(trash)))
+        data["trashnet"] = [(trash.read(i), trash.items[i].label) for i in idx]
     out = {}
     for name, rows in data.items():
         pred = classifier_logits(classifier, [rgb for rgb, _ in rows], size).argmax(1).numpy()

@@ -223,3 +223,30 @@ def test_per_sample_loss_weighs_a_centre_labelled_patch_like_a_dense_crop():
     pixel_mean = F.cross_entropy(scores, labels, ignore_index=255)
     assert pixel_mean < per_sample_cross_entropy(scores, labels)   # pixel averaging drowns the patch
     assert per_sample_cross_entropy(scores, torch.full((2, 6, 6), 255)) == 0.0
+
+
+def test_segmenter_fit_cache_matches_only_the_same_weights(tmp_path):
+    from matmap.export.train.calibrate import _read_cached_fit, _segmenter_fit_key
+
+    class Net(torch.nn.Module):
+        crf_iterations = 3
+
+        def __init__(self):
+            super().__init__()
+            self.conv = torch.nn.Conv2d(3, 4, 1)
+
+    net, logs = Net(), []
+    key = _segmenter_fit_key(net, tmp_path, [0, 1], None, 4, 0)
+    assert key == _segmenter_fit_key(net, tmp_path, [0, 1], None, 4, 0)
+    cache = tmp_path / "fit.json"
+    cache.write_text(json.dumps({"key": key, "fit": {"t_seg": 0.9}}))
+    assert _read_cached_fit(cache, key, logs.append) == {"t_seg": 0.9}
+    with torch.no_grad():
+        net.conv.weight[0, 0] += 1e-3
+    changed = _segmenter_fit_key(net, tmp_path, [0, 1], None, 4, 0)
+    assert changed != key and _read_cached_fit(cache, changed, logs.append) is None
+    assert _segmenter_fit_key(net, tmp_path, [0, 1], None, 8, 0) != changed      # another option
+    cache.write_text("{not json")
+    assert _read_cached_fit(cache, key, logs.append) is None
+    assert _read_cached_fit(tmp_path / "absent.json", key, logs.append) is None
+    assert "reused" in logs[0] and "another segmenter" in logs[1] and "unreadable" in logs[2]

@@ -25,6 +25,20 @@ def test_labels_are_weak_and_mapped_to_minc(root):
     assert train.read(0).shape == (TRASHNET_H, TRASHNET_W, 3)
 
 
+def test_calib_split_is_every_seventh_train_photo_and_never_trained_on(tmp_path):
+    root = write_trashnet(tmp_path / "trashnet", per_class=8)
+    whole, fit, calib = (TrashnetDataset(root, s) for s in ("train", "train-calib", "calib"))
+    # per class, name order: position 3 of 0..7 is calib
+    assert len(whole) == 48 and len(calib) == 6 and len(fit) == 42
+    assert {it.path for it in fit.items}.isdisjoint({it.path for it in calib.items})
+    assert {it.path for it in fit.items} | {it.path for it in calib.items} == {it.path for it in whole.items}
+    assert sorted(it.source_class for it in calib.items) == sorted(["cardboard", "glass", "metal", "paper",
+                                                                     "plastic", "trash"])
+    assert all(it.path.parent.parent.name == "train" for it in calib.items)
+    with pytest.raises(ValueError, match="split must be one of"):
+        TrashnetDataset(root, "test")
+
+
 def test_box_orientation_is_resolved_against_the_photo(root):
     ds = TrashnetDataset(root, "train")
     for i in range(len(ds)):
@@ -75,4 +89,6 @@ def test_real_trashnet_counts(shared_data):
     val = TrashnetDataset(shared_data / "trashnet", "val")
     assert len(train) == 287 + 354 + 286 + 403 + 347 + 115
     assert len(val) == 46 + 65 + 56 + 83 + 61
+    calib = TrashnetDataset(shared_data / "trashnet", "calib")
+    assert len(calib) == 257 and len(TrashnetDataset(shared_data / "trashnet", "train-calib")) == 1792 - 257
     assert zipfile.is_zipfile(shared_data / "trashnet" / "box_annotations_voc.zip")

@@ -32,7 +32,8 @@ def test_every_stage_leaves_a_checkpoint_log_and_loss_png(run):
     _, _, out, onnx_dir = run
     for name in ("classifier.pt", "fcn32s.pt", "fcn16s.pt", "fcn8s.pt", "crf.pt", "final.ckpt",
                  "train_log.txt", "loss_curves.png", "history.json", "stage_times.json", "calibration.json",
-                 "cls_real_probe/classifier.pt", "cls_real/classifier.pt", "cls_real_2/classifier.pt", "cls_real_3/classifier.pt", "fcn_real/fcn8s.pt",
+                 "cls_real_probe/classifier.pt", "cls_real/classifier.pt", "cls_real_2/classifier.pt", "cls_real_3/classifier.pt", "cls_real_4/classifier.pt",
+                 "fcn_real/fcn8s.pt",
                  "fcn_real_2/fcn8s.pt", "crf_real/crf.pt", "cls_real/loss_curves.png", "fcn_real_2/history.json"):
         assert (out / name).is_file(), name
     hist = json.loads((out / "history.json").read_text())
@@ -51,7 +52,12 @@ def test_rerun_resumes_and_skips_finished_stages(run):
                                       "--threads", "1"])
     assert result.exit_code == 0, result.output
     assert (out / "crf.pt").stat().st_mtime_ns == before
-    assert "already trained" in (out / "train_log.txt").read_text()
+    log = (out / "train_log.txt").read_text()
+    assert "already trained" in log
+    # the segmenter is unchanged, so its calibration fit is read back, not refitted
+    assert "segmenter fit reused" in log
+    first = json.loads((out / "calibration_segmenter.json").read_text())["fit"]
+    assert json.loads((out / "calibration.json").read_text())["segmenter_temperature"] == first["t_seg"]
 
 
 def test_eval_segmenter_json_and_confusion_png(run, tmp_path):
@@ -124,18 +130,19 @@ def test_train_crf_rejects_an_unknown_mode(run):
 
 
 def test_recipe_ships_the_fine_tuned_real_context_classifier(run):
-    """final.ckpt's classifier = cls_real_3/classifier.pt (the last fine-tuning phase), which differs
-    from the linear probe before it in the backbone too; the probe changed only the linear layer."""
+    """final.ckpt's classifier = the last fine-tuning phase's classifier.pt, which differs from the
+    linear probe before it in the backbone too; the probe changed only the linear layer."""
     import torch
 
     from matmap.export.models import load_checkpoint
     from matmap.export.train.classify import load_classifier
+    from matmap.export.train.real import default_cls_phases
 
     _, _, out, _ = run
     final = load_checkpoint(out / "final.ckpt").classifier.state_dict()
     from matmap.export.models import build_classifier
 
-    polish = load_classifier(out / "cls_real_3" / "classifier.pt").state_dict()
+    polish = load_classifier(out / default_cls_phases()[-1].name / "classifier.pt").state_dict()
     before = load_classifier(out / "cls_real_probe" / "classifier.pt").state_dict()
     imagenet = build_classifier(num_classes=23, pretrained=True).state_dict()
     assert all(torch.equal(v, final[k]) for k, v in polish.items())
