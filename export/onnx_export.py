@@ -46,7 +46,7 @@ class ClassifierContract(nn.Module):
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         x = image.permute(0, 3, 1, 2).to(torch.float32)
-        return manual_softmax(self.classifier.calibration(self.classifier(x)), dim=1)
+        return manual_softmax(self.classifier.calibration(self.classifier.predict(x)), dim=1)
 
 
 def contract_metadata(*, arch: str, crf_iterations: int, training: str,
@@ -249,7 +249,8 @@ def export_all(out_dir: str | Path, *, checkpoint: str | Path | None = None, arc
         segmenter.set_crf_iterations(original_t)
         segmenter.calibration.set(**calibration)
     meta = contract_metadata(arch="effnet_lite0_classifier", crf_iterations=0, training=training,
-                             extra=calibration_metadata(classifier.calibration))
+                             extra={**calibration_metadata(classifier.calibration),
+                                    "test_time_flip": "1" if getattr(classifier, "flip_average", False) else "0"})
     written.append(export_classifier(classifier, out_dir / "classifier.onnx", metadata=meta))
     if int8:
         from matmap.export.quantize import calibration_images, quantize_model

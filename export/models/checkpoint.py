@@ -38,7 +38,8 @@ def save_checkpoint(path: str | Path, *, segmenter: Segmenter | None = None, cla
         "segmenter": None if segmenter is None else {"config": segmenter.config(),
                                                       "state_dict": segmenter.state_dict()},
         "classifier": None if classifier is None else {"config": {"num_classes": classifier.num_classes,
-                                                                    "calibration": classifier.calibration.config()},
+                                                                    "calibration": classifier.calibration.config(),
+                                                                    "flip_average": bool(classifier.flip_average)},
                                                         "state_dict": classifier.state_dict()},
         "training": " ".join(training.split()), "classes": classes, "extra": extra or {},
     }
@@ -74,5 +75,6 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         classifier.load_state_dict(payload["classifier"]["state_dict"], strict=True)
         if payload["classifier"]["config"].get("calibration"):
             classifier.calibration.set(**payload["classifier"]["config"]["calibration"])
+        classifier.flip_average = bool(payload["classifier"]["config"].get("flip_average", False))
     return Checkpoint(segmenter, classifier, payload.get("training", ""), payload.get("classes"),
                       payload.get("extra", {}))

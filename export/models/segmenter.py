@@ -327,9 +327,21 @@ class Classifier(nn.Module):
         self.dropout = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
         self.fc = nn.Linear(effnet.STRIDE32_CHANNELS, num_classes)
         self.calibration = OutputCalibration(num_classes)  # applied by the export contract, not in forward
+        # test-time flip: the shipped graph averages the logits of the image and its mirror image
+        # (set by the real-context recipe, kept in checkpoints, `test_time_flip` in the metadata)
+        self.flip_average = False
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Raw logits [N,C] (training loss); calibrated logits: self.calibration(forward(x))."""
         _check_image(x)
         features = self.backbone.forward_features(effnet.normalize_rgb255(x))[2]
         return self.fc(self.dropout(features.mean(dim=(2, 3))))
+
+    def predict(self, x: torch.Tensor) -> torch.Tensor:
+        """The logits the exported graph uses [N,C]: forward(x), or with flip_average the mean of
+        the logits of x and of x mirrored left-right (one batch of 2N, so the graph holds each
+        weight once)."""
+        if not self.flip_average:
+            return self(x)
+        z = self(torch.cat([x, x.flip(-1)], dim=0))
+        return z.reshape(2, -1, z.shape[1]).mean(dim=0)

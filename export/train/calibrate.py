@@ -70,9 +70,9 @@ def known_classes(data_root: Path) -> list[int]:
 
 def classifier_logits(classifier, images: list[np.ndarray], size: int, batch: int = 32) -> torch.Tensor:
     """Raw logits [N,C] of uint8 RGB photos, each resized to size x size (INTER_AREA, as
-    `matmap eval` reads them)."""
+    `matmap eval` reads them), as the exported graph computes them (Classifier.predict)."""
     with torch.no_grad():
-        return torch.cat([classifier(torch.from_numpy(np.stack(
+        return torch.cat([classifier.predict(torch.from_numpy(np.stack(
             [cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA) for rgb in images[k:k + batch]]
         )).permute(0, 3, 1, 2).float()) for k in range(0, len(images), batch)])
 

@@ -250,3 +250,37 @@ def test_segmenter_fit_cache_matches_only_the_same_weights(tmp_path):
     assert _read_cached_fit(cache, key, logs.append) is None
     assert _read_cached_fit(tmp_path / "absent.json", key, logs.append) is None
     assert "reused" in logs[0] and "another segmenter" in logs[1] and "unreadable" in logs[2]
+
+
+def test_test_time_flip_is_in_the_graph_survives_checkpoints_and_recovers_from_onnx(tmp_path):
+    import onnxruntime as ort
+
+    from matmap.export.models import build_classifier, load_checkpoint, save_checkpoint
+    from matmap.export.models.from_onnx import classifier_from_onnx
+    from matmap.export.onnx_export import contract_metadata, export_classifier
+
+    torch.manual_seed(0)
+    clf = build_classifier(pretrained=False)
+    _randomise_batchnorm(clf, 2)
+    torch.nn.init.normal_(clf.fc.weight, std=0.05)
+    clf.eval()
+    image = np.random.default_rng(1).integers(0, 256, (2, 64, 80, 3), np.uint8)
+    x = torch.from_numpy(image).permute(0, 3, 1, 2).float()
+    with torch.no_grad():
+        one_view = clf.predict(x)
+        clf.flip_average = True
+        both = clf.predict(x)
+        assert torch.allclose(both, (clf(x) + clf(x.flip(-1))) / 2, atol=1e-5)
+        assert (clf(x) - clf(x.flip(-1))).abs().max() > 0 and torch.equal(one_view, clf(x))
+    assert load_checkpoint(save_checkpoint(tmp_path / "c.ckpt", classifier=clf)).classifier.flip_average
+    export_classifier(clf, tmp_path / "classifier.onnx",
+                      metadata=contract_metadata(arch="effnet_lite0_classifier", crf_iterations=0, training="t"))
+    session = ort.InferenceSession(str(tmp_path / "classifier.onnx"), providers=["CPUExecutionProvider"])
+    probs = session.run(None, {"image": image})[0]
+    mirrored = session.run(None, {"image": np.ascontiguousarray(image[:, :, ::-1])})[0]
+    assert probs.shape == (2, 23) and np.allclose(probs, mirrored, atol=1e-5)    # a mirror image answers the same
+    assert np.allclose(probs, torch.softmax(both, dim=1).numpy(), atol=1e-5)
+    back = classifier_from_onnx(tmp_path / "classifier.onnx")                     # each weight once in the graph
+    back.flip_average = True
+    with torch.no_grad():
+        assert np.allclose(torch.softmax(back.predict(x), dim=1).numpy(), probs, atol=1e-5)
