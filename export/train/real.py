@@ -56,9 +56,6 @@ class Phase:
     # classifier: the backbone's learning rate as a fraction of `lr` (0: the backbone is frozen,
     # only the linear layer learns: a linear probe); None: the whole net at `lr`
     backbone_lr_scale: float | None = None
-    # classifier: TrashNet crops' side fraction and 90-degree turns (export/data/augment.py)
-    trashnet_scale_range: tuple = (0.8, 1.0)
-    trashnet_turns: bool = False
 
 
 def default_cls_phases() -> tuple[Phase, ...]:
@@ -85,13 +82,7 @@ def default_cls_phases() -> tuple[Phase, ...]:
             # TrashNet photo ~8 times; v4's classifier had seen them through the lab stages too.
             # More TrashNet epochs, judged on TrashNet's calib split (kept out of training since v6)
             Phase(CLS_STAGE + "_4", 8, 80, 3e-4,
-                  {"trashnet": 0.65, "minc": 0.25, "kth": 0.04, "smdra": 0.04, "texture": 0.02}, backbone_lr_scale=0.3),
-            # phase 4 reached 92.5% on TrashNet calib (without `trash`, absent from val) while the
-            # TrashNet train photos were at 99.4%: a generalisation gap, so stronger TrashNet crops
-            # (a side of 55-100% of the photo, 90-degree turns: objects lie any way on the board)
-            Phase(CLS_STAGE + "_5", 8, 80, 3e-4,
-                  {"trashnet": 0.65, "minc": 0.25, "kth": 0.04, "smdra": 0.04, "texture": 0.02}, backbone_lr_scale=0.3,
-                  trashnet_scale_range=(0.55, 1.0), trashnet_turns=True))
+                  {"trashnet": 0.65, "minc": 0.25, "kth": 0.04, "smdra": 0.04, "texture": 0.02}, backbone_lr_scale=0.3))
 
 
 def default_fcn_phases() -> tuple[Phase, ...]:
@@ -128,10 +119,10 @@ class RealContextConfig:
     # the classifier's TrashNet photos: "train-calib" keeps TrashNet's calib split (every 7th
     # train/ photo) out of training, so decisions about the classifier can be made on it
     cls_trashnet_split: str = "train-calib"
-    # the shipped classifier averages its logits over the image and its mirror image
-    # (Classifier.flip_average); on the calib splits after phase 3: TrashNet 91.3% -> 92.5%,
-    # MINC-2500 91.6% -> 92.8%
-    cls_flip_average: bool = True
+    # True: the exported classifier averages its logits over the image and its mirror image
+    # (Classifier.flip_average). Off: after the last phase it changed nothing on the calib
+    # splits (docs/training.md) and it doubles the classifier's cost
+    cls_flip_average: bool = False
 
     def describe(self) -> dict:
         return {k: str(v) for k, v in asdict(self).items()}
@@ -221,7 +212,6 @@ def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
         return model.eval()
     lab = ClassifierSamples.build(cfg.data_root, rng, size=cfg.cls_size, max_trashnet=cfg.max_trashnet,
                                   trashnet_split=cfg.cls_trashnet_split)
-    lab.trashnet_scale_range, lab.trashnet_turns = tuple(phase.trashnet_scale_range), phase.trashnet_turns
     real = RealPhotos.load(cfg.data_root, max_per_source=cfg.max_real)
     entries = [(kind, i) for i, (kind, _, _) in enumerate(lab.entries)]
     entries += [("minc", i) for i in range(len(real.minc))] + [("kth", i) for i in range(len(real.kth))]

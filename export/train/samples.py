@@ -63,9 +63,6 @@ class ClassifierSamples:
     entries: list[tuple[str, object, int]]
     trash_images: list[np.ndarray]
     smdra_images: list[np.ndarray]
-    # TrashNet crops: side fraction of the photo, and whether 90-degree turns are drawn
-    trashnet_scale_range: tuple[float, float] = (0.8, 1.0)
-    trashnet_turns: bool = False
 
     @classmethod
     def build(cls, data_root: Path, rng: np.random.Generator, *, size: int = 192,
@@ -106,8 +103,7 @@ class ClassifierSamples:
     def draw(self, i: int, rng: np.random.Generator) -> tuple[np.ndarray, int]:
         kind, payload, label = self.entries[i]
         if kind == "trashnet":
-            return augment_classification(self.trash_images[payload], rng, size=self.size,
-                                          scale_range=self.trashnet_scale_range, turns=self.trashnet_turns), label
+            return augment_classification(self.trash_images[payload], rng, size=self.size), label
         if kind == "smdra":
             k, y, x = payload
             img = self.smdra_images[k]

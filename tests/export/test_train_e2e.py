@@ -167,7 +167,7 @@ def test_warm_start_runs_only_the_real_context_stage(run, tmp_path):
     known = json.loads(meta["known_classes"])
     assert set(known) >= {"brick", "carpet", "ceramic", "fabric", "metal", "food", "tile"} and "sky" not in known
     assert float(meta["temperature"]) > 0
-    assert read_metadata(export / "classifier.onnx")["test_time_flip"] == "1"   # the recipe's default
+    assert read_metadata(export / "classifier.onnx")["test_time_flip"] == "0"   # off by default (cls_flip_average)
     image = np.random.default_rng(0).integers(0, 256, (1, 64, 64, 3), np.uint8)
     probs = ort.InferenceSession(str(export / "segmenter.onnx"), providers=["CPUExecutionProvider"]).run(
         ["probs"], {"image": image})[0]
