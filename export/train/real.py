@@ -75,14 +75,9 @@ def default_cls_phases() -> tuple[Phase, ...]:
             Phase(CLS_STAGE + "_2", 6, 80, 4e-4,
                   {"trashnet": 0.4, "minc": 0.4, "kth": 0.08, "smdra": 0.08, "texture": 0.04}, backbone_lr_scale=0.25),
             # more TrashNet: after phase 2, TrashNet *val* was at 90.0% (v4: 95.5%), MINC-2500 val at
-            # 91.9% (a look at val, disclosed in docs/training.md; TrashNet has no calib split)
+            # 91.9% (a look at val, disclosed in docs/training.md; v5 had no TrashNet calib split)
             Phase(CLS_STAGE + "_3", 6, 80, 3e-4,
-                  {"trashnet": 0.6, "minc": 0.3, "kth": 0.04, "smdra": 0.04, "texture": 0.02}, backbone_lr_scale=0.3),
-            # v5 (phases above) ended at 92.6% on TrashNet val against v4's 95.5%, having seen each
-            # TrashNet photo ~8 times; v4's classifier had seen them through the lab stages too.
-            # More TrashNet epochs, judged on TrashNet's calib split (kept out of training since v6)
-            Phase(CLS_STAGE + "_4", 8, 80, 3e-4,
-                  {"trashnet": 0.65, "minc": 0.25, "kth": 0.04, "smdra": 0.04, "texture": 0.02}, backbone_lr_scale=0.3))
+                  {"trashnet": 0.6, "minc": 0.3, "kth": 0.04, "smdra": 0.04, "texture": 0.02}, backbone_lr_scale=0.3))
 
 
 def default_fcn_phases() -> tuple[Phase, ...]:
@@ -116,9 +111,10 @@ class RealContextConfig:
     max_smdra: int | None = None
     max_real: int | None = None
     trashnet_per_class: int = 80
-    # the classifier's TrashNet photos: "train-calib" keeps TrashNet's calib split (every 7th
-    # train/ photo) out of training, so decisions about the classifier can be made on it
-    cls_trashnet_split: str = "train-calib"
+    # the classifier's TrashNet photos: "train" (the whole train/ folder, the shipped model) or
+    # "train-calib" (TrashNet's calib split, every 7th train/ photo, kept out, so classifier
+    # decisions can be taken on it; docs/training.md has the trial and why it did not ship)
+    cls_trashnet_split: str = "train"
     # True: the exported classifier averages its logits over the image and its mirror image
     # (Classifier.flip_average). Off: after the last phase it changed nothing on the calib
     # splits (docs/training.md) and it doubles the classifier's cost
@@ -194,8 +190,13 @@ def finetune_classifier(cfg: RealContextConfig, init=None):
     if cfg.cls_flip_average:
         get_logger(cfg.out_dir / cfg.cls_phases[-1].name).info(
             "classifier with test-time flip: calib accuracy %s",
-            calib_accuracy(model, cfg.data_root, size=cfg.cls_size, limit=cfg.max_real))
+            calib_accuracy(model, cfg.data_root, size=cfg.cls_size, limit=cfg.max_real,
+                           trashnet=_trashnet_held_out(cfg)))
     return model
+
+
+def _trashnet_held_out(cfg: RealContextConfig) -> bool:
+    return cfg.cls_trashnet_split == "train-calib"
 
 
 def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
@@ -251,11 +252,12 @@ def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
                  float(np.mean(running)), timer.seconds)
     model.eval()
     log.info("%s: calib accuracy %s", stage, calib_accuracy(model, cfg.data_root, size=cfg.cls_size,
-                                                           limit=cfg.max_real))
+                                                           limit=cfg.max_real, trashnet=_trashnet_held_out(cfg)))
     return model
 
 
-def calib_accuracy(classifier, data_root: Path, *, size: int, limit: int | None = None) -> dict[str, float]:
+def calib_accuracy(classifier, data_root: Path, *, size: int, limit: int | None = None,
+                   trashnet: bool = True) -> dict[str, float]:
     """The classifier's accuracy on each source's *calib* split (MINC-2500, KTH-TIPS, TrashNet;
     never val): the whole photo resized to `size`, as `matmap eval` reads it. Progress of training;
     recipe decisions are made on these splits, never on val."""
@@ -266,8 +268,8 @@ def calib_accuracy(classifier, data_root: Path, *, size: int, limit: int | None 
         data = calib_images(Path(data_root), limit)
     except FileNotFoundError:   # neither source present
         data = {}
-    try:
-        trash = TrashnetDataset(Path(data_root) / "trashnet", "calib")
+    try:   # trashnet False: the classifier trained on those photos (cls_trashnet_split "train")
+        trash = TrashnetDataset(Path(data_root) / "trashnet", "calib") if trashnet else None
     except FileNotFoundError:   # no TrashNet, or too few photos for a calib split
         trash = None
     if trash is not None:

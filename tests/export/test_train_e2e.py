@@ -32,8 +32,7 @@ def test_every_stage_leaves_a_checkpoint_log_and_loss_png(run):
     _, _, out, onnx_dir = run
     for name in ("classifier.pt", "fcn32s.pt", "fcn16s.pt", "fcn8s.pt", "crf.pt", "final.ckpt",
                  "train_log.txt", "loss_curves.png", "history.json", "stage_times.json", "calibration.json",
-                 "cls_real_probe/classifier.pt", "cls_real/classifier.pt", "cls_real_2/classifier.pt", "cls_real_3/classifier.pt", "cls_real_4/classifier.pt",
-                 "fcn_real/fcn8s.pt",
+                 "cls_real_probe/classifier.pt", "cls_real/classifier.pt", "cls_real_2/classifier.pt", "cls_real_3/classifier.pt", "fcn_real/fcn8s.pt",
                  "fcn_real_2/fcn8s.pt", "crf_real/crf.pt", "cls_real/loss_curves.png", "fcn_real_2/history.json"):
         assert (out / name).is_file(), name
     hist = json.loads((out / "history.json").read_text())
