@@ -259,8 +259,8 @@ def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
 def calib_accuracy(classifier, data_root: Path, *, size: int, limit: int | None = None,
                    trashnet: bool = True) -> dict[str, float]:
     """The classifier's accuracy on each source's *calib* split (MINC-2500, KTH-TIPS, TrashNet;
-    never val): the whole photo resized to `size`, as `matmap eval` reads it. Progress of training;
-    recipe decisions are made on these splits, never on val."""
+    never val): the whole photo resized to `size`, as `matmap eval` reads it. Progress of training,
+    and the place for recipe decisions (val is for reporting)."""
     from matmap.export.data.trashnet import TrashnetDataset
     from matmap.export.train.calibrate import calib_images, classifier_logits
 
