@@ -250,7 +250,7 @@ def export_all(out_dir: str | Path, *, checkpoint: str | Path | None = None, arc
         segmenter.calibration.set(**calibration)
     meta = contract_metadata(arch="effnet_lite0_classifier", crf_iterations=0, training=training,
                              extra={**calibration_metadata(classifier.calibration),
-                                    "test_time_flip": "1" if getattr(classifier, "flip_average", False) else "0"})
+                                    "test_time_flip": "1" if classifier.flip_average else "0"})
     written.append(export_classifier(classifier, out_dir / "classifier.onnx", metadata=meta))
     if int8:
         from matmap.export.quantize import calibration_images, quantize_model

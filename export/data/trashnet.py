@@ -178,8 +178,9 @@ class TrashnetDataset:
 
     Splits: 'val' (the source's val/ folder, the reported one); 'train' (the whole train/
     folder: what the lab stages and the FCN's composite heaps learn from, none of which is
-    scored on TrashNet); 'calib' (every 7th photo of train/, for decisions about the patch
-    classifier) and 'train-calib' (train/ without calib: what the classifier learns from)."""
+    scored on TrashNet, and the shipped classifier); 'calib' (every 7th photo of train/, for
+    decisions about the patch classifier) and 'train-calib' (train/ without calib: what the
+    classifier learns from when RealContextConfig.cls_trashnet_split holds calib out)."""
 
     def __init__(self, root: str | Path, split: str):
         self.root = Path(root)

@@ -77,14 +77,18 @@ def classifier_logits(classifier, images: list[np.ndarray], size: int, batch: in
         )).permute(0, 3, 1, 2).float()) for k in range(0, len(images), batch)])
 
 
+def labelled_rows(ds, limit: int | None) -> list[tuple[np.ndarray, int]]:
+    """[(uint8 RGB, MINC label)] of a dataset with `items` (each with a label) and `read(i)`;
+    `limit` items spread evenly over it (None: all)."""
+    idx = range(len(ds)) if limit is None else np.linspace(0, len(ds) - 1, min(limit, len(ds))).astype(int)
+    return [(ds.read(int(i)), ds.items[int(i)].label) for i in idx]
+
+
 def calib_images(data_root: Path, limit: int | None) -> dict[str, list[tuple[np.ndarray, int]]]:
     out = {}
     for name, kind, sub in (("minc2500", Minc2500Patches, "minc2500"), ("kth-tips", KthTips, "kth_tips")):
-        if not (Path(data_root) / sub).is_dir():
-            continue
-        ds = kind(Path(data_root) / sub, "calib")
-        idx = range(len(ds)) if limit is None else np.linspace(0, len(ds) - 1, min(limit, len(ds))).astype(int)
-        out[name] = [(ds.read(int(i)), ds.items[int(i)].label) for i in idx]
+        if (Path(data_root) / sub).is_dir():
+            out[name] = labelled_rows(kind(Path(data_root) / sub, "calib"), limit)
     if not out:
         raise FileNotFoundError(f"calibration: no minc2500/ or kth_tips/ under {data_root}")
     return out
@@ -250,7 +254,7 @@ def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: 
     classifier.eval()
     segmenter.calibration.set(1.0, None)
     classifier.calibration.set(1.0, None)
-    key = _segmenter_fit_key(segmenter, data_root, known, limit, views, seed)
+    key = _segmenter_fit_key(segmenter, data, known, views, seed)
     fit = _read_cached_fit(cache, key, log)
     if fit is None:
         fit = _fit_segmenter(segmenter, data, labels, known, bias, views=views, seed=seed, log=log)
@@ -271,20 +275,23 @@ def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: 
                              segmenter_class_temperatures=details["segmenter_class_temperatures"])
 
 
-def _segmenter_fit_key(segmenter, data_root: Path, known: list[int], limit, views: int, seed: int) -> str:
-    """sha256 over what the segmenter's fit depends on (weights with calibration reset, CRF
-    iterations, calib file names, options, this module's source)."""
+def _segmenter_fit_key(segmenter, data: dict[str, list[tuple[np.ndarray, int]]], known: list[int],
+                       views: int, seed: int) -> str:
+    """sha256 over what the segmenter's fit depends on: its weights (calibration buffers are not
+    in the state dict), CRF iterations, the calib images and labels as read, the options and
+    this module's source."""
     import hashlib
-    from matmap.export.data.image_folders import KthTips, Minc2500Patches
 
     h = hashlib.sha256(Path(__file__).read_bytes())
     for name, t in sorted(segmenter.state_dict().items()):
         h.update(name.encode())
         h.update(t.detach().cpu().contiguous().numpy().tobytes())
-    h.update(json.dumps([segmenter.crf_iterations, known, limit, views, seed]).encode())
-    for kind, sub in ((Minc2500Patches, "minc2500"), (KthTips, "kth_tips")):
-        if (Path(data_root) / sub).is_dir():
-            h.update("\n".join(it.path.name for it in kind(Path(data_root) / sub, "calib").items).encode())
+    h.update(json.dumps([segmenter.crf_iterations, known, views, seed]).encode())
+    for source, rows in sorted(data.items()):
+        h.update(source.encode())
+        for rgb, label in rows:
+            h.update(np.ascontiguousarray(rgb).tobytes())
+            h.update(str(label).encode())
     return h.hexdigest()
 
 

@@ -262,7 +262,7 @@ def calib_accuracy(classifier, data_root: Path, *, size: int, limit: int | None 
     never val): the whole photo resized to `size`, as `matmap eval` reads it. Progress of training,
     and the place for recipe decisions (val is for reporting)."""
     from matmap.export.data.trashnet import TrashnetDataset
-    from matmap.export.train.calibrate import calib_images, classifier_logits
+    from matmap.export.train.calibrate import calib_images, classifier_logits, labelled_rows
 
     try:
         data = calib_images(Path(data_root), limit)
@@ -273,8 +273,7 @@ def calib_accuracy(classifier, data_root: Path, *, size: int, limit: int | None 
     except FileNotFoundError:   # no TrashNet, or too few photos for a calib split
         trash = None
     if trash is not None:
-        idx = range(len(trash)) if limit is None else range(min(limit, len(trash)))
-        data["trashnet"] = [(trash.read(i), trash.items[i].label) for i in idx]
+        data["trashnet"] = labelled_rows(trash, limit)
     out = {}
     for name, rows in data.items():
         pred = classifier_logits(classifier, [rgb for rgb, _ in rows], size).argmax(1).numpy()

@@ -68,8 +68,8 @@ class ClassifierSamples:
     def build(cls, data_root: Path, rng: np.random.Generator, *, size: int = 192,
               smdra_points_per_class: int = 6, texture_entries: int = 120, max_trashnet: int | None = None,
               trashnet_split: str = "train"):
-        """trashnet_split: 'train' (the whole train/ folder, the lab stages) or 'train-calib'
-        (without the calib photos, the real-context classifier)."""
+        """trashnet_split: 'train' (the whole train/ folder) or 'train-calib' (without the calib
+        photos: RealContextConfig.cls_trashnet_split)."""
         trash = TrashnetDataset(data_root / "trashnet", trashnet_split)
         entries: list[tuple[str, object, int]] = []
         trash_images = []

@@ -236,16 +236,19 @@ def test_segmenter_fit_cache_matches_only_the_same_weights(tmp_path):
             self.conv = torch.nn.Conv2d(3, 4, 1)
 
     net, logs = Net(), []
-    key = _segmenter_fit_key(net, tmp_path, [0, 1], None, 4, 0)
-    assert key == _segmenter_fit_key(net, tmp_path, [0, 1], None, 4, 0)
+    data = {"minc2500": [(np.full((4, 4, 3), 7, np.uint8), 1)]}
+    key = _segmenter_fit_key(net, data, [0, 1], 4, 0)
+    assert key == _segmenter_fit_key(net, data, [0, 1], 4, 0)
     cache = tmp_path / "fit.json"
     cache.write_text(json.dumps({"key": key, "fit": {"t_seg": 0.9}}))
     assert _read_cached_fit(cache, key, logs.append) == {"t_seg": 0.9}
     with torch.no_grad():
         net.conv.weight[0, 0] += 1e-3
-    changed = _segmenter_fit_key(net, tmp_path, [0, 1], None, 4, 0)
+    changed = _segmenter_fit_key(net, data, [0, 1], 4, 0)
     assert changed != key and _read_cached_fit(cache, changed, logs.append) is None
-    assert _segmenter_fit_key(net, tmp_path, [0, 1], None, 8, 0) != changed      # another option
+    assert _segmenter_fit_key(net, data, [0, 1], 8, 0) != changed      # another option
+    other_image = {"minc2500": [(np.full((4, 4, 3), 8, np.uint8), 1)]}
+    assert _segmenter_fit_key(net, other_image, [0, 1], 4, 0) != changed  # another calib image
     cache.write_text("{not json")
     assert _read_cached_fit(cache, key, logs.append) is None
     assert _read_cached_fit(tmp_path / "absent.json", key, logs.append) is None
