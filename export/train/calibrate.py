@@ -264,15 +264,29 @@ def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: 
     segmenter.calibration.set(t_seg, known, class_temperatures=class_t)
     segmenter.fcn_calibration = {"temperature": t_fcn, "known_classes": known}
     details = dict(fit["details"])
-    # classifier
-    logits = {s: classifier_logits(classifier, [rgb for rgb, _ in rows], classifier_size) for s, rows in data.items()}
-    t_cls, cls_table = _fit_temperature(
-        lambda t: {s: torch.softmax(z / t + bias, dim=1).numpy() for s, z in logits.items()}, labels)
-    details["classifier_nll_by_T"] = cls_table
-    log(f"calibration: classifier T={t_cls:.3f}")
-    classifier.calibration.set(t_cls, known)
+    t_cls, details["classifier_nll_by_T"] = calibrate_classifier(classifier, data, known, size=classifier_size,
+                                                                 log=log)
     return CalibrationReport(known, t_seg, t_fcn, t_cls, c_best, details=details,
                              segmenter_class_temperatures=details["segmenter_class_temperatures"])
+
+
+def calibrate_classifier(classifier, data: dict[str, list[tuple[np.ndarray, int]]], known: list[int], *,
+                         size: int = 192, log=print) -> tuple[float, dict]:
+    """Fit and set (in place) the classifier's temperature and known-class mask on calib rows
+    (`calib_images`): the T of TEMPERATURES minimising the sources' mean NLL of the classifier's
+    probability at `size` px. Returns (T, {T: {source: NLL}}). On its own: a run that retrains
+    only the classifier."""
+    classifier.eval()
+    classifier.calibration.set(1.0, None)
+    bias = torch.full((classifier.num_classes,), -1e4)
+    bias[known] = 0.0
+    labels = {s: np.array([y for _, y in rows]) for s, rows in data.items()}
+    logits = {s: classifier_logits(classifier, [rgb for rgb, _ in rows], size) for s, rows in data.items()}
+    t_cls, table = _fit_temperature(
+        lambda t: {s: torch.softmax(z / t + bias, dim=1).numpy() for s, z in logits.items()}, labels)
+    log(f"calibration: classifier T={t_cls:.3f}")
+    classifier.calibration.set(t_cls, known)
+    return t_cls, table
 
 
 def _segmenter_fit_key(segmenter, data: dict[str, list[tuple[np.ndarray, int]]], known: list[int],

@@ -56,6 +56,17 @@ class Phase:
     # classifier: the backbone's learning rate as a fraction of `lr` (0: the backbone is frozen,
     # only the linear layer learns: a linear probe); None: the whole net at `lr`
     backbone_lr_scale: float | None = None
+    # classifier: knowledge distillation (Hinton et al. 2015) from the lab classifier
+    # (RealContextConfig.cls_teacher) on the samples of these sources: their loss is
+    # (1 - distill_weight) x cross-entropy with the label + distill_weight x T^2 x KL(teacher || student)
+    # at temperature distill_temperature; other sources keep the label alone
+    distill_sources: tuple = ()
+    distill_weight: float = 0.0
+    distill_temperature: float = 2.0
+    # classifier: these sources' samples are distilled (same weight and temperature) from the
+    # phase's own start, frozen: learning without forgetting (Li & Hoiem 2016), so a phase that
+    # moves the backbone for one source keeps what the others taught
+    retain_sources: tuple = ()
 
 
 def default_cls_phases() -> tuple[Phase, ...]:
@@ -78,6 +89,15 @@ def default_cls_phases() -> tuple[Phase, ...]:
             # 91.9% (a look at val, disclosed in docs/training.md; v5 had no TrashNet calib split)
             Phase(CLS_STAGE + "_3", 6, 80, 3e-4,
                   {"trashnet": 0.6, "minc": 0.3, "kth": 0.04, "smdra": 0.04, "texture": 0.02}, backbone_lr_scale=0.3))
+
+
+def trashnet_distill_phase() -> Phase:
+    """The v7 trial's fifth classifier phase (not in the defaults; docs/training.md): phase 3's
+    shares and rates for 8 x 80 iterations, its TrashNet samples distilled from the lab
+    classifier (deploy/models/v3-lab, 95.5% on TrashNet val) at weight 0.8, temperature 2."""
+    return Phase(CLS_STAGE + "_kd", 8, 80, 3e-4,
+                 {"trashnet": 0.6, "minc": 0.3, "kth": 0.04, "smdra": 0.04, "texture": 0.02}, backbone_lr_scale=0.3,
+                 distill_sources=("trashnet",), distill_weight=0.8, distill_temperature=2.0)
 
 
 def default_fcn_phases() -> tuple[Phase, ...]:
@@ -120,8 +140,37 @@ class RealContextConfig:
     # splits (docs/training.md) and it doubles the classifier's cost
     cls_flip_average: bool = False
 
+    # the teacher of phases that distil: a classifier.onnx; None: the `init` classifier passed to
+    # finetune_classifier (the lab stages'), else cfg.warm_start/classifier.onnx
+    cls_teacher: Path | None = None
+
     def describe(self) -> dict:
         return {k: str(v) for k, v in asdict(self).items()}
+
+
+def distillation_loss(logits: torch.Tensor, labels: torch.Tensor, teacher_logits: torch.Tensor | None,
+                      distilled: torch.Tensor, *, weight: float, temperature: float,
+                      label_smoothing: float = 0.05) -> torch.Tensor:
+    """Batch mean of each sample's loss. logits [N,C] (student), labels [N] int64, distilled [N] bool,
+    teacher_logits [distilled.sum(),C] (the distilled rows, in order; None when none is).
+    A distilled sample: (1 - weight) x CE(label) + weight x T^2 x KL(softmax(t/T) || softmax(s/T));
+    the others: CE(label). T^2 keeps the soft term's gradient on the scale of the hard one."""
+    if not 0.0 <= weight <= 1.0:
+        raise ValueError(f"distill_weight must be in [0, 1], got {weight}")
+    if temperature <= 0:
+        raise ValueError(f"distill_temperature must be > 0, got {temperature}")
+    loss = F.cross_entropy(logits, labels, label_smoothing=label_smoothing, reduction="none")
+    if teacher_logits is None or weight == 0.0 or not bool(distilled.any()):
+        return loss.mean()
+    if teacher_logits.shape != (int(distilled.sum()), logits.shape[1]):
+        raise ValueError(f"teacher logits {tuple(teacher_logits.shape)} for {int(distilled.sum())} distilled rows "
+                         f"of {logits.shape[1]} classes")
+    soft = F.kl_div(F.log_softmax(logits[distilled] / temperature, dim=1),
+                    F.log_softmax(teacher_logits / temperature, dim=1), log_target=True,
+                    reduction="none").sum(1) * temperature ** 2
+    loss = loss.clone()
+    loss[distilled] = (1.0 - weight) * loss[distilled] + weight * soft
+    return loss.mean()
 
 
 def per_sample_cross_entropy(scores: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
@@ -183,9 +232,10 @@ def finetune_classifier(cfg: RealContextConfig, init=None):
         model = init
     else:
         model = classifier_from_onnx(Path(cfg.warm_start) / "classifier.onnx")
+    teacher = _teacher(cfg, init) if any(p.distill_weight > 0 and p.distill_sources for p in cfg.cls_phases) else None
     model.flip_average = False            # training and the per-phase calib accuracy: one view
     for k, phase in enumerate(cfg.cls_phases):
-        model = _classifier_phase(cfg, model, phase, seed=cfg.seed + 10 * k)
+        model = _classifier_phase(cfg, model, phase, seed=cfg.seed + 10 * k, teacher=teacher)
     model.flip_average = cfg.cls_flip_average
     if cfg.cls_flip_average:
         get_logger(cfg.out_dir / cfg.cls_phases[-1].name).info(
@@ -195,11 +245,54 @@ def finetune_classifier(cfg: RealContextConfig, init=None):
     return model
 
 
+def _teacher(cfg: RealContextConfig, init):
+    """The frozen teacher of distilling phases (a copy: eval mode, one view, no gradients)."""
+    from matmap.export.models.from_onnx import classifier_from_onnx
+
+    if cfg.cls_teacher is not None:
+        teacher = classifier_from_onnx(cfg.cls_teacher)
+    elif init is not None:
+        teacher = init
+    elif cfg.warm_start is not None:
+        teacher = classifier_from_onnx(Path(cfg.warm_start) / "classifier.onnx")
+    else:
+        raise ValueError("a classifier phase distils but there is no teacher: set cls_teacher, pass init "
+                         "or set warm_start")
+    teacher = _frozen_copy(teacher)
+    teacher.flip_average = False
+    return teacher
+
+
+def _frozen_copy(model):
+    import copy
+
+    frozen = copy.deepcopy(model).eval()
+    for p in frozen.parameters():
+        p.requires_grad_(False)
+    return frozen
+
+
+def _teacher_logits(x: torch.Tensor, taught: torch.Tensor, kept: torch.Tensor, teacher, own_start) -> torch.Tensor:
+    """[N,C] soft-target logits: the teacher's on `taught` rows, the phase start's on `kept` rows
+    (zeros elsewhere: those rows take the label only)."""
+    with torch.no_grad():
+        rows = []
+        for mask, net in ((taught, teacher), (kept, own_start)):
+            if bool(mask.any()):
+                if net is None:
+                    raise ValueError("a distilling phase has samples to distil but no network to distil them from")
+                rows.append((mask, net(x[mask])))
+        out = torch.zeros(len(x), rows[0][1].shape[1]) if rows else torch.zeros(len(x), 0)
+        for mask, z in rows:
+            out[mask] = z
+    return out
+
+
 def _trashnet_held_out(cfg: RealContextConfig) -> bool:
     return cfg.cls_trashnet_split == "train-calib"
 
 
-def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
+def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int, teacher=None):
     stage = phase.name
     rng = setup_torch(cfg.threads, seed)
     out = cfg.out_dir / phase.name
@@ -207,6 +300,10 @@ def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
     opt = torch.optim.AdamW(_classifier_groups(model, phase, cfg.frozen_blocks), lr=phase.lr, weight_decay=1e-4)
     history = History(out)
     path = out / "classifier.pt"
+    if set(phase.distill_sources) & set(phase.retain_sources):
+        raise ValueError(f"{stage}: sources {sorted(set(phase.distill_sources) & set(phase.retain_sources))} "
+                         "are both distilled from the teacher and retained")
+    own_start = _frozen_copy(model) if phase.retain_sources and phase.distill_weight > 0 else None
     start = _resume(path, model, opt, rng, history, stage, phase.iters, log)
     if start >= phase.epochs:
         log.info("%s: already trained (%d epochs), skipping", stage, start)
@@ -240,10 +337,17 @@ def _classifier_phase(cfg: RealContextConfig, model, phase: Phase, seed: int):
             lr = cosine_lr(phase.lr, epoch * phase.iters + it, total)
             for g in opt.param_groups:
                 g["lr"] = lr * g["scale"]
-            batch = [draw(int(k)) for k in rng.choice(len(entries), size=cfg.cls_batch, p=probs)]
+            picks = [int(k) for k in rng.choice(len(entries), size=cfg.cls_batch, p=probs)]
+            batch = [draw(k) for k in picks]
             x = to_batch([b[0] for b in batch])
             y = torch.tensor([b[1] for b in batch])
-            loss = F.cross_entropy(model(x), y, label_smoothing=0.05)
+            taught = torch.tensor([entries[k][0] in phase.distill_sources for k in picks])
+            kept = torch.tensor([entries[k][0] in phase.retain_sources for k in picks])
+            distilled, teacher_logits = taught | kept, None
+            if phase.distill_weight > 0 and bool(distilled.any()):
+                teacher_logits = _teacher_logits(x, taught, kept, teacher, own_start)[distilled]
+            loss = distillation_loss(model(x), y, teacher_logits, distilled, weight=phase.distill_weight,
+                                     temperature=phase.distill_temperature)
             optimizer_step(opt, loss, running=running, history=history, stage=stage, bar=bar)
         save_checkpoint(path, model=model.state_dict(), optimizer=opt.state_dict(), epoch=epoch + 1,
                         rng=rng.bit_generator.state, config=cfg.describe())
