@@ -94,6 +94,14 @@ def calib_images(data_root: Path, limit: int | None) -> dict[str, list[tuple[np.
     return out
 
 
+def _known_bias(num_classes: int, known: list[int]) -> torch.Tensor:
+    """[C] float32 added to logits while fitting: 0 for known classes, -1e4 for the others (the
+    exported graph's mask)."""
+    bias = torch.full((num_classes,), -1e4)
+    bias[known] = 0.0
+    return bias
+
+
 def _centre_mean(probs: torch.Tensor) -> torch.Tensor:
     """[N,C,H,W] -> [N,C] mean over the central third."""
     h, w = probs.shape[-2:]
@@ -248,8 +256,7 @@ def calibrate(segmenter, classifier, data_root: Path, *, views: int = 4, limit: 
     known = known_classes(data_root)
     data = calib_images(data_root, limit)
     labels = {s: np.array([y for _, y in rows]) for s, rows in data.items()}
-    bias = torch.full((segmenter.num_classes,), -1e4)
-    bias[known] = 0.0
+    bias = _known_bias(segmenter.num_classes, known)
     segmenter.eval()
     classifier.eval()
     segmenter.calibration.set(1.0, None)
@@ -278,8 +285,7 @@ def calibrate_classifier(classifier, data: dict[str, list[tuple[np.ndarray, int]
     only the classifier."""
     classifier.eval()
     classifier.calibration.set(1.0, None)
-    bias = torch.full((classifier.num_classes,), -1e4)
-    bias[known] = 0.0
+    bias = _known_bias(classifier.num_classes, known)
     labels = {s: np.array([y for _, y in rows]) for s, rows in data.items()}
     logits = {s: classifier_logits(classifier, [rgb for rgb, _ in rows], size) for s, rows in data.items()}
     t_cls, table = _fit_temperature(

@@ -272,18 +272,19 @@ def _frozen_copy(model):
     return frozen
 
 
-def _teacher_logits(x: torch.Tensor, taught: torch.Tensor, kept: torch.Tensor, teacher, own_start) -> torch.Tensor:
+def _teacher_logits(x: torch.Tensor, taught: torch.Tensor, kept: torch.Tensor, teacher, own_start):
     """[N,C] soft-target logits: the teacher's on `taught` rows, the phase start's on `kept` rows
-    (zeros elsewhere: those rows take the label only)."""
+    (zeros elsewhere: those rows take the label only); None when no row is either."""
+    out = None
     with torch.no_grad():
-        rows = []
         for mask, net in ((taught, teacher), (kept, own_start)):
-            if bool(mask.any()):
-                if net is None:
-                    raise ValueError("a distilling phase has samples to distil but no network to distil them from")
-                rows.append((mask, net(x[mask])))
-        out = torch.zeros(len(x), rows[0][1].shape[1]) if rows else torch.zeros(len(x), 0)
-        for mask, z in rows:
+            if not bool(mask.any()):
+                continue
+            if net is None:
+                raise ValueError("a distilling phase has samples to distil but no network to distil them from")
+            z = net(x[mask])
+            if out is None:
+                out = z.new_zeros(len(x), z.shape[1])
             out[mask] = z
     return out
 
