@@ -178,6 +178,17 @@ def export_classifier(model: nn.Module, path: str | Path, *, metadata: dict[str,
     return _export(ClassifierContract(model), Path(path), example, ["probs"], axes, metadata)
 
 
+def classifier_metadata(classifier, training: str) -> dict[str, str]:
+    """The contract metadata of a Classifier or a MixtureClassifier (its arch, and its experts'
+    temperatures under `mixture`)."""
+    extra = {**calibration_metadata(classifier.calibration),
+             "test_time_flip": "1" if classifier.flip_average else "0"}
+    if hasattr(classifier, "export_metadata"):
+        extra.update(classifier.export_metadata())
+    return contract_metadata(arch=getattr(classifier, "arch", "effnet_lite0_classifier"), crf_iterations=0,
+                             training=training, extra=extra)
+
+
 def calibration_metadata(calibration) -> dict[str, str]:
     """metadata_props of an OutputCalibration: `temperature`, `known_classes` (JSON names;
     every class when the calibration names none) and, when it has them, `class_temperatures`
@@ -248,10 +259,8 @@ def export_all(out_dir: str | Path, *, checkpoint: str | Path | None = None, arc
     finally:
         segmenter.set_crf_iterations(original_t)
         segmenter.calibration.set(**calibration)
-    meta = contract_metadata(arch="effnet_lite0_classifier", crf_iterations=0, training=training,
-                             extra={**calibration_metadata(classifier.calibration),
-                                    "test_time_flip": "1" if classifier.flip_average else "0"})
-    written.append(export_classifier(classifier, out_dir / "classifier.onnx", metadata=meta))
+    written.append(export_classifier(classifier, out_dir / "classifier.onnx",
+                                     metadata=classifier_metadata(classifier, training)))
     if int8:
         from matmap.export.quantize import calibration_images, quantize_model
 

@@ -42,6 +42,17 @@ def _quick_real(quick: bool) -> dict:
             "fcn_phases": tuple(replace(p, epochs=1, iters=2) for p in default_fcn_phases())}
 
 
+def _quick_expert(quick: bool) -> dict:
+    """ExpertConfig overrides of --quick: three steps of 1 epoch of 2 iterations, tiny images."""
+    if not quick:
+        return {}
+    from matmap.export.train.expert import EXPERT_STEPS
+
+    return {"size": 64, "batch_size": 4, "iters_per_epoch": 2, "max_trashnet": 24, "texture_entries": 6,
+            "smdra_points_per_class": 1,
+            "steps": tuple((name, k + 1, lr, shares) for k, (name, _, lr, shares) in enumerate(EXPERT_STEPS))}
+
+
 def _quick_overrides(quick: bool):
     """Tiny settings for smoke runs and tests (seconds, not minutes)."""
     if not quick:
@@ -154,6 +165,9 @@ def all_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
                     "start the real-context stage from it instead of running the lab stages."),
                 real: bool = typer.Option(True, "--real/--lab-only", help="Run the real-context stage (MINC-2500, "
                                           "KTH-TIPS) and calibration after the lab stages."),
+                mixture: bool = typer.Option(True, "--mixture/--no-mixture", help="Ship the classifier as a "
+                                             "gated mixture with the lab expert (export/train/expert.py); "
+                                             "--no-mixture: the real-context classifier alone (v5)."),
                 seed: int = typer.Option(0), threads: int = typer.Option(2, min=1),
                 quick: bool = typer.Option(False, "--quick", help="Tiny smoke run (seconds).")):
     """The whole recipe: classify -> fcn32s -> fcn16s -> fcn8s -> (crf) -> real context -> crf -> calibrate
@@ -174,6 +188,7 @@ def all_command(data: Path = typer.Option(..., help=DATA_HELP), out: Path = type
                                  final_classifier_epochs=final_classifier_epochs,
                                  polish_classifier_epochs=polish_classifier_epochs, real=real,
                                  warm_start=warm_start, real_overrides=_quick_real(quick),
+                                 lab_expert=mixture, expert_overrides=_quick_expert(quick),
                                  calibration_limit=6 if quick else None))
     typer.echo(str(final))
     if export_dir is not None:

@@ -3,7 +3,8 @@
 A checkpoint is one `torch.save` dict:
   {"format": "matmap-checkpoint/1",
    "segmenter": {"config": Segmenter.config(), "state_dict": ...} | None,
-   "classifier": {"config": {"num_classes": C}, "state_dict": ...} | None,
+   "classifier": {"config": {"num_classes": C, ...}, "state_dict": ...} | None
+                 (config {"kind": "mixture", ...}: export/models/mixture.py's two experts and gate),
    "training": "one line on data and recipe", "classes": [names], "extra": {...}}
 """
 from __future__ import annotations
@@ -37,9 +38,7 @@ def save_checkpoint(path: str | Path, *, segmenter: Segmenter | None = None, cla
         "format": FORMAT,
         "segmenter": None if segmenter is None else {"config": segmenter.config(),
                                                       "state_dict": segmenter.state_dict()},
-        "classifier": None if classifier is None else {"config": {"num_classes": classifier.num_classes,
-                                                                    "calibration": classifier.calibration.config(),
-                                                                    "flip_average": bool(classifier.flip_average)},
+        "classifier": None if classifier is None else {"config": _classifier_config(classifier),
                                                         "state_dict": classifier.state_dict()},
         "training": " ".join(training.split()), "classes": classes, "extra": extra or {},
     }
@@ -47,6 +46,14 @@ def save_checkpoint(path: str | Path, *, segmenter: Segmenter | None = None, cla
     torch.save(payload, tmp)
     tmp.replace(path)  # never leave a half-written checkpoint
     return path
+
+
+def _classifier_config(classifier) -> dict:
+    """A Classifier's constructor arguments and calibration; a MixtureClassifier's own config()."""
+    if getattr(classifier, "arch", None) == "effnet_lite0_mixture_classifier":
+        return classifier.config()
+    return {"num_classes": classifier.num_classes, "calibration": classifier.calibration.config(),
+            "flip_average": bool(classifier.flip_average)}
 
 
 def load_checkpoint(path: str | Path) -> Checkpoint:
@@ -70,7 +77,11 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
         if calibration:
             segmenter.calibration.set(**calibration)
         segmenter.fcn_calibration = fcn_calibration
-    if payload.get("classifier"):
+    if payload.get("classifier") and payload["classifier"]["config"].get("kind") == "mixture":
+        from matmap.export.models.mixture import build_mixture
+
+        classifier = build_mixture(payload["classifier"]["config"], payload["classifier"]["state_dict"])
+    elif payload.get("classifier"):
         classifier = build_classifier(num_classes=payload["classifier"]["config"]["num_classes"], pretrained=False)
         classifier.load_state_dict(payload["classifier"]["state_dict"], strict=True)
         if payload["classifier"]["config"].get("calibration"):

@@ -48,8 +48,9 @@ CONFIDENCES = tuple(float(c) for c in np.round(np.linspace(0.05, 1.0, 20), 3))
 FUSION_FLOOR = 1e-3   # the map's default probability floor (mapper.voxel_map.SemanticVoxelMap)
 
 
-def known_classes(data_root: Path) -> list[int]:
-    """MINC indices with training examples in any source under data_root (sorted)."""
+def known_classes(data_root: Path, *, real: bool = True) -> list[int]:
+    """MINC indices with training examples in any source under data_root (sorted); real=False:
+    the lab sources only (TrashNet, SMDRA, textures, floor: the mixture's lab expert)."""
     from matmap.export.data.smdra import SmdraDataset
     from matmap.export.data.textures import TEXTURES
     from matmap.export.data.trashnet import TrashnetDataset
@@ -62,7 +63,7 @@ def known_classes(data_root: Path) -> list[int]:
         ds = SmdraDataset(root / "smdra", "train", read_depth=False)
         for rec in ds.records:
             known |= {to_minc_index(a["category"]) for a in rec.get("annotations", [])}
-    for kind, sub in ((Minc2500Patches, "minc2500"), (KthTips, "kth_tips")):
+    for kind, sub in ((Minc2500Patches, "minc2500"), (KthTips, "kth_tips")) if real else ():
         if (root / sub).is_dir():
             known |= {it.label for it in kind(root / sub, "train").items}
     return sorted(known)

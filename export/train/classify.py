@@ -38,6 +38,7 @@ class ClassifierConfig:
     threads: int = 2
     pretrained: bool = True
     max_trashnet: int | None = None   # tests use a handful
+    trashnet_split: str = "train"     # or "train-calib": TrashNet's calib photos held out (the mixture's expert)
     smdra_points_per_class: int = 6
     texture_entries: int = 120
     # share of each batch per source (class-balanced inside a source): TrashNet objects,
@@ -103,7 +104,7 @@ def train_classifier(cfg: ClassifierConfig):
 
     data = ClassifierSamples.build(cfg.data_root, rng, size=cfg.size, max_trashnet=cfg.max_trashnet,
                                    smdra_points_per_class=cfg.smdra_points_per_class,
-                                   texture_entries=cfg.texture_entries)
+                                   texture_entries=cfg.texture_entries, trashnet_split=cfg.trashnet_split)
     counts = {int(c): int(n) for c, n in zip(*np.unique(data.labels, return_counts=True))}
     log.info(stage + ": %d entries, per MINC class %s; config %s", len(data.entries), counts,
              {k: str(v) for k, v in asdict(cfg).items()})

@@ -21,6 +21,10 @@ from matmap.export.train.segment import (FCN_STAGES, SegmenterConfig, StageSched
                                   train_stage)
 
 REAL_CRF_VIEWS = 150   # MINC-2500 and KTH-TIPS train photos each, next to the SMDRA photos in the CRF fit
+MIXTURE_TRAINING_LINE = ("; classifier: a gated mixture of that classifier and the lab recipe's classifier "
+                         "(TrashNet train minus its calib photos, SMDRA train, textures), the gate a logistic "
+                         "regression on training photos (TrashNet vs MINC-2500/KTH-TIPS), the expert's temperature "
+                         "fitted on TrashNet calib")
 REAL_TRAINING_LINE = ("matmap real-context stage on ../shared/data, from {start}: classifier and FCN-8s "
                       "fine-tuned on MINC-2500 + KTH-TIPS train (+ TrashNet train, SMDRA train, heaps on real "
                       "photos) -> CRF-RNN T={t} fitted on the frozen FCN-8s (SMDRA train photos + MINC-2500/KTH-TIPS train) -> temperature "
@@ -63,6 +67,11 @@ class RecipeConfig:
     warm_start: Path | None = None
     real_overrides: dict = field(default_factory=dict)   # RealContextConfig overrides
     calibration_limit: int | None = None                 # tests: calib images per source
+    # The shipped classifier is a mixture (export/models/mixture.py): the real-context classifier,
+    # the lab recipe's classifier retrained without TrashNet's calib photos (export/train/expert.py)
+    # and a domain gate. False: ship the real-context classifier alone (v5).
+    lab_expert: bool = True
+    expert_overrides: dict = field(default_factory=dict)   # ExpertConfig overrides
 
 
 def _timer(out: Path):
@@ -144,15 +153,34 @@ def run_real(cfg: RecipeConfig, *, classifier_init=None, fcn_init=None, start: s
     report = timed("calibrate", lambda: calibrate(segmenter, classifier, Path(cfg.data_root),
                                                   limit=cfg.calibration_limit, seed=cfg.seed, log=log.info,
                                                   cache=out / "calibration_segmenter.json"))
-    (out / "calibration.json").write_text(report.to_json())
+    record = json.loads(report.to_json())
+    if cfg.lab_expert:
+        classifier, mixture = timed("cls_mixture", lambda: lab_mixture(cfg, classifier, rcfg.cls_size, log))
+        record["mixture"] = mixture.to_dict()
+    (out / "calibration.json").write_text(json.dumps(record, indent=1))
     final = out / "final.ckpt"
     start = start or f"the shipped model in {cfg.warm_start}"
-    save_checkpoint(final, segmenter=segmenter, classifier=classifier,
-                    training=REAL_TRAINING_LINE.format(start=start, t=segmenter.crf_iterations),
+    training = REAL_TRAINING_LINE.format(start=start, t=segmenter.crf_iterations)
+    if cfg.lab_expert:
+        training += MIXTURE_TRAINING_LINE
+    save_checkpoint(final, segmenter=segmenter, classifier=classifier, training=training,
                     extra={"stage_seconds": times, "seed": cfg.seed,
                            "measurement_confidence": report.measurement_confidence})
     log.info("real-context recipe done: %s (stage seconds %s)", final, {k: round(v) for k, v in times.items()})
     return final
+
+
+def lab_mixture(cfg: RecipeConfig, general, size: int, log):
+    """Train (or resume) the lab expert in cfg.out_dir, then fit its temperature and the gate
+    (export/train/mixture.py); returns (MixtureClassifier, MixtureReport)."""
+    from matmap.export.train.expert import ExpertConfig, train_lab_expert
+    from matmap.export.train.mixture import build_lab_mixture
+
+    ecfg = ExpertConfig(data_root=Path(cfg.data_root), out_dir=Path(cfg.out_dir), seed=cfg.seed, threads=cfg.threads,
+                        **cfg.expert_overrides)
+    expert = train_lab_expert(ecfg)
+    return build_lab_mixture(general, expert, Path(cfg.data_root), size=size, limit=cfg.calibration_limit,
+                             log=log.info)
 
 
 def stage_checkpoint_to_matmap(stage_ckpt: Path, out: Path, training: str) -> Path:
@@ -211,7 +239,9 @@ def export_uncalibrated(run_dir: Path) -> list[Path]:
     ckpt = load_checkpoint(Path(run_dir) / "final.ckpt")
     ckpt.segmenter.calibration.set(1.0, None)
     ckpt.segmenter.fcn_calibration = None
-    ckpt.classifier.calibration.set(1.0, None)
+    for part in (getattr(ckpt.classifier, "general", None), getattr(ckpt.classifier, "expert", None), ckpt.classifier):
+        if part is not None:   # a mixture: both experts too
+            part.calibration.set(1.0, None)
     raw = save_checkpoint(Path(run_dir) / "uncalibrated.ckpt", segmenter=ckpt.segmenter, classifier=ckpt.classifier,
                           training=ckpt.training + " (uncalibrated: temperature 1, no class mask)")
     return export_all(Path(run_dir) / "uncalibrated", checkpoint=raw)

@@ -18,7 +18,7 @@ def run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("e2e")
     data = tmp / "data"
     write_smdra(data / "smdra", n_images=10)
-    write_trashnet(data / "trashnet", per_class=2)
+    write_trashnet(data / "trashnet", per_class=4)    # 4: one calib photo per class (the lab expert's)
     write_minc2500(data / "minc2500")
     write_kth_tips(data / "kth_tips")
     out, onnx_dir = tmp / "run", tmp / "onnx"
@@ -33,7 +33,8 @@ def test_every_stage_leaves_a_checkpoint_log_and_loss_png(run):
     for name in ("classifier.pt", "fcn32s.pt", "fcn16s.pt", "fcn8s.pt", "crf.pt", "final.ckpt",
                  "train_log.txt", "loss_curves.png", "history.json", "stage_times.json", "calibration.json",
                  "cls_real_probe/classifier.pt", "cls_real/classifier.pt", "cls_real_2/classifier.pt", "cls_real_3/classifier.pt", "fcn_real/fcn8s.pt",
-                 "fcn_real_2/fcn8s.pt", "crf_real/crf.pt", "cls_real/loss_curves.png", "fcn_real_2/history.json"):
+                 "fcn_real_2/fcn8s.pt", "crf_real/crf.pt", "cls_real/loss_curves.png", "fcn_real_2/history.json",
+                 "cls_expert/classifier.pt", "cls_expert_final/classifier.pt", "cls_expert_polish/classifier.pt"):
         assert (out / name).is_file(), name
     hist = json.loads((out / "history.json").read_text())
     assert {"classify", "fcn32s", "fcn16s", "fcn8s", "crf"} <= set(hist)
@@ -79,7 +80,7 @@ def test_eval_classifier_accuracy_and_patch_table(run):
                                    "--root", str(data / "trashnet"), "--size", "64", "--json"])
     assert res.exit_code == 0, res.output
     m = json.loads(res.output[res.output.index("{"):])
-    assert m["samples"] == 10 and 0.0 <= m["accuracy"] <= 1.0
+    assert m["samples"] == 20 and 0.0 <= m["accuracy"] <= 1.0
     assert set(m["per_class"]) == {"glass", "metal", "paper", "plastic"}   # cardboard counts as paper
     res = CliRunner().invoke(app, ["eval", "--model", str(onnx_dir / "classifier.onnx"), "--dataset", "smdra",
                                    "--root", str(data / "smdra"), "--size", "64", "--json"])
@@ -138,7 +139,7 @@ def test_recipe_ships_the_fine_tuned_real_context_classifier(run):
     from matmap.export.train.real import default_cls_phases
 
     _, _, out, _ = run
-    final = load_checkpoint(out / "final.ckpt").classifier.state_dict()
+    final = load_checkpoint(out / "final.ckpt").classifier.general.state_dict()
     from matmap.export.models import build_classifier
 
     polish = load_classifier(out / default_cls_phases()[-1].name / "classifier.pt").state_dict()
@@ -192,3 +193,28 @@ def test_eval_real_photos_calibration_and_report(run, tmp_path):
     res = CliRunner().invoke(app, ["eval", "minc2500", "--model", str(onnx_dir / "segmenter.onnx"), "--root",
                                    str(tmp_path / "nothing")])
     assert res.exit_code == 2 and "not a folder" in res.output
+
+
+def test_recipe_ships_a_gated_mixture_with_the_lab_expert(run):
+    """final.ckpt's classifier: general = the real-context classifier, expert = the lab expert's last
+    step, its temperature and the gate fitted; calibration.json and the ONNX metadata say so."""
+    import torch
+
+    from matmap.export.models import load_checkpoint
+    from matmap.export.models.mixture import ARCH
+    from matmap.export.onnx_export import read_metadata
+    from matmap.export.train.classify import load_classifier
+
+    _, _, out, onnx_dir = run
+    mix = load_checkpoint(out / "final.ckpt").classifier
+    expert = load_classifier(out / "cls_expert_polish" / "classifier.pt").state_dict()
+    assert all(torch.equal(v, mix.expert.state_dict()[k]) for k, v in expert.items())
+    report = json.loads((out / "calibration.json").read_text())["mixture"]
+    assert mix.expert.calibration.temperature == report["expert_temperature"]
+    assert list(mix.expert.calibration.known_classes) == report["expert_known_classes"]
+    assert set(report["routing"]) == {"minc2500", "kth-tips", "trashnet"}
+    assert float(mix.gate.weight.detach().abs().sum()) > 0
+    meta = read_metadata(onnx_dir / "classifier.onnx")
+    assert meta["arch"] == ARCH and "gated mixture" in meta["training"]
+    raw = read_metadata(out / "uncalibrated" / "classifier.onnx")
+    assert json.loads(raw["mixture"])["expert"]["temperature"] == 1.0
