@@ -1,14 +1,17 @@
 """A patch classifier made of two calibrated experts and a learned domain gate.
 
-    p(y | x) = g(x) * p_lab(y | x) + (1 - g(x)) * p_real(y | x)
+    p(y | x) = s g(x) * p_lab(y | x) + (1 - s g(x)) * p_real(y | x)
 
 `general` is the real-context classifier (real rooms, close-ups, lab photos: the one that keeps
 what ImageNet taught); `expert` is the lab recipe's classifier (single objects on a plain
 board, SMDRA's dish: more accurate there, wrong in real rooms); g(x) = sigmoid(gate(f(x))) is the
 probability that x is a lab photo, a logistic regression on the general net's pooled features
-f(x) [N,1280]. Each expert's probabilities carry its own fitted temperature and known-class
-mask, so the mixture of two calibrated answers stays a probability (a mixture of experts,
-Jacobs et al. 1991, with the gate fitted on the domain labels of training photos only).
+f(x) [N,1280]. s = `lab_share` (0.5 by default) caps the expert's weight: on a lab photo the
+answer is the equal-weight ensemble of both experts (their errors differ; on TrashNet's calib
+split the ensemble beat either alone, docs/training.md v8), in a real room the general expert
+alone. Each expert's probabilities carry its own fitted temperature and known-class mask, so
+the mixture of two calibrated answers stays a probability (a mixture of experts, Jacobs et
+al. 1991, with the gate fitted on the domain labels of training photos only).
 
 forward(x float32 [N,3,H,W] RGB 0..255) -> log p(y | x) [N,C]: logits whose softmax is the
 mixture, so the export contract (softmax(calibration(predict(x)))) writes it unchanged; this
@@ -23,15 +26,19 @@ from matmap.export.models import efficientnet_lite as effnet
 from matmap.export.models.segmenter import Classifier, OutputCalibration
 
 ARCH = "effnet_lite0_mixture_classifier"
+LAB_SHARE = 0.5    # the expert's weight on a photo the gate calls lab (chosen on calib, docs/training.md v8)
 LOG_FLOOR = 1e-30   # log(0) guard for classes both experts mask out (they stay ~0 after the softmax)
 
 
 class MixtureClassifier(nn.Module):
-    def __init__(self, general: Classifier, expert: Classifier):
+    def __init__(self, general: Classifier, expert: Classifier, lab_share: float = LAB_SHARE):
         super().__init__()
+        if not 0.0 < lab_share <= 1.0:
+            raise ValueError(f"lab_share must be in (0, 1], got {lab_share}")
         if general.num_classes != expert.num_classes:
             raise ValueError(f"experts disagree on the classes: {general.num_classes} vs {expert.num_classes}")
         self.num_classes = general.num_classes
+        self.lab_share = float(lab_share)
         self.general = general
         self.expert = expert
         self.gate = nn.Linear(effnet.STRIDE32_CHANNELS, 1)
@@ -65,7 +72,7 @@ class MixtureClassifier(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         g, p_real, p_lab = self.parts(x)
-        g = g.unsqueeze(1)
+        g = self.lab_share * g.unsqueeze(1)
         return torch.log((g * p_lab + (1 - g) * p_real).clamp_min(LOG_FLOOR))
 
     def predict(self, x: torch.Tensor) -> torch.Tensor:
@@ -81,7 +88,7 @@ class MixtureClassifier(nn.Module):
             self.gate.bias.fill_(float(bias))
 
     def config(self) -> dict:
-        return {"kind": "mixture", "num_classes": self.num_classes,
+        return {"kind": "mixture", "num_classes": self.num_classes, "lab_share": self.lab_share,
                 "general_calibration": self.general.calibration.config(),
                 "expert_calibration": self.expert.calibration.config()}
 
@@ -93,7 +100,7 @@ class MixtureClassifier(nn.Module):
             return {"temperature": round(c.temperature, 6), "class_temperatures": c.class_temperatures is not None}
 
         return {"mixture": json.dumps({"gate": "logistic regression on the general expert's pooled features",
-                                       "general": temps(self.general.calibration),
+                                       "lab_share": self.lab_share, "general": temps(self.general.calibration),
                                        "expert": temps(self.expert.calibration)})}
 
 
@@ -103,7 +110,7 @@ def build_mixture(config: dict, state_dict: dict | None = None) -> MixtureClassi
 
     general = build_classifier(num_classes=config["num_classes"], pretrained=False)
     expert = build_classifier(num_classes=config["num_classes"], pretrained=False)
-    model = MixtureClassifier(general, expert)
+    model = MixtureClassifier(general, expert, lab_share=config.get("lab_share", LAB_SHARE))
     if state_dict is not None:
         model.load_state_dict(state_dict, strict=True)
     for part, key in ((general, "general_calibration"), (expert, "expert_calibration")):

@@ -36,22 +36,24 @@ def test_probabilities_are_the_gate_weighted_mix_of_the_calibrated_experts():
         p_real = torch.softmax(general.calibration(general(x)), dim=1)
         p_lab = torch.softmax(expert.calibration(expert(x)), dim=1)
     assert ((g > 0) & (g < 1)).all()
-    want = g[:, None] * p_lab + (1 - g[:, None]) * p_real
+    w = 0.5 * g[:, None]          # the default lab_share caps the expert at half
+    want = w * p_lab + (1 - w) * p_real
     assert torch.allclose(probs, want, atol=1e-6)
     assert torch.allclose(probs.sum(1), torch.ones(3), atol=1e-6)
 
 
-@pytest.mark.parametrize("bias, which", [(60.0, "expert"), (-60.0, "general")])
-def test_a_saturated_gate_answers_with_one_expert(bias, which):
+@pytest.mark.parametrize("bias, share, lab_weight", [(60.0, 1.0, 1.0), (-60.0, 1.0, 0.0), (60.0, 0.5, 0.5),
+                                                     (-60.0, 0.5, 0.0)])
+def test_a_saturated_gate_gives_the_expert_its_share(bias, share, lab_weight):
     general, expert = _experts(1)
-    mix = MixtureClassifier(general, expert).eval()
+    mix = MixtureClassifier(general, expert, lab_share=share).eval()
     mix.set_gate(np.zeros(1280), bias)
     x = _images(2)
-    part = expert if which == "expert" else general
     with torch.no_grad():
         got = torch.softmax(mix.calibration(mix(x)), dim=1)
-        want = torch.softmax(part.calibration(part(x)), dim=1)
-    assert torch.allclose(got, want, atol=1e-6)
+        p_lab = torch.softmax(expert.calibration(expert(x)), dim=1)
+        p_real = torch.softmax(general.calibration(general(x)), dim=1)
+    assert torch.allclose(got, lab_weight * p_lab + (1 - lab_weight) * p_real, atol=1e-6)
 
 
 def test_known_classes_are_the_union_and_the_others_get_no_probability():
@@ -72,17 +74,20 @@ def test_refusals_name_the_problem():
     mix = MixtureClassifier(*_experts())
     with pytest.raises(ValueError, match="1280"):
         mix.set_gate(np.zeros(10), 0.0)
+    with pytest.raises(ValueError, match="lab_share"):
+        MixtureClassifier(*_experts(), lab_share=0.0)
 
 
 def test_checkpoint_round_trip_keeps_weights_gate_and_calibrations(tmp_path):
     from matmap.export.models.checkpoint import load_checkpoint, save_checkpoint
     from matmap.export.models.segmenter import Classifier
 
-    mix = MixtureClassifier(*_experts(4)).eval()
+    mix = MixtureClassifier(*_experts(4), lab_share=0.7).eval()
     mix.set_gate(np.linspace(-0.01, 0.01, 1280), 0.2)
     path = save_checkpoint(tmp_path / "m.ckpt", classifier=mix, training="t")
     back = load_checkpoint(path).classifier
     assert isinstance(back, MixtureClassifier) and not isinstance(back, Classifier)
+    assert back.lab_share == 0.7
     assert back.expert.calibration.config() == mix.expert.calibration.config()
     assert back.general.calibration.config() == mix.general.calibration.config()
     x = _images(2)
