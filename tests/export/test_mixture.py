@@ -159,3 +159,45 @@ def test_build_lab_mixture_on_generated_sources(tmp_path):
     assert set(report.routing) == {"minc2500", "kth-tips", "trashnet"}
     assert all(0.0 <= r["to_expert"] <= 1.0 for r in report.routing.values())
     assert any("mixture: expert T=" in line for line in logs)
+
+
+def test_the_lab_expert_runs_the_lab_recipe_steps_without_trashnet_calib(tmp_path, monkeypatch):
+    """train_lab_expert chains the lab recipe's three steps (epochs 4 -> 10 -> 18, lr, shares), each
+    from the previous step's checkpoint, with TrashNet's calib photos held out."""
+    from matmap.export.train import expert as expert_module
+    from matmap.export.train.expert import EXPERT_STEPS, ExpertConfig, train_lab_expert
+
+    seen = []
+
+    def fake_train(cfg):
+        seen.append(cfg)
+        return f"model after {cfg.out_dir.name}", cfg.out_dir / cfg.ckpt_name
+
+    monkeypatch.setattr(expert_module, "train_classifier", fake_train)
+    model = train_lab_expert(ExpertConfig(data_root=tmp_path / "data", out_dir=tmp_path / "run", seed=3))
+    assert model == "model after cls_expert_polish"
+    assert [(c.out_dir.name, c.epochs, c.lr, c.source_shares) for c in seen] == \
+        [(name, epochs, lr, shares) for name, epochs, lr, shares in EXPERT_STEPS]
+    assert [c.epochs for c in seen] == [4, 10, 18]
+    assert {c.trashnet_split for c in seen} == {"train-calib"}
+    assert [c.init_from for c in seen] == [None, tmp_path / "run" / "cls_expert" / "classifier.pt",
+                                           tmp_path / "run" / "cls_expert_final" / "classifier.pt"]
+    assert [c.seed for c in seen] == [3, 4, 5]
+    with pytest.raises(ValueError, match="empty"):
+        train_lab_expert(ExpertConfig(data_root=tmp_path, out_dir=tmp_path / "r", steps=()))
+
+
+def test_classifier_samples_of_train_calib_leave_out_the_calib_photos(tmp_path):
+    from matmap.export.data import fakes
+    from matmap.export.data.trashnet import TrashnetDataset
+    from matmap.export.train.samples import ClassifierSamples
+
+    root = tmp_path / "data"
+    fakes.write_trashnet(root / "trashnet", per_class=8)
+    fakes.write_smdra(root / "smdra", n_images=3)
+    rng = np.random.default_rng(0)
+    whole = ClassifierSamples.build(root, rng, size=64, smdra_points_per_class=1, texture_entries=2)
+    held = ClassifierSamples.build(root, rng, size=64, smdra_points_per_class=1, texture_entries=2,
+                                   trashnet_split="train-calib")
+    count = lambda s: sum(1 for e in s.entries if e[0] == "trashnet")
+    assert count(whole) - count(held) == len(TrashnetDataset(root / "trashnet", "calib")) > 0
