@@ -37,6 +37,8 @@ class MixtureClassifier(nn.Module):
             raise ValueError(f"lab_share must be in (0, 1], got {lab_share}")
         if general.num_classes != expert.num_classes:
             raise ValueError(f"experts disagree on the classes: {general.num_classes} vs {expert.num_classes}")
+        if general.flip_average or expert.flip_average:
+            raise ValueError("experts with flip_average are not supported: the mixture runs each expert once")
         self.num_classes = general.num_classes
         self.lab_share = float(lab_share)
         self.general = general
@@ -55,16 +57,17 @@ class MixtureClassifier(nn.Module):
         union = None if any(k is None for k in known) else sorted(set(known[0]) | set(known[1]))
         self.calibration.set(1.0, union)
 
-    def _pooled(self, x: torch.Tensor) -> torch.Tensor:
+    def pooled(self, x: torch.Tensor) -> torch.Tensor:
+        """[N,1280]: the general expert's globally pooled stride-32 features (the gate's input)."""
         return self.general.backbone.forward_features(effnet.normalize_rgb255(x))[2].mean(dim=(2, 3))
 
     def gate_probability(self, x: torch.Tensor) -> torch.Tensor:
         """g(x) [N]: the probability that x is a lab photo (routes to the expert)."""
-        return torch.sigmoid(self.gate(self._pooled(x))).squeeze(1)
+        return torch.sigmoid(self.gate(self.pooled(x))).squeeze(1)
 
     def parts(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(g [N], p_real [N,C], p_lab [N,C]): the gate and each expert's calibrated probabilities."""
-        pooled = self._pooled(x)
+        pooled = self.pooled(x)
         general = self.general.calibration(self.general.fc(self.general.dropout(pooled)))
         expert = self.expert.calibration(self.expert(x))
         g = torch.sigmoid(self.gate(pooled))

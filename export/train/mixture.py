@@ -47,7 +47,7 @@ def pooled_features(mixture, images: list[np.ndarray], size: int, batch: int = 3
         for k in range(0, len(images), batch):
             x = torch.from_numpy(np.stack([cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
                                            for rgb in images[k:k + batch]])).permute(0, 3, 1, 2).float()
-            out.append(mixture._pooled(x).numpy())
+            out.append(mixture.pooled(x).numpy())
     return np.concatenate(out) if out else np.zeros((0, mixture.gate.in_features), np.float32)
 
 

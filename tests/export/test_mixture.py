@@ -76,6 +76,10 @@ def test_refusals_name_the_problem():
         mix.set_gate(np.zeros(10), 0.0)
     with pytest.raises(ValueError, match="lab_share"):
         MixtureClassifier(*_experts(), lab_share=0.0)
+    flipped, expert = _experts()
+    flipped.flip_average = True
+    with pytest.raises(ValueError, match="flip_average"):
+        MixtureClassifier(flipped, expert)
 
 
 def test_checkpoint_round_trip_keeps_weights_gate_and_calibrations(tmp_path):
