@@ -69,13 +69,19 @@ def known_classes(data_root: Path, *, real: bool = True) -> list[int]:
     return sorted(known)
 
 
-def classifier_logits(classifier, images: list[np.ndarray], size: int, batch: int = 32) -> torch.Tensor:
-    """Raw logits [N,C] of uint8 RGB photos, each resized to size x size (INTER_AREA, as
-    `matmap eval` reads them), as the exported graph computes them (Classifier.predict)."""
+def apply_resized(fn, images: list[np.ndarray], size: int, batch: int = 32) -> torch.Tensor:
+    """fn (float32 [n,3,size,size] RGB 0..255 -> [n,...]) over uint8 RGB photos, each resized to
+    size x size (INTER_AREA, as `matmap eval` reads them), in batches, without gradients."""
     with torch.no_grad():
-        return torch.cat([classifier.predict(torch.from_numpy(np.stack(
+        return torch.cat([fn(torch.from_numpy(np.stack(
             [cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA) for rgb in images[k:k + batch]]
         )).permute(0, 3, 1, 2).float()) for k in range(0, len(images), batch)])
+
+
+def classifier_logits(classifier, images: list[np.ndarray], size: int, batch: int = 32) -> torch.Tensor:
+    """Raw logits [N,C] of uint8 RGB photos at size x size, as the exported graph computes them
+    (Classifier.predict)."""
+    return apply_resized(classifier.predict, images, size, batch)
 
 
 def labelled_rows(ds, limit: int | None) -> list[tuple[np.ndarray, int]]:

@@ -13,9 +13,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
-import torch
 
 LAB, REAL = 1, 0
 
@@ -40,15 +38,13 @@ def lab_known_classes(data_root: Path) -> list[int]:
     return known_classes(Path(data_root), real=False)
 
 
-def pooled_features(mixture, images: list[np.ndarray], size: int, batch: int = 32) -> np.ndarray:
+def pooled_features(mixture, images: list[np.ndarray], size: int) -> np.ndarray:
     """float32 [N,1280]: the general expert's pooled features of photos resized to size x size."""
-    out = []
-    with torch.no_grad():
-        for k in range(0, len(images), batch):
-            x = torch.from_numpy(np.stack([cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
-                                           for rgb in images[k:k + batch]])).permute(0, 3, 1, 2).float()
-            out.append(mixture.pooled(x).numpy())
-    return np.concatenate(out) if out else np.zeros((0, mixture.gate.in_features), np.float32)
+    from matmap.export.train.calibrate import apply_resized
+
+    if not images:
+        return np.zeros((0, mixture.gate.in_features), np.float32)
+    return apply_resized(mixture.pooled, images, size).numpy()
 
 
 def gate_training_rows(data_root: Path, limit: int | None = None) -> dict[str, tuple[list[np.ndarray], int]]:
@@ -89,18 +85,15 @@ def fit_gate(mixture, rows: dict[str, tuple[list[np.ndarray], int]], size: int) 
 def routing_report(mixture, data_root: Path, size: int, limit: int | None = None) -> dict:
     """{source: {"photos", "to_expert", "mean_gate"}} on each source's calib split."""
     from matmap.export.data.trashnet import TrashnetDataset
-    from matmap.export.train.calibrate import calib_images, labelled_rows
+    from matmap.export.train.calibrate import apply_resized, calib_images, labelled_rows
 
     data = calib_images(Path(data_root), limit)
     data["trashnet"] = labelled_rows(TrashnetDataset(Path(data_root) / "trashnet", "calib"), limit)
     out = {}
-    with torch.no_grad():
-        for name, rows in data.items():
-            x = torch.from_numpy(np.stack([cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
-                                           for rgb, _ in rows])).permute(0, 3, 1, 2).float()
-            g = torch.cat([mixture.gate_probability(x[k:k + 32]) for k in range(0, len(x), 32)]).numpy()
-            out[name] = {"photos": len(rows), "to_expert": round(float((g > 0.5).mean()), 4),
-                         "mean_gate": round(float(g.mean()), 4)}
+    for name, rows in data.items():
+        g = apply_resized(mixture.gate_probability, [rgb for rgb, _ in rows], size).numpy()
+        out[name] = {"photos": len(rows), "to_expert": round(float((g > 0.5).mean()), 4),
+                     "mean_gate": round(float(g.mean()), 4)}
     return out
 
 
