@@ -50,7 +50,9 @@ def save_checkpoint(path: str | Path, *, segmenter: Segmenter | None = None, cla
 
 def _classifier_config(classifier) -> dict:
     """A Classifier's constructor arguments and calibration; a MixtureClassifier's own config()."""
-    if getattr(classifier, "arch", None) == "effnet_lite0_mixture_classifier":
+    from matmap.export.models.mixture import MixtureClassifier   # lazy: mixture imports this package
+
+    if isinstance(classifier, MixtureClassifier):
         return classifier.config()
     return {"num_classes": classifier.num_classes, "calibration": classifier.calibration.config(),
             "flip_average": bool(classifier.flip_average)}

@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from matmap.export.models.mixture import LAB_SHARE
+
 LAB, REAL = 1, 0
 
 
@@ -98,11 +100,11 @@ def routing_report(mixture, data_root: Path, size: int, limit: int | None = None
 
 
 def build_lab_mixture(general, expert, data_root: Path, *, size: int = 192, limit: int | None = None,
-                      lab_share: float | None = None, log=print):
+                      lab_share: float = LAB_SHARE, log=print):
     """(MixtureClassifier, MixtureReport): `general` keeps its calibration; the expert's temperature
     and the gate are fitted here (both experts are left in eval mode, weights unchanged)."""
     from matmap.export.data.trashnet import TrashnetDataset
-    from matmap.export.models.mixture import LAB_SHARE, MixtureClassifier
+    from matmap.export.models.mixture import MixtureClassifier
     from matmap.export.train.calibrate import calibrate_classifier, labelled_rows
 
     if general.calibration.known_classes is None:
@@ -111,7 +113,7 @@ def build_lab_mixture(general, expert, data_root: Path, *, size: int = 192, limi
     known = lab_known_classes(root)
     calib = {"trashnet": labelled_rows(TrashnetDataset(root / "trashnet", "calib"), limit)}
     t_expert, _ = calibrate_classifier(expert, calib, known, size=size, log=log)
-    mixture = MixtureClassifier(general.eval(), expert.eval(), lab_share=LAB_SHARE if lab_share is None else lab_share)
+    mixture = MixtureClassifier(general.eval(), expert.eval(), lab_share=lab_share)
     rows = gate_training_rows(root, limit)
     probe = fit_gate(mixture, rows, size)
     routing = routing_report(mixture, root, size, limit)
