@@ -15,13 +15,16 @@ from pathlib import Path
 
 from matmap.export.train.classify import ClassifierConfig, train_classifier
 from matmap.export.train.common import get_logger
+from matmap.export.train.pipeline import (FINAL_CLASSIFIER_EPOCHS, FINAL_CLASSIFIER_SHARES, POLISH_CLASSIFIER_EPOCHS,
+                                          POLISH_CLASSIFIER_LR, POLISH_CLASSIFIER_SHARES)
 
-# the lab recipe's schedule (export/train/pipeline.py: FINAL_/POLISH_CLASSIFIER_*)
+_STAGE1 = ClassifierConfig(data_root=Path(), out_dir=Path())   # the lab recipe's stage 1: the defaults
+# the lab recipe's schedule, read from it (stage 1, export/train/pipeline.py's FINAL_/POLISH_CLASSIFIER_*):
+# (folder, epochs at the end of the step, lr, shares)
 EXPERT_STEPS = (
-    # (folder, epochs at the end of the step, lr, shares)
-    ("cls_expert", 4, 1e-3, {"trashnet": 0.6, "smdra": 0.3, "texture": 0.1}),
-    ("cls_expert_final", 10, 1e-3, {"trashnet": 0.8, "smdra": 0.15, "texture": 0.05}),
-    ("cls_expert_polish", 18, 4e-4, {"trashnet": 0.9, "smdra": 0.075, "texture": 0.025}),
+    ("cls_expert", _STAGE1.epochs, _STAGE1.lr, dict(_STAGE1.source_shares)),
+    ("cls_expert_final", FINAL_CLASSIFIER_EPOCHS, _STAGE1.lr, dict(FINAL_CLASSIFIER_SHARES)),
+    ("cls_expert_polish", POLISH_CLASSIFIER_EPOCHS, POLISH_CLASSIFIER_LR, dict(POLISH_CLASSIFIER_SHARES)),
 )
 
 
@@ -45,7 +48,8 @@ def train_lab_expert(cfg: ExpertConfig):
     """Run (or resume) the expert's steps; returns the last step's classifier (eval mode).
 
     Each step continues from the previous step's checkpoint with a warm restart of the cosine
-    schedule (train_classifier's init_from); seeds differ per step as in the lab recipe."""
+    schedule (train_classifier's init_from); step k draws with seed cfg.seed + k (the lab
+    recipe's pipeline used seed, seed, seed + 1)."""
     out = Path(cfg.out_dir)
     log = get_logger(out)
     previous: Path | None = None
