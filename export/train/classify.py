@@ -21,6 +21,15 @@ from matmap.export.train.common import (History, Timer, get_logger, load_checkpo
 from matmap.export.train.samples import ClassifierSamples, mixed_weights
 
 STAGE = "classify"
+# The lab recipe's classifier continues after the FCN took its backbone (pipeline.run_all): a warm
+# restart of the cosine schedule with more TrashNet per batch up to FINAL_CLASSIFIER_EPOCHS
+# (out_dir/classifier_final/), then a second at a lower rate (epochs 11-18: out_dir/classifier_polish/,
+# the lab model's classifier). The lab expert (expert.py) runs the same schedule.
+FINAL_CLASSIFIER_EPOCHS = 10
+FINAL_CLASSIFIER_SHARES = {"trashnet": 0.8, "smdra": 0.15, "texture": 0.05}
+POLISH_CLASSIFIER_EPOCHS = 18
+POLISH_CLASSIFIER_LR = 4e-4
+POLISH_CLASSIFIER_SHARES = {"trashnet": 0.9, "smdra": 0.075, "texture": 0.025}
 
 
 @dataclass

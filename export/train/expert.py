@@ -13,13 +13,13 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from matmap.export.train.classify import ClassifierConfig, train_classifier
+from matmap.export.train.classify import (FINAL_CLASSIFIER_EPOCHS, FINAL_CLASSIFIER_SHARES, POLISH_CLASSIFIER_EPOCHS,
+                                          POLISH_CLASSIFIER_LR, POLISH_CLASSIFIER_SHARES, ClassifierConfig,
+                                          train_classifier)
 from matmap.export.train.common import get_logger
-from matmap.export.train.pipeline import (FINAL_CLASSIFIER_EPOCHS, FINAL_CLASSIFIER_SHARES, POLISH_CLASSIFIER_EPOCHS,
-                                          POLISH_CLASSIFIER_LR, POLISH_CLASSIFIER_SHARES)
 
 _STAGE1 = ClassifierConfig(data_root=Path(), out_dir=Path())   # the lab recipe's stage 1: the defaults
-# the lab recipe's schedule, read from it (stage 1, export/train/pipeline.py's FINAL_/POLISH_CLASSIFIER_*):
+# the lab recipe's schedule, read from it (stage 1, classify.py's FINAL_/POLISH_CLASSIFIER_*):
 # (folder, epochs at the end of the step, lr, shares)
 EXPERT_STEPS = (
     ("cls_expert", _STAGE1.epochs, _STAGE1.lr, dict(_STAGE1.source_shares)),

@@ -15,7 +15,9 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from matmap.export.train.classify import ClassifierConfig, train_classifier
+from matmap.export.train.classify import (FINAL_CLASSIFIER_EPOCHS, FINAL_CLASSIFIER_SHARES,
+                                          POLISH_CLASSIFIER_EPOCHS, POLISH_CLASSIFIER_LR, POLISH_CLASSIFIER_SHARES,
+                                          ClassifierConfig, train_classifier)
 from matmap.export.train.common import get_logger
 from matmap.export.train.segment import (FCN_STAGES, SegmenterConfig, StageSchedule, default_schedules, load_segmenter,
                                   train_stage)
@@ -34,15 +36,6 @@ TRAINING_LINE = ("matmap staged recipe on ../shared/data: ImageNet EfficientNet-
                  "(TrashNet train + SMDRA train patches + skimage brick/grass/gravel) -> FCN-32s/16s/8s -> "
                  "CRF-RNN T={t} fitted on the frozen FCN-8s (SMDRA train photos at 500 px); "
                  "held out: SMDRA every 5th image by id, TrashNet val")
-
-
-FINAL_CLASSIFIER_EPOCHS = 10
-FINAL_CLASSIFIER_SHARES = {"trashnet": 0.8, "smdra": 0.15, "texture": 0.05}
-# then a second warm restart at a lower rate, more TrashNet per batch (epochs 11-18):
-# out_dir/classifier_polish/classifier.pt is the shipped classifier
-POLISH_CLASSIFIER_EPOCHS = 18
-POLISH_CLASSIFIER_LR = 4e-4
-POLISH_CLASSIFIER_SHARES = {"trashnet": 0.9, "smdra": 0.075, "texture": 0.025}
 
 
 @dataclass
